@@ -1,0 +1,837 @@
+"""Scenario files: one schema, one loader, one place where bad values are refused.
+
+A scenario is a TOML file with the tables ``[graph]``, ``[leader_signal]``,
+``[performance]`` (and optionally ``[comparison_performance]``), ``[agents]``,
+``[controller]``, ``[faults]`` and ``[simulation]``.  The built-in scenarios in
+``fuzzybct/scenarios/`` are complete, commented examples.
+
+Broadcasting rules (per-agent values)
+-------------------------------------
+* A scalar field (``delta = 4``) applies to every agent; a flat list of
+  length N (``delta = [4, 4, 1, 1]``) gives one value per agent.
+* A per-step field (``k``, ``lambda``, ``tau``): a scalar applies to every agent
+  and step, a flat list of length N gives one value per agent (all steps), a
+  list of lists gives per agent, per step (``k = [[4, 4], [4, 4], [12, 12], [12, 12]]``).
+* A vector field (``input_gains``, ``x0``, ``params``, ``eps``): a flat list
+  is the vector of every agent, a list of lists one vector per agent.
+
+Agents and actuators are numbered from 1 in files (as in the paper); the
+Python API numbers from 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from fuzzybct.agents import AgentModel, _import_njit, builtin_model
+from fuzzybct.errors import ScenarioError
+from fuzzybct.faults import FaultSchedule
+from fuzzybct.fuzzy import CENTERS_DIFFUSION, CENTERS_DRIFT, GaussianBasis
+from fuzzybct.graph import SignedDigraph
+from fuzzybct.performance import PerformanceFunction, performance_from_config
+
+__all__ = [
+    "Scenario",
+    "ControllerParams",
+    "LeaderSignal",
+    "load_scenario",
+    "builtin_scenarios",
+    "parse_scenario",
+]
+
+Num = Union[int, float]
+
+
+class _Base(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
+
+
+class GraphCfg(_Base):
+    """``[graph]``: signed weights ``b_i`` and ``a_im`` (R3)."""
+
+    leader: list[Num]
+    adjacency: list[list[Num]] | None = None
+    edges: list[list[Num]] | None = None
+    label: str = ""
+
+
+class LeaderCfg(_Base):
+    """``[leader_signal]``: the leader's output ``y_r(t)``."""
+
+    kind: Literal["sine", "constant", "function"] = "sine"
+    amplitude: Num = 1.0
+    frequency: Num = 1.0
+    phase: Num = 0.0
+    offset: Num = 0.0
+    value: Num = 0.0
+    function: str | None = None
+
+
+class PerformanceCfg(_Base):
+    """``[performance]``: the prescribed performance function (Lemma 4, R1, R2)."""
+
+    kind: Literal["improved", "classic", "polynomial", "exponential"] = "improved"
+    sigma0: Num
+    sigma_inf: Num
+    rate: Num | None = None
+    settling_time: Num | None = None
+    power: Num | None = None
+    decay: Num | None = None
+    allow_rate_below_one: bool = False
+
+
+class AgentsCfg(_Base):
+    """``[agents]``: models, orders, gains and initial states (eq. (9))."""
+
+    model: str | list[str] = "numerical"
+    order: int | list[int] | None = None
+    input_gains: list[Num] | list[list[Num]] | None = None
+    params: list[Num] | list[list[Num]] | None = None
+    noise_dim: int | list[int] | None = None
+    x0: list[Num] | list[list[Num]]
+
+
+_PerStep = Union[Num, list[Num], list[list[Num]]]
+_PerAgent = Union[Num, list[Num]]
+
+
+class ControllerCfg(_Base):
+    """``[controller]``: design parameters under the paper's names (eqs. (16)-(34))."""
+
+    k: _PerStep
+    eps: list[Num] | list[list[Num]] = [0.5, 0.1, 0.5, 0.1]
+    tau: _PerStep
+    lambda_: _PerStep = Field(0.01, alias="lambda")
+    delta: _PerAgent
+    delta_bar: _PerAgent
+    Gamma: _PerAgent
+    Gamma_bar: _PerAgent
+    Psi: _PerAgent
+    Psi_bar: _PerAgent
+    eps_tanh: _PerAgent
+    eps_u: _PerAgent
+    theta_hat0: _PerAgent = 1.0
+    vartheta_hat0: _PerAgent = 1.0
+    phi_hat0: _PerAgent = 1.0
+    centers_drift: list[Num] = list(CENTERS_DRIFT)
+    centers_diffusion: list[Num] = list(CENTERS_DIFFUSION)
+    width: Num = 1.0
+
+
+class PeriodicCfg(_Base):
+    """``[faults.periodic]``: the schedule of eq. (42) (R11)."""
+
+    period: Num = 5.0
+    nu: Num = 1.0
+    rho: Num = 0.5
+
+
+class WindowCfg(_Base):
+    """One ``[[faults.windows]]`` entry (eq. (10)); agent and actuator 1-based."""
+
+    agent: int
+    actuator: int
+    start: Num
+    end: Num
+    kind: Literal["TLOE", "PLOE"]
+    rho: Num | None = None
+    nu: Num | None = None
+
+
+class FaultsCfg(_Base):
+    """``[faults]``: either ``periodic`` (eq. (42)), explicit ``windows``, or none."""
+
+    periodic: PeriodicCfg | None = None
+    windows: list[WindowCfg] = []
+
+
+class SimulationCfg(_Base):
+    """``[simulation]``: defaults for :func:`fuzzybct.simulate`."""
+
+    horizon: Num = 20.0
+    dt: Num = 1e-5
+    noise_scale: Num = 1.0
+    record_every: Num = 1e-3
+    method: str = "euler-maruyama"
+
+
+class ScenarioCfg(_Base):
+    """The whole scenario file."""
+
+    name: str
+    description: str = ""
+    graph: GraphCfg
+    leader_signal: LeaderCfg = LeaderCfg()
+    performance: PerformanceCfg
+    comparison_performance: PerformanceCfg | None = None
+    agents: AgentsCfg
+    controller: ControllerCfg
+    faults: FaultsCfg = FaultsCfg()
+    simulation: SimulationCfg = SimulationCfg()
+
+
+# ---------------------------------------------------------------------------
+# Validated, immutable objects the rest of the package uses
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LeaderSignal:
+    """The leader's output ``y_r`` and its derivative (bounded, known to followers).
+
+    Parameters
+    ----------
+    kind : {"sine", "constant", "function"}
+    amplitude, frequency, phase, offset : float
+        ``y_r = amplitude sin(frequency t + phase) + offset`` for ``"sine"``.
+    value : float
+        ``y_r = value`` for ``"constant"``.
+    function : str or None
+        ``"module:function"`` of a numba-compilable ``f(t) -> (y_r, ydot_r)``.
+    """
+
+    kind: str = "sine"
+    amplitude: float = 1.0
+    frequency: float = 1.0
+    phase: float = 0.0
+    offset: float = 0.0
+    value: float = 0.0
+    function: str | None = None
+
+    @property
+    def kind_id(self) -> int:
+        """0 sine, 1 constant, 2 user function (kernel code)."""
+        return {"sine": 0, "constant": 1, "function": 2}[self.kind]
+
+    @property
+    def params(self) -> np.ndarray:
+        """Kernel parameter vector ``[A, w, phase, offset]`` or ``[value, 0, 0, 0]``."""
+        if self.kind == "constant":
+            return np.array([self.value, 0.0, 0.0, 0.0])
+        return np.array([self.amplitude, self.frequency, self.phase, self.offset], float)
+
+    def compiled_function(self):
+        """The user's numba function for ``kind == "function"``, else None."""
+        if self.kind != "function":
+            return None
+        return _import_njit(self.function, "leader_signal.function")
+
+    def __call__(self, t):
+        """Return ``(y_r(t), ydot_r(t))`` as arrays."""
+        t = np.asarray(t, dtype=float)
+        if self.kind == "sine":
+            arg = self.frequency * t + self.phase
+            return (self.amplitude * np.sin(arg) + self.offset,
+                    self.amplitude * self.frequency * np.cos(arg))
+        if self.kind == "constant":
+            return np.full_like(t, self.value), np.zeros_like(t)
+        fn = self.compiled_function()
+        out = [fn(float(s)) for s in np.ravel(t)]
+        y = np.array([o[0] for o in out]).reshape(t.shape)
+        yd = np.array([o[1] for o in out]).reshape(t.shape)
+        return y, yd
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Design parameters of one follower's controller (eqs. (16)-(34)).
+
+    Arrays are indexed by step ``j = 0 .. n-1`` (the paper's ``j = 1 .. n``).
+
+    Parameters
+    ----------
+    k : ndarray, shape (n,)
+        ``k_ij > 0``.
+    eps : ndarray, shape (n, 4)
+        ``varepsilon_ij1 .. varepsilon_ij4 > 0`` (Young's-inequality weights).
+    lam : ndarray, shape (n,)
+        ``lambda_ij > 0`` of the compensators (17), (23).
+    tau : ndarray, shape (n - 1,)
+        Command-filter time constants ``tau_ij > 0`` (R10).
+    delta, delta_bar, Gamma, Gamma_bar, Psi, Psi_bar : float
+        Adaptive-law gains of eq. (34), all > 0.
+    eps_tanh : float
+        ``epsilon_i`` of eq. (31).
+    eps_u : float
+        ``varepsilon_in5`` of eq. (33).
+    theta_hat0, vartheta_hat0, phi_hat0 : float
+        Initial estimates (R15).
+    """
+
+    k: np.ndarray
+    eps: np.ndarray
+    lam: np.ndarray
+    tau: np.ndarray
+    delta: float
+    delta_bar: float
+    Gamma: float
+    Gamma_bar: float
+    Psi: float
+    Psi_bar: float
+    eps_tanh: float
+    eps_u: float
+    theta_hat0: float = 1.0
+    vartheta_hat0: float = 1.0
+    phi_hat0: float = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: everything :func:`fuzzybct.simulate` needs.
+
+    Build it with :func:`load_scenario`; change it with :meth:`replace`.
+
+    Attributes
+    ----------
+    name, description : str
+    graph : SignedDigraph
+    leader : LeaderSignal
+    performance : PerformanceFunction
+        The funnel used by the controller.
+    comparison : PerformanceFunction or None
+        The comparison FTPF (R2), used for ``ftpf="classic"``.
+    agents : tuple of AgentModel
+    controller : tuple of ControllerParams
+    drift_basis, diffusion_basis : GaussianBasis
+        Fuzzy bases of eq. (8) (R5).
+    faults : FaultSchedule
+    horizon, dt, noise_scale, record_every : float
+    method : str
+    raw : dict
+        The scenario as a TOML-ready dict (with every override applied).
+    source : str
+        Where it was loaded from.
+    """
+
+    name: str
+    description: str
+    graph: SignedDigraph
+    leader: LeaderSignal
+    performance: PerformanceFunction
+    comparison: PerformanceFunction | None
+    agents: tuple[AgentModel, ...]
+    controller: tuple[ControllerParams, ...]
+    drift_basis: GaussianBasis
+    diffusion_basis: GaussianBasis
+    faults: FaultSchedule
+    horizon: float
+    dt: float
+    noise_scale: float
+    record_every: float
+    method: str
+    raw: dict
+    source: str
+
+    @property
+    def n_agents(self) -> int:
+        """Number of followers N."""
+        return self.graph.n
+
+    @property
+    def reconstruction(self) -> str:
+        """Label of the topology reconstruction (R13), or empty."""
+        return self.raw.get("graph", {}).get("label", "")
+
+    def to_toml(self) -> str:
+        """The scenario as TOML text (loads back to an equal scenario)."""
+        import tomli_w
+
+        return tomli_w.dumps(self.raw)
+
+    def replace(self, *, dt=None, horizon=None, noise_scale=None, record_every=None,
+                method=None, ftpf: str | None = None) -> "Scenario":
+        """Return a copy with simulation settings or the funnel changed.
+
+        Parameters
+        ----------
+        dt, horizon, noise_scale, record_every : float, optional
+        method : str, optional
+        ftpf : {"improved", "classic"}, optional
+            ``"classic"`` makes the comparison FTPF (R2) the controller's funnel.
+
+        Returns
+        -------
+        Scenario
+        """
+        raw = copy.deepcopy(self.raw)
+        sim = raw.setdefault("simulation", {})
+        for key, val in (("dt", dt), ("horizon", horizon), ("noise_scale", noise_scale),
+                         ("record_every", record_every), ("method", method)):
+            if val is not None:
+                sim[key] = val
+        if ftpf is not None:
+            if ftpf not in ("improved", "classic"):
+                raise ScenarioError("must be 'improved' (the paper's FTPF) or 'classic' "
+                                    "(the comparison FTPF, R2)", field="ftpf", value=ftpf)
+            if ftpf == "classic":
+                comp = raw.get("comparison_performance")
+                if comp is None:
+                    perf = raw["performance"]
+                    comp = {"kind": "classic", "sigma0": perf["sigma0"],
+                            "sigma_inf": perf["sigma_inf"],
+                            "settling_time": perf.get("settling_time")}
+                raw["comparison_performance"] = dict(raw["performance"])
+                raw["performance"] = comp
+        return parse_scenario(raw, source=self.source)
+
+
+# ---------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the built-in scenarios (the paper's examples and R13 variants)."""
+    files = resources.files("fuzzybct.scenarios")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load and validate a scenario by built-in name or file path.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A built-in name (see :func:`builtin_scenarios`) or a TOML file.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        For a missing file, a TOML syntax error (with line and column), an
+        unknown key (with the closest valid key), a wrong type or any value
+        that breaks a rule of the paper; the message names the file.
+    """
+    text, source = _read(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"TOML syntax error: {exc}", source=source) from None
+    return parse_scenario(data, source=source)
+
+
+def _read(name_or_path) -> tuple[str, str]:
+    path = Path(name_or_path)
+    if path.suffix != ".toml" and not path.exists():
+        name = str(name_or_path)
+        files = resources.files("fuzzybct.scenarios")
+        res = files / f"{name}.toml"
+        if res.is_file():
+            return res.read_text(encoding="utf-8"), name
+        close = difflib.get_close_matches(name, builtin_scenarios(), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ScenarioError(f"no such file or built-in scenario{hint}; built-in: "
+                            f"{', '.join(builtin_scenarios())}", source=name)
+    try:
+        return path.read_text(encoding="utf-8"), str(path)
+    except FileNotFoundError:
+        raise ScenarioError("file not found", source=str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"cannot read file ({exc})", source=str(path)) from None
+
+
+def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
+    """Validate a scenario given as a dict (the parsed TOML).
+
+    Parameters
+    ----------
+    data : dict
+    source : str
+        Named in error messages.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+    """
+    try:
+        return _parse(data, source)
+    except ScenarioError as err:
+        if err.source is None:
+            raise err.with_source(source) from None
+        raise
+
+
+def _parse(data: dict, source: str) -> Scenario:
+    if not isinstance(data, dict):
+        raise ScenarioError("a scenario must be a TOML table")
+    _check_finite(data, "")
+    try:
+        cfg = ScenarioCfg.model_validate(data)
+    except ValidationError as exc:
+        raise _pydantic_to_error(exc) from None
+
+    # graph ------------------------------------------------------------------
+    g = cfg.graph
+    n = len(g.leader)
+    if n < 1:
+        raise ScenarioError("needs at least one follower", field="graph.leader", value=g.leader)
+    if (g.adjacency is None) == (g.edges is None) and g.edges is not None:
+        raise ScenarioError("give either adjacency or edges, not both", field="graph")
+    if g.edges is not None:
+        edges = []
+        for e, row in enumerate(g.edges):
+            if len(row) != 3 or any(float(v) != int(v) for v in row[:2]):
+                raise ScenarioError("each edge is [i, m, a_im] with 1-based agents i, m",
+                                    field=f"graph.edges[{e}]", value=row)
+            i, m = int(row[0]), int(row[1])
+            if not (1 <= i <= n and 1 <= m <= n):
+                raise ScenarioError(f"agent numbers must lie in 1..{n}",
+                                    field=f"graph.edges[{e}]", value=row)
+            edges.append((i - 1, m - 1, float(row[2])))
+        graph = SignedDigraph.from_edges(n, edges, g.leader)
+    else:
+        adj = g.adjacency if g.adjacency is not None else [[0.0] * n for _ in range(n)]
+        if len(adj) != n or any(len(r) != n for r in adj):
+            shape = (len(adj), "x".join(sorted({str(len(r)) for r in adj})) or "0")
+            raise ScenarioError(f"adjacency must be square N x N with N = {n} "
+                                f"(len(graph.leader)); got {shape[0]} rows of length {shape[1]}",
+                                field="graph.adjacency", value=adj)
+        graph = SignedDigraph(np.asarray(adj, dtype=float), np.asarray(g.leader, dtype=float))
+    graph.validate()
+
+    # leader -----------------------------------------------------------------
+    ls = cfg.leader_signal
+    if ls.kind == "function" and not ls.function:
+        raise ScenarioError("kind = 'function' needs function = 'module:function'",
+                            field="leader_signal.function")
+    leader = LeaderSignal(ls.kind, float(ls.amplitude), float(ls.frequency), float(ls.phase),
+                          float(ls.offset), float(ls.value), ls.function)
+    if ls.kind == "function":
+        leader.compiled_function()  # import now: a bad name is refused at load time
+
+    # performance --------------------------------------------------------------
+    performance = _performance(cfg.performance, "performance")
+    comparison = (_performance(cfg.comparison_performance, "comparison_performance")
+                  if cfg.comparison_performance is not None else None)
+
+    # agents -----------------------------------------------------------------
+    agents = _agents(cfg.agents, n)
+    controller = _controller(cfg.controller, agents)
+    ctl = cfg.controller
+    drift_basis = _basis(ctl.centers_drift, ctl.width, "controller.centers_drift")
+    diffusion_basis = _basis(ctl.centers_diffusion, ctl.width, "controller.centers_diffusion")
+
+    # simulation ---------------------------------------------------------------
+    sim = cfg.simulation
+    horizon = float(sim.horizon)
+    if horizon <= 0:
+        raise ScenarioError("the horizon must be > 0", field="simulation.horizon", value=horizon)
+    dt = float(sim.dt)
+    if not 0 < dt <= horizon:
+        raise ScenarioError(f"dt must satisfy 0 < dt <= horizon = {horizon}",
+                            field="simulation.dt", value=dt)
+    if sim.noise_scale < 0:
+        raise ScenarioError("the noise scale must be >= 0", field="simulation.noise_scale",
+                            value=sim.noise_scale)
+    if sim.record_every <= 0:
+        raise ScenarioError("must be > 0", field="simulation.record_every",
+                            value=sim.record_every)
+
+    # faults -----------------------------------------------------------------
+    n_act = [a.n_actuators for a in agents]
+    f = cfg.faults
+    if f.periodic is not None and f.windows:
+        raise ScenarioError("give either periodic or windows, not both", field="faults")
+    if f.periodic is not None:
+        p = f.periodic
+        if len(set(n_act)) != 1 or n_act[0] < 2:
+            raise ScenarioError("the periodic schedule of eq. (42) needs M >= 2 actuators "
+                                "on every agent", field="faults.periodic", value=n_act)
+        faults = FaultSchedule.periodic_paper(n, horizon, period=float(p.period), nu=float(p.nu),
+                                              rho=float(p.rho), n_actuators=n_act[0])
+    elif f.windows:
+        records = [w.model_dump(exclude_none=True) for w in f.windows]
+        faults = FaultSchedule.from_records(records, n, n_act)
+    else:
+        faults = FaultSchedule.healthy(n, n_act)
+
+    scenario = Scenario(
+        name=cfg.name, description=cfg.description, graph=graph, leader=leader,
+        performance=performance, comparison=comparison, agents=tuple(agents),
+        controller=tuple(controller), drift_basis=drift_basis,
+        diffusion_basis=diffusion_basis, faults=faults, horizon=horizon, dt=dt,
+        noise_scale=float(sim.noise_scale), record_every=float(sim.record_every),
+        method=sim.method, raw=copy.deepcopy(data), source=source)
+    _check_initial_funnel(scenario)
+    return scenario
+
+
+def _check_initial_funnel(sc: Scenario) -> None:
+    """|z_i1(0)| < sigma(0), required by eq. (12)."""
+    z0 = initial_consensus_error(sc)
+    s0 = float(sc.performance(0.0))
+    for i, z in enumerate(z0):
+        if not abs(z) < s0:
+            raise ScenarioError(
+                f"agent {i + 1} starts outside the funnel: |z_{i + 1},1(0)| = {abs(z):.6g} "
+                f">= sigma(0) = {s0:.6g} (eq. (12) needs |z_i1(0)| < sigma(0))",
+                field="agents.x0", value=list(sc.agents[i].x0))
+
+
+def initial_consensus_error(sc: Scenario) -> np.ndarray:
+    """``z_i1(0)`` of eq. (11) for every agent."""
+    y0 = np.array([a.x0[0] for a in sc.agents])
+    yr0, _ = sc.leader(0.0)
+    return consensus_error(sc.graph, y0, float(yr0))
+
+
+def consensus_error(graph: SignedDigraph, y, y_r):
+    """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3).
+
+    Parameters
+    ----------
+    graph : SignedDigraph
+    y : array_like, shape (..., N)
+    y_r : float or array_like, shape (...)
+
+    Returns
+    -------
+    ndarray, shape (..., N)
+    """
+    y = np.asarray(y, dtype=float)
+    A = graph.adjacency
+    return graph.q * y - y @ A.T - np.multiply.outer(np.asarray(y_r, float), graph.leader)
+
+
+def _performance(p: PerformanceCfg, name: str) -> PerformanceFunction:
+    kw = {k: float(v) for k, v in p.model_dump(exclude_none=True).items()
+          if k not in ("kind", "allow_rate_below_one")}
+    if p.kind == "improved":
+        kw["allow_rate_below_one"] = p.allow_rate_below_one
+    try:
+        return performance_from_config(p.kind, **kw)
+    except ScenarioError as err:
+        field = err.field or name
+        if not field.startswith(name):
+            field = f"{name}.{field.split('.')[-1]}"
+        raise ScenarioError(err.rule, field=field,
+                            **({"value": err.value} if err.has_value else {})) from None
+    except TypeError as exc:
+        raise ScenarioError(f"wrong or missing parameters for kind {p.kind!r} ({exc})",
+                            field=name) from None
+
+
+def _basis(centers, width, field):
+    if len(centers) == 0:
+        raise ScenarioError("fuzzy centres must not be empty (eq. (8) needs P >= 1 rules)",
+                            field=field, value=list(centers))
+    if width <= 0:
+        raise ScenarioError("the Gaussian width must be > 0", field="controller.width",
+                            value=width)
+    return GaussianBasis(np.asarray(centers, dtype=float), width=float(width))
+
+
+def _per_agent(value, n, field, kind=float):
+    """Broadcast a scalar or flat list to a list of N values."""
+    if isinstance(value, list):
+        if len(value) != n:
+            raise ScenarioError(f"a per-agent list must have N = {n} entries", field=field,
+                                value=value)
+        return [kind(v) for v in value]
+    return [kind(value)] * n
+
+
+def _vector_per_agent(value, n, field):
+    """A flat list is every agent's vector; a list of lists one per agent."""
+    if value is None:
+        return [None] * n
+    if len(value) > 0 and isinstance(value[0], list):
+        if len(value) != n:
+            raise ScenarioError(f"a per-agent list of vectors must have N = {n} entries",
+                                field=field, value=value)
+        return [tuple(float(v) for v in row) for row in value]
+    return [tuple(float(v) for v in value)] * n
+
+
+def _per_step(value, n_agents, orders, length, field):
+    """Broadcast to per agent, per step arrays of the given lengths."""
+    out = []
+    if isinstance(value, list) and value and isinstance(value[0], list):
+        if len(value) != n_agents:
+            raise ScenarioError(f"a per-agent list must have N = {n_agents} entries",
+                                field=field, value=value)
+        for i, row in enumerate(value):
+            want = length(orders[i])
+            if len(row) == 1:
+                row = row * want
+            if len(row) != want:
+                raise ScenarioError(f"agent {i + 1} (order {orders[i]}) needs {want} values "
+                                    "(one per step)", field=field, value=row)
+            out.append(np.asarray(row, dtype=float))
+        return out
+    per_agent = _per_agent(value, n_agents, field)
+    return [np.full(length(orders[i]), v) for i, v in enumerate(per_agent)]
+
+
+def _agents(a: AgentsCfg, n: int) -> list[AgentModel]:
+    models = _per_agent(a.model, n, "agents.model", kind=str)
+    orders = _per_agent(a.order, n, "agents.order", kind=int) if a.order is not None else [None] * n
+    gains = _vector_per_agent(a.input_gains, n, "agents.input_gains")
+    params = _vector_per_agent(a.params, n, "agents.params")
+    noise = _per_agent(a.noise_dim, n, "agents.noise_dim", kind=int) if a.noise_dim is not None else [None] * n
+    x0 = _vector_per_agent(a.x0, n, "agents.x0")
+    out = []
+    for i in range(n):
+        name = models[i]
+        prefix = f"agents[{i + 1}]"
+        if ":" in name:
+            dyn = _import_njit(name, "agents.model")
+            if orders[i] is None:
+                raise ScenarioError("a user model needs 'order'", field="agents.order")
+            order, p, l, r = orders[i], params[i] or (), gains[i], noise[i] or 1
+            if l is None:
+                raise ScenarioError("a user model needs 'input_gains'", field="agents.input_gains")
+        else:
+            b = builtin_model(name)
+            order = orders[i] if orders[i] is not None else (b.order or 2)
+            if b.order is not None and order != b.order:
+                raise ScenarioError(f"model {name!r} has order {b.order}", field="agents.order",
+                                    value=order)
+            p = params[i] if params[i] is not None else b.params
+            if len(p) != len(b.params):
+                raise ScenarioError(f"model {name!r} takes {len(b.params)} params "
+                                    f"{list(b.param_names)}", field="agents.params", value=list(p))
+            l = gains[i] if gains[i] is not None else b.input_gains
+            r = noise[i] or b.noise_dim
+            dyn = b.dynamics
+        out.append(AgentModel(name=name, dynamics=dyn, order=int(order),
+                              input_gains=tuple(float(v) for v in l),
+                              params=tuple(float(v) for v in p), noise_dim=int(r),
+                              x0=tuple(x0[i]), field_prefix=prefix))
+    return out
+
+
+def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerParams]:
+    n = len(agents)
+    orders = [a.order for a in agents]
+    k = _per_step(c.k, n, orders, lambda o: o, "controller.k")
+    lam = _per_step(c.lambda_, n, orders, lambda o: o, "controller.lambda")
+    tau = _per_step(c.tau, n, orders, lambda o: o - 1, "controller.tau")
+    eps = _vector_per_agent(c.eps, n, "controller.eps")
+    scal = {name: _per_agent(getattr(c, name), n, f"controller.{name}")
+            for name in ("delta", "delta_bar", "Gamma", "Gamma_bar", "Psi", "Psi_bar",
+                         "eps_tanh", "eps_u", "theta_hat0", "vartheta_hat0", "phi_hat0")}
+    out = []
+    for i in range(n):
+        e = np.asarray(eps[i], dtype=float)
+        if e.size != 4:
+            raise ScenarioError("eps holds the four weights [eps_j1, eps_j2, eps_j3, eps_j4] "
+                                "of eqs. (19)-(20)", field="controller.eps", value=list(e))
+        for name, arr in (("k", k[i]), ("lambda", lam[i]), ("tau", tau[i]), ("eps", e)):
+            bad = arr[~(arr > 0)]
+            if bad.size:
+                raise ScenarioError(f"{name} must be > 0 (agent {i + 1})",
+                                    field=f"controller.{name}", value=float(bad[0]))
+        for name in ("delta", "delta_bar", "Gamma", "Gamma_bar", "Psi", "Psi_bar",
+                     "eps_tanh", "eps_u"):
+            v = scal[name][i]
+            if not v > 0:
+                raise ScenarioError(f"must be > 0 (agent {i + 1})", field=f"controller.{name}",
+                                    value=v)
+        out.append(ControllerParams(
+            k=k[i], eps=np.tile(e, (orders[i], 1)), lam=lam[i], tau=tau[i],
+            **{name: scal[name][i] for name in scal}))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Error reporting
+# ---------------------------------------------------------------------------
+
+
+def _check_finite(obj, path):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ScenarioError("NaN and infinity are not allowed", field=path or "<root>", value=obj)
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _check_finite(v, f"{path}[{i}]")
+
+
+def _model_at(loc) -> tuple[type[BaseModel] | None, list[str]]:
+    """Walk the schema along a pydantic error location; return the last model and the path."""
+    model: type[BaseModel] | None = ScenarioCfg
+    names: list[str] = []
+    for part in loc:
+        if model is None:
+            break
+        if isinstance(part, int):
+            if names:
+                names[-1] = f"{names[-1]}[{part}]"
+            continue
+        fields = {(f.alias or k): f for k, f in model.model_fields.items()}
+        if part not in fields:
+            break
+        names.append(part)
+        model = _inner_model(fields[part].annotation)
+    return model, names
+
+
+def _inner_model(annotation):
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    if get_origin(annotation) is not None:
+        for arg in get_args(annotation):
+            found = _inner_model(arg)
+            if found is not None:
+                return found
+    return None
+
+
+def _pydantic_to_error(exc: ValidationError) -> ScenarioError:
+    errors = exc.errors()
+    first = errors[0]
+    loc = first["loc"]
+    if first["type"] == "extra_forbidden":
+        parent, names = _model_at(loc[:-1])
+        key = loc[-1]
+        valid = sorted((f.alias or k) for k, f in parent.model_fields.items()) if parent else []
+        close = difflib.get_close_matches(str(key), valid, n=1, cutoff=0.5)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        where = ".".join(names) or "top level"
+        return ScenarioError(f"unknown key {key!r} in [{where}]{hint} (valid keys: "
+                             f"{', '.join(valid)})", field=".".join(names + [str(key)]))
+    _, names = _model_at(loc)
+    field = ".".join(names) or ".".join(str(p) for p in loc)
+    if first["type"] == "missing":
+        return ScenarioError("required key is missing", field=field)
+    # a union reports one error per member: summarise
+    same = [e for e in errors if _model_at(e["loc"])[1] == names]
+    value = first.get("input")
+    expected = sorted({_expected(e) for e in same})
+    return ScenarioError(f"wrong type or value: expected {' or '.join(expected)}", field=field,
+                         value=value)
+
+
+def _expected(err) -> str:
+    t = err["type"]
+    return {
+        "float_type": "a number", "int_type": "an integer", "string_type": "a string",
+        "list_type": "a list", "bool_type": "a boolean (true/false)", "dict_type": "a table",
+        "model_type": "a table", "literal_error": err.get("msg", "one of the allowed values"),
+        "int_from_float": "an integer", "model_attributes_type": "a table",
+    }.get(t, err.get("msg", t))
+
+
+def _dataclass_fields(obj) -> list[str]:  # pragma: no cover - helper for docs
+    return [f.name for f in dataclasses.fields(obj)]

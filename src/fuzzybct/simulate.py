@@ -1,0 +1,721 @@
+"""Closed-loop Monte Carlo simulation: the compiled kernel and its driver.
+
+:func:`simulate` advances many independent sample paths of the whole network
+(all followers of a path together, since they are coupled through the graph)
+with a numba-compiled kernel, paths in parallel.  The Brownian increments of
+path ``p`` come from its own generator, spawned from ``SeedSequence(seed)``,
+so a result depends on ``(scenario, seed, paths, dt, method)`` only: not on the
+number of threads, the chunk size or the machine's load.
+
+Time is advanced in chunks; between chunks the driver draws the next
+increments, updates the progress bar and checks for Ctrl-C, which ends the run
+early with the finished part kept (``attrs["partial"] = 1``).  Only decimated
+samples are stored (every ``record_every`` of simulated time), so memory grows
+with ``horizon / record_every`` and the number of paths, never with the number
+of steps.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time as _time
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import xarray as xr
+
+from fuzzybct import __version__
+from fuzzybct.agents import BUILTIN_MODELS
+from fuzzybct.config import Scenario, load_scenario
+from fuzzybct.controller import block_layout, make_agent_rhs
+from fuzzybct.errors import ScenarioError
+from fuzzybct.integrators import METHODS, method_id
+from fuzzybct.performance import ftpf_eval
+
+__all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "DIVERGENCE_LIMIT"]
+
+DIVERGENCE_LIMIT = 1e12
+"""A path whose state exceeds this magnitude (or is not finite) is stopped as diverged."""
+
+STATUS_OK, STATUS_EXIT, STATUS_SATURATED = 0, 1, 2
+
+
+# ---------------------------------------------------------------------------
+# Packing a scenario into flat arrays for the kernel
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class Packed:
+    """A scenario as flat arrays (the kernel's view).
+
+    Attributes
+    ----------
+    C : tuple
+        Constants passed to the per-agent right-hand side.
+    block_off : ndarray
+        Offset of each agent's state block in a path's state vector.
+    act_off, noise_off : ndarray
+        Offsets into the actuator and noise vectors.
+    n_state, n_act, n_noise : int
+        Total sizes.
+    s0 : ndarray
+        Initial state vector of a path.
+    dynamics : tuple
+        Distinct dynamics functions, in dispatch order.
+    """
+
+    C: tuple
+    block_off: np.ndarray
+    act_off: np.ndarray
+    noise_off: np.ndarray
+    n_state: int
+    n_act: int
+    n_noise: int
+    s0: np.ndarray
+    dynamics: tuple
+    orders: np.ndarray
+    breakpoints: np.ndarray
+    rho: np.ndarray
+    nu: np.ndarray
+    perf_kind: int
+    perf_params: np.ndarray
+    leader_kind: int
+    leader_params: np.ndarray
+    leader_fn: object
+
+
+def pack(sc: Scenario) -> Packed:
+    """Flatten a :class:`~fuzzybct.config.Scenario` for the kernel.
+
+    Parameters
+    ----------
+    sc : Scenario
+
+    Returns
+    -------
+    Packed
+    """
+    N = sc.n_agents
+    orders = np.array([a.order for a in sc.agents], dtype=np.int64)
+    block_len = 3 * orders + 2
+    boff = np.concatenate([[0], np.cumsum(block_len)]).astype(np.int64)
+    nact = np.array([a.n_actuators for a in sc.agents], dtype=np.int64)
+    aoff = np.concatenate([[0], np.cumsum(nact)]).astype(np.int64)
+    nnoise = np.array([a.noise_dim for a in sc.agents], dtype=np.int64)
+    noff = np.concatenate([[0], np.cumsum(nnoise)]).astype(np.int64)
+    dyn = [BUILTIN_MODELS[k].dynamics for k in sorted(BUILTIN_MODELS)]
+    model = np.empty(N, dtype=np.int64)
+    for i, a in enumerate(sc.agents):
+        if a.dynamics not in dyn:
+            dyn.append(a.dynamics)
+        model[i] = dyn.index(a.dynamics)
+    plens = np.array([len(a.params) for a in sc.agents], dtype=np.int64)
+    poff = np.concatenate([[0], np.cumsum(plens)]).astype(np.int64)
+    pflat = np.array([v for a in sc.agents for v in a.params] or [0.0], dtype=float)
+    indptr, indices, weights = sc.graph.csr()
+    soff = np.concatenate([[0], np.cumsum(orders)]).astype(np.int64)
+    ctl = sc.controller
+    k_all = np.concatenate([c.k for c in ctl]).astype(float)
+    eps_all = np.ascontiguousarray(np.concatenate([c.eps for c in ctl]), dtype=float)
+    lam_all = np.concatenate([c.lam for c in ctl]).astype(float)
+    # tau has n-1 entries per agent; pad to n so that the step offsets are shared
+    tau_all = np.concatenate([np.append(c.tau, np.nan) for c in ctl]).astype(float)
+    adapt = np.array([[c.delta, c.delta_bar, c.Gamma, c.Gamma_bar, c.Psi, c.Psi_bar,
+                       c.eps_tanh, c.eps_u] for c in ctl], dtype=float)
+    sgn_l = np.concatenate([a.input_signs for a in sc.agents]).astype(float)
+    l_all = np.concatenate([np.asarray(a.input_gains, float) for a in sc.agents])
+    c1 = np.asarray(sc.drift_basis.centers, dtype=float)
+    c2 = np.asarray(sc.diffusion_basis.centers, dtype=float)
+    w1 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
+    C = (orders, boff, aoff, noff, poff, model, np.asarray(indptr, np.int64),
+         np.asarray(indices, np.int64), np.asarray(weights, float),
+         np.asarray(sc.graph.q, float), np.asarray(sc.graph.leader, float),
+         k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat, c1, c2, w1, 0)
+    # initial state: x(0); alphastar(0) = alpha(0) (R10) is set by the kernel's init
+    s0 = np.zeros(int(boff[-1]))
+    for i, a in enumerate(sc.agents):
+        lay = block_layout(a.order)
+        blk = s0[boff[i]:boff[i + 1]]
+        blk[lay["x"]] = a.x0
+        blk[lay["theta_hat"]] = ctl[i].theta_hat0
+        blk[lay["vartheta_hat"]] = ctl[i].vartheta_hat0
+        blk[lay["phi_hat"]] = ctl[i].phi_hat0
+    bp, rho, nu = sc.faults.piecewise()
+    M = int(aoff[-1])
+    rho_f = np.zeros((len(bp) - 1, M))
+    nu_f = np.zeros((len(bp) - 1, M))
+    for i in range(N):
+        for h in range(nact[i]):
+            rho_f[:, aoff[i] + h] = rho[:, i, h]
+            nu_f[:, aoff[i] + h] = nu[:, i, h]
+    leader_fn = sc.leader.compiled_function()
+    return Packed(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
+                  n_act=M, n_noise=int(noff[-1]), s0=s0, dynamics=tuple(dyn), orders=orders,
+                  breakpoints=np.asarray(bp, float), rho=rho_f, nu=nu_f,
+                  perf_kind=int(sc.performance.kind_id),
+                  perf_params=np.asarray(sc.performance.params, float),
+                  leader_kind=sc.leader.kind_id, leader_params=sc.leader.params,
+                  leader_fn=leader_fn)
+
+
+# ---------------------------------------------------------------------------
+# Kernel factory
+# ---------------------------------------------------------------------------
+
+_KERNELS: dict = {}
+_KERNEL_LOCK = threading.Lock()
+
+
+@numba.njit(cache=True)
+def _no_leader_fn(t):
+    return 0.0, 0.0
+
+
+def _make_dispatch(dynamics: tuple):
+    """Generate ``dispatch(model_id, x, p, f, g)`` calling one of `dynamics`."""
+    names = {f"_d{k}": fn for k, fn in enumerate(dynamics)}
+    lines = ["def dispatch(mid, x, p, f, g):"]
+    for k in range(len(dynamics)):
+        kw = "if" if k == 0 else "elif"
+        lines.append(f"    {kw} mid == {k}:\n        _d{k}(x, p, f, g)")
+    ns = dict(names)
+    exec("\n".join(lines), ns)  # noqa: S102 - generated from our own template
+    return numba.njit(ns["dispatch"])
+
+
+def get_kernel(dynamics: tuple, leader_fn):
+    """Return the compiled kernel functions for a set of dynamics (cached per process)."""
+    key = (tuple(id(d) for d in dynamics), id(leader_fn))
+    with _KERNEL_LOCK:
+        if key not in _KERNELS:
+            _KERNELS[key] = _build_kernel(dynamics, leader_fn or _no_leader_fn)
+        return _KERNELS[key]
+
+
+def _build_kernel(dynamics, leader_fn):
+    dispatch = _make_dispatch(dynamics)
+    agent_rhs = make_agent_rhs(dispatch)
+
+    @numba.njit(cache=False)
+    def leader_eval(kind, lp, t):
+        if kind == 0:
+            arg = lp[1] * t + lp[2]
+            return lp[0] * math.sin(arg) + lp[3], lp[0] * lp[1] * math.cos(arg)
+        if kind == 1:
+            return lp[0], 0.0
+        return leader_fn(t)
+
+    @numba.njit(cache=False)
+    def network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z, es,
+                    fbuf, gbuf):
+        """Drift and diffusion of the whole network at (s, t); returns the status."""
+        orders = C[0]
+        boff = C[1]
+        aoff = C[2]
+        noff = C[3]
+        sigma, dsigma = ftpf_eval(pk, pp, t)
+        y_r, ydot_r = leader_eval(lk, lp, t)
+        status = 0
+        for i in range(orders.shape[0]):
+            st, zi, ei = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
+                                   drift[boff[i]:boff[i + 1]],
+                                   diff[boff[i]:boff[i] + orders[i], noff[i]:noff[i + 1]],
+                                   u[aoff[i]:aoff[i + 1]], omega[aoff[i]:aoff[i + 1]],
+                                   fbuf, gbuf)
+            z[i] = zi
+            es[i] = ei
+            if st == 1:
+                return 1
+            if st == 2:
+                status = 2
+        return status
+
+    @numba.njit(cache=False)
+    def init_filters(s, C, rho, nu, pk, pp, lk, lp, drift, diff, u, omega, z, es, fbuf, gbuf):
+        """R10: alphastar_j(0) = alpha_j(0), evaluated step by step (alpha_j needs
+        alphastar'_{j-1}, which is 0 once alphastar_{j-1}(0) = alpha_{j-1}(0))."""
+        orders = C[0]
+        boff = C[1]
+        nmax = 0
+        for i in range(orders.shape[0]):
+            nmax = max(nmax, orders[i])
+        for j in range(nmax - 1):
+            network_rhs(s, 0.0, C, rho, nu, pk, pp, lk, lp, 1.0, drift, diff, u, omega, z, es,
+                        fbuf, gbuf)
+            tau_all = C[14]
+            soff = C[15]
+            for i in range(orders.shape[0]):
+                n = orders[i]
+                if j < n - 1:
+                    o = boff[i] + n + j
+                    # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift
+                    s[o] = s[o] + tau_all[soff[i] + j] * drift[boff[i] + n + j]
+
+    @numba.njit(cache=False, parallel=True)
+    def run_chunk(S, alive, exit_t, div_t, sat_count, k0, nsteps, dt, dW, rec_stride,
+                  rec_s, rec_z, rec_es, rec_u, rec_om, stats, C, bp, rho_all, nu_all, pk, pp,
+                  lk, lp, noise_scale, mu_clip, method, ts_settle):
+        P = S.shape[0]
+        ns = S.shape[1]
+        N = C[0].shape[0]
+        M = rho_all.shape[1]
+        R = dW.shape[2]
+        boff = C[1]
+        aoff = C[2]
+        noff = C[3]
+        orders = C[0]
+        for p in numba.prange(P):
+            if not alive[p]:
+                continue
+            s = S[p]
+            drift = np.zeros(ns)
+            diff = np.zeros((ns, max(R, 1)))
+            u = np.zeros(max(M, 1))
+            omega = np.zeros(max(M, 1))
+            z = np.zeros(N)
+            es = np.zeros(N)
+            fbuf = np.zeros(ns)
+            gbuf = np.zeros((ns, max(R, 1)))
+            seg = 0
+            t = k0 * dt
+            while bp[seg + 1] <= t:
+                seg += 1
+            for kk in range(nsteps):
+                k = k0 + kk
+                t = k * dt
+                while bp[seg + 1] <= t:
+                    seg += 1
+                st = network_rhs(s, t, C, rho_all[seg], nu_all[seg], pk, pp, lk, lp, mu_clip,
+                                 drift, diff, u, omega, z, es, fbuf, gbuf)
+                if kk % rec_stride == 0:
+                    r_i = kk // rec_stride
+                    for a in range(ns):
+                        rec_s[p, r_i, a] = s[a]
+                    for a in range(N):
+                        rec_z[p, r_i, a] = z[a]
+                        rec_es[p, r_i, a] = es[a]
+                    for a in range(M):
+                        rec_u[p, r_i, a] = u[a]
+                        rec_om[p, r_i, a] = omega[a]
+                if st == 1:
+                    alive[p] = False
+                    exit_t[p] = t
+                    break
+                if st == 2:
+                    sat_count[p] += 1
+                # running statistics (per agent): max|z| after T_s, max|u|, IAE on [0, T_s]
+                for i in range(N):
+                    az = abs(z[i])
+                    if t >= ts_settle:
+                        if az > stats[p, 0, i]:
+                            stats[p, 0, i] = az
+                    else:
+                        stats[p, 2, i] += az * dt
+                    for h in range(aoff[i], aoff[i + 1]):
+                        if abs(u[h]) > stats[p, 1, i]:
+                            stats[p, 1, i] = abs(u[h])
+                    for j in range(orders[i]):
+                        ax = abs(s[boff[i] + j])
+                        if ax > stats[p, 3, i]:
+                            stats[p, 3, i] = ax
+                # Euler-Maruyama step (method 0); noise only on the plant rows
+                for a in range(ns):
+                    s[a] += drift[a] * dt
+                for i in range(N):
+                    for j in range(orders[i]):
+                        a = boff[i] + j
+                        acc = 0.0
+                        for rr in range(noff[i], noff[i + 1]):
+                            acc += diff[a, rr - noff[i]] * dW[p, kk, rr]
+                        s[a] += noise_scale * acc
+                bad = False
+                for a in range(ns):
+                    v = s[a]
+                    if not (abs(v) < 1e12):
+                        bad = True
+                if bad:
+                    alive[p] = False
+                    div_t[p] = t + dt
+                    break
+
+    @numba.njit(cache=False)
+    def rhs_once(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip):
+        ns = s.shape[0]
+        N = C[0].shape[0]
+        R = C[3][-1]
+        M = rho.shape[0]
+        drift = np.zeros(ns)
+        diff = np.zeros((ns, max(R, 1)))
+        u = np.zeros(max(M, 1))
+        omega = np.zeros(max(M, 1))
+        z = np.zeros(N)
+        es = np.zeros(N)
+        fbuf = np.zeros(ns)
+        gbuf = np.zeros((ns, max(R, 1)))
+        st = network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z,
+                         es, fbuf, gbuf)
+        return st, drift, diff, u[:M], omega[:M], z, es
+
+    @numba.njit(cache=False)
+    def init_state(s, C, rho, nu, pk, pp, lk, lp):
+        ns = s.shape[0]
+        N = C[0].shape[0]
+        R = C[3][-1]
+        M = rho.shape[0]
+        init_filters(s, C, rho, nu, pk, pp, lk, lp, np.zeros(ns), np.zeros((ns, max(R, 1))),
+                     np.zeros(max(M, 1)), np.zeros(max(M, 1)), np.zeros(N), np.zeros(N),
+                     np.zeros(ns), np.zeros((ns, max(R, 1))))
+
+    return {"run_chunk": run_chunk, "rhs_once": rhs_once, "init_state": init_state}
+
+
+def _fault_segment(pk: Packed, t: float) -> int:
+    return int(np.searchsorted(pk.breakpoints, t, side="right") - 1)
+
+
+def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0):
+    """Evaluate the closed loop's drift and diffusion at one state (for tests).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    state : ndarray, shape (n_state,)
+        A path's state vector (blocks as in :func:`fuzzybct.controller.block_layout`).
+    t : float
+    mu_clip : float
+        1 means no clipping of ``z / sigma``.
+
+    Returns
+    -------
+    dict
+        ``status``, ``drift`` (n_state,), ``diffusion`` (n_state, n_noise),
+        ``u`` and ``omega`` (n_act,), ``z`` and ``e_star`` (N,).
+    """
+    pk = pack(scenario)
+    kern = get_kernel(pk.dynamics, pk.leader_fn)
+    seg = _fault_segment(pk, t)
+    st, drift, diff, u, om, z, es = kern["rhs_once"](
+        np.ascontiguousarray(state, dtype=float), float(t), pk.C, pk.rho[seg], pk.nu[seg],
+        pk.perf_kind, pk.perf_params, pk.leader_kind, pk.leader_params, float(mu_clip))
+    return {"status": int(st), "drift": drift, "diffusion": diff[:, :pk.n_noise], "u": u,
+            "omega": om, "z": z, "e_star": es}
+
+
+def initial_state(scenario: Scenario) -> np.ndarray:
+    """A path's initial state vector, with ``alphastar(0) = alpha(0)`` (R10)."""
+    pk = pack(scenario)
+    return _initial_state(pk)
+
+
+def _initial_state(pk: Packed) -> np.ndarray:
+    kern = get_kernel(pk.dynamics, pk.leader_fn)
+    s = pk.s0.copy()
+    seg = _fault_segment(pk, 0.0)
+    kern["init_state"](s, pk.C, pk.rho[seg], pk.nu[seg], pk.perf_kind, pk.perf_params,
+                       pk.leader_kind, pk.leader_params)
+    return s
+
+
+# ---------------------------------------------------------------------------
+# Driver
+# ---------------------------------------------------------------------------
+
+
+def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None,
+             horizon: float | None = None, noise_scale: float | None = None,
+             method: str | None = None, record_every: float | None = None,
+             on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
+             brownian_substeps: int = 1, threads: int | None = None,
+             progress: bool | None = None, ftpf: str | None = None) -> xr.Dataset:
+    """Simulate the closed loop for many Monte Carlo paths.
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        A built-in name, a TOML file or a loaded scenario.
+    paths : int
+        Number of independent sample paths.
+    seed : int
+        Root of ``numpy.random.SeedSequence``; path ``p`` uses ``spawn(paths)[p]``.
+    dt, horizon, noise_scale, method, record_every : optional
+        Override the scenario's ``[simulation]`` values.  ``method`` is one of
+        :data:`fuzzybct.integrators.METHODS`.
+    on_funnel_exit : {"stop", "saturate"}
+        ``"stop"``: a path stops at its first step with ``|z_i1| >= sigma``
+        (``funnel_exit_time``), later samples are NaN.  ``"saturate"``:
+        ``|z / sigma|`` is clipped to ``1 - saturation_margin`` and the run goes
+        on; ``saturation_events`` counts the clipped steps per path.
+    saturation_margin : float
+        See `on_funnel_exit`.
+    brownian_substeps : int
+        Each step's Brownian increment is the sum of this many finer increments
+        (of step ``dt / brownian_substeps``), so that runs at different ``dt`` can
+        share one Brownian path (convergence studies).
+    threads : int, optional
+        Number of numba threads (default: numba's default).
+    progress : bool, optional
+        Show a progress bar; default: when the run is expected to take more than
+        about two seconds.
+    ftpf : {"improved", "classic"}, optional
+        Swap the funnel for the comparison FTPF (R2).
+
+    Returns
+    -------
+    xarray.Dataset
+        Dimensions ``path``, ``time``, ``agent``, ``actuator``, ``state``,
+        ``step``; variables ``y``, ``x``, ``y_r``, ``z``, ``sigma``, ``e_star``,
+        ``u``, ``omega``, ``eta``, ``alpha_star``, ``theta_hat``,
+        ``vartheta_hat``, ``phi_hat``, ``bipartite_error``, per path
+        ``funnel_exit_time``, ``diverged_time``, ``saturation_events`` and the
+        running statistics ``max_abs_z_after_settling``, ``max_abs_u``,
+        ``iae_transient``, ``max_abs_x`` (per path and agent, over every step,
+        not just the recorded ones).  Attributes record the scenario (TOML
+        text), seed, method, dt, noise scale and package version.
+
+    Raises
+    ------
+    ScenarioError
+        For invalid options.
+    """
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if any(v is not None for v in (dt, horizon, noise_scale, method, record_every, ftpf)):
+        sc = sc.replace(dt=dt, horizon=horizon, noise_scale=noise_scale, method=method,
+                        record_every=record_every, ftpf=ftpf)
+    if int(paths) != paths or paths < 1:
+        raise ScenarioError("must be an integer >= 1", field="paths", value=paths)
+    if on_funnel_exit not in ("stop", "saturate"):
+        raise ScenarioError("must be 'stop' or 'saturate'", field="on_funnel_exit",
+                            value=on_funnel_exit)
+    if not 0 < saturation_margin < 1:
+        raise ScenarioError("must lie in (0, 1)", field="saturation_margin",
+                            value=saturation_margin)
+    if int(brownian_substeps) != brownian_substeps or brownian_substeps < 1:
+        raise ScenarioError("must be an integer >= 1", field="brownian_substeps",
+                            value=brownian_substeps)
+    mid = method_id(sc.method)
+    paths = int(paths)
+    mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
+    pk = pack(sc)
+    kern = get_kernel(pk.dynamics, pk.leader_fn)
+    dt = sc.dt
+    n_steps = int(round(sc.horizon / dt))
+    rec_stride = max(1, int(round(sc.record_every / dt)))
+    n_rec = n_steps // rec_stride + 1
+    N, M, ns, R = sc.n_agents, pk.n_act, pk.n_state, pk.n_noise
+    # output buffers (NaN = not reached)
+    out_s = np.full((paths, n_rec, ns), np.nan)
+    out_z = np.full((paths, n_rec, N), np.nan)
+    out_es = np.full((paths, n_rec, N), np.nan)
+    out_u = np.full((paths, n_rec, M), np.nan)
+    out_om = np.full((paths, n_rec, M), np.nan)
+    stats = np.zeros((paths, 4, N))
+    stats[:, 0] = -1.0  # "no step after T_s yet": becomes NaN in the dataset
+    s_init = _initial_state(pk)
+    S = np.tile(s_init, (paths, 1))
+    alive = np.ones(paths, dtype=np.bool_)
+    exit_t = np.full(paths, np.nan)
+    div_t = np.full(paths, np.nan)
+    sat = np.zeros(paths, dtype=np.int64)
+    gens = [np.random.Generator(np.random.PCG64(s))
+            for s in np.random.SeedSequence(seed).spawn(paths)]
+    # chunk: a multiple of the record stride, about 32 MB of increments
+    per_step = paths * max(R, 1) * 8 * brownian_substeps
+    chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
+    chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))
+    sqdt = math.sqrt(dt / brownian_substeps)
+    ts_settle = sc.performance.settling_time
+    ts_settle = float(ts_settle) if ts_settle is not None else 0.0
+    n_threads_before = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(int(threads))
+    partial = False
+    _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid)
+    t_start = _time.perf_counter()
+    bar = _Progress(n_steps, enabled=progress)
+    try:
+        k0 = 0
+        while k0 <= n_steps and alive.any():
+            nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
+            dW = np.empty((paths, nsteps, max(R, 1)))
+            for p in range(paths):
+                if brownian_substeps == 1:
+                    dW[p] = gens[p].standard_normal((nsteps, max(R, 1)))
+                else:
+                    dW[p] = gens[p].standard_normal(
+                        (nsteps, brownian_substeps, max(R, 1))).sum(axis=1)
+            dW *= sqdt
+            nrec_chunk = (nsteps - 1) // rec_stride + 1
+            rs = np.full((paths, nrec_chunk, ns), np.nan)
+            rz = np.full((paths, nrec_chunk, N), np.nan)
+            re = np.full((paths, nrec_chunk, N), np.nan)
+            ru = np.full((paths, nrec_chunk, max(M, 1)), np.nan)
+            ro = np.full((paths, nrec_chunk, max(M, 1)), np.nan)
+            kern["run_chunk"](S, alive, exit_t, div_t, sat, k0, nsteps, dt, dW, rec_stride, rs, rz, re, ru, ro,
+                              stats, pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
+                              pk.perf_params, pk.leader_kind, pk.leader_params,
+                              float(sc.noise_scale), mu_clip, mid, ts_settle)
+            r0 = k0 // rec_stride
+            out_s[:, r0:r0 + nrec_chunk] = rs
+            out_z[:, r0:r0 + nrec_chunk] = rz
+            out_es[:, r0:r0 + nrec_chunk] = re
+            out_u[:, r0:r0 + nrec_chunk] = ru[:, :, :M]
+            out_om[:, r0:r0 + nrec_chunk] = ro[:, :, :M]
+            k0 += nsteps
+            bar.update(min(k0, n_steps))
+    except KeyboardInterrupt:
+        partial = True
+    finally:
+        bar.close()
+        if threads is not None:
+            numba.set_num_threads(n_threads_before)
+    wall = _time.perf_counter() - t_start
+    times = np.arange(n_rec) * rec_stride * dt
+    return _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
+                       div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
+                       on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
+                       brownian_substeps=brownian_substeps)
+
+
+def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):
+    """Compile the kernel (a call with zero steps) so that timing and the
+    progress estimate do not include the compilation."""
+    one = np.zeros((1, 1, 1))
+    kern["run_chunk"](np.zeros((1, ns)), np.zeros(1, np.bool_), np.zeros(1), np.zeros(1),
+                      np.zeros(1, np.int64), 0, 0, sc.dt, np.zeros((1, 1, max(R, 1))), 1,
+                      np.zeros((1, 1, ns)), np.zeros((1, 1, N)), np.zeros((1, 1, N)),
+                      np.zeros((1, 1, max(M, 1))), np.zeros((1, 1, max(M, 1))),
+                      np.zeros((1, 4, N)), pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
+                      pk.perf_params, pk.leader_kind, pk.leader_params, float(sc.noise_scale),
+                      mu_clip, mid, 0.0)
+    del one
+
+
+class _Progress:
+    """A rich progress bar that appears only for runs longer than about 2 s."""
+
+    def __init__(self, total: int, enabled: bool | None):
+        self.total = total
+        self.enabled = enabled
+        self.t0 = _time.perf_counter()
+        self.bar = None
+        self.task = None
+
+    def update(self, done: int):
+        if self.enabled is False:
+            return
+        if self.bar is None:
+            elapsed = _time.perf_counter() - self.t0
+            expected = elapsed / max(done, 1) * self.total
+            if not (self.enabled or expected > 2.0):
+                return
+            from rich.progress import (BarColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
+
+            self.bar = Progress(TextColumn("simulating"), BarColumn(),
+                                TextColumn("{task.percentage:>5.1f} %"), TimeElapsedColumn(),
+                                TimeRemainingColumn(), transient=False)
+            self.bar.start()
+            self.task = self.bar.add_task("sim", total=self.total)
+        self.bar.update(self.task, completed=done)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t, div_t,
+                sat, *, seed, paths, mid, partial, wall, on_funnel_exit, mu_clip,
+                brownian_substeps) -> xr.Dataset:
+    N = sc.n_agents
+    nmax = int(pk.orders.max())
+    Mmax = max(a.n_actuators for a in sc.agents)
+    P, T = out_s.shape[:2]
+    stats = stats.copy()
+    stats[:, 0][stats[:, 0] < 0] = np.nan
+    x = np.full((P, T, N, nmax), np.nan)
+    astar = np.full((P, T, N, nmax - 1), np.nan)
+    eta = np.full((P, T, N, nmax), np.nan)
+    th = np.empty((P, T, N))
+    vth = np.empty((P, T, N))
+    ph = np.empty((P, T, N))
+    u = np.full((P, T, N, Mmax), np.nan)
+    om = np.full((P, T, N, Mmax), np.nan)
+    for i, a in enumerate(sc.agents):
+        lay = block_layout(a.order)
+        blk = out_s[:, :, pk.block_off[i]:pk.block_off[i + 1]]
+        x[:, :, i, :a.order] = blk[:, :, lay["x"]]
+        astar[:, :, i, :a.order - 1] = blk[:, :, lay["alpha_star"]]
+        eta[:, :, i, :a.order] = blk[:, :, lay["eta"]]
+        th[:, :, i] = blk[:, :, lay["theta_hat"]][..., 0]
+        vth[:, :, i] = blk[:, :, lay["vartheta_hat"]][..., 0]
+        ph[:, :, i] = blk[:, :, lay["phi_hat"]][..., 0]
+        M = a.n_actuators
+        u[:, :, i, :M] = out_u[:, :, pk.act_off[i]:pk.act_off[i] + M]
+        om[:, :, i, :M] = out_om[:, :, pk.act_off[i]:pk.act_off[i] + M]
+    y_r, _ = sc.leader(times)
+    sigma = sc.performance(times)
+    gauge = np.asarray(sc.graph.gauge, dtype=float)
+    y = x[..., 0]
+    dims3 = ("path", "time", "agent")
+    ds = xr.Dataset(
+        {
+            "y": (dims3, y, {"long_name": "follower output y_i = x_i1", "units": "1"}),
+            "x": (dims3 + ("state",), x, {"long_name": "follower state x_ij (eq. 9)"}),
+            "y_r": (("time",), np.asarray(y_r, float), {"long_name": "leader output y_r"}),
+            "z": (dims3, out_z, {"long_name": "bipartite consensus error z_i1 (eq. 11)"}),
+            "sigma": (("time",), np.asarray(sigma, float),
+                      {"long_name": f"performance function sigma(t): {sc.performance.label}"}),
+            "e_star": (dims3, out_es, {"long_name": "transformed error e*_i1 (eq. 12)"}),
+            "u": (dims3 + ("actuator",), u, {"long_name": "commanded actuator input u_ih (eq. 33)"}),
+            "omega": (dims3 + ("actuator",), om,
+                      {"long_name": "actuator output omega_ih (eq. 10)"}),
+            "eta": (dims3 + ("step",), eta, {"long_name": "compensation signal eta_ij (eqs. 17, 23)"}),
+            "alpha_star": (dims3 + ("filter",), astar,
+                           {"long_name": "command-filter output alphastar_ij (R10)"}),
+            "theta_hat": (dims3, th, {"long_name": "adaptive estimate Thetahat_i (eq. 34)"}),
+            "vartheta_hat": (dims3, vth, {"long_name": "adaptive estimate varthetahat_i (eq. 34)"}),
+            "phi_hat": (dims3, ph, {"long_name": "adaptive estimate phihat_i (eq. 34)"}),
+            "bipartite_error": (dims3, y - gauge * np.asarray(y_r)[None, :, None],
+                                {"long_name": "bipartite tracking error y_i - S_i y_r (eq. 40)"}),
+            "funnel_exit_time": (("path",), exit_t,
+                                 {"long_name": "first time |z_i1| >= sigma (NaN: never)",
+                                  "units": "s"}),
+            "diverged_time": (("path",), div_t,
+                              {"long_name": "time the state became non-finite or > 1e12 "
+                                            "(NaN: never)", "units": "s"}),
+            "saturation_events": (("path",), sat,
+                                  {"long_name": "steps with |z/sigma| clipped (policy saturate)"}),
+            "max_abs_z_after_settling": (("path", "agent"), stats[:, 0],
+                                         {"long_name": "max over steps t >= T_s of |z_i1|"}),
+            "max_abs_u": (("path", "agent"), stats[:, 1],
+                          {"long_name": "max over steps of |u_ih|"}),
+            "iae_transient": (("path", "agent"), stats[:, 2],
+                              {"long_name": "integral of |z_i1| over [0, T_s)"}),
+            "max_abs_x": (("path", "agent"), stats[:, 3], {"long_name": "max over steps of |x_ij|"}),
+        },
+        coords={
+            "path": np.arange(P), "time": ("time", times, {"units": "s"}),
+            "agent": np.arange(1, N + 1), "actuator": np.arange(1, Mmax + 1),
+            "state": np.arange(1, nmax + 1), "step": np.arange(1, nmax + 1),
+            "filter": np.arange(1, nmax),
+            "gauge": ("agent", gauge.astype(np.int64), {"long_name": "S_i of Lemma 2"}),
+        },
+        attrs={
+            "title": f"fuzzybct simulation of scenario {sc.name!r}",
+            "scenario": sc.name, "scenario_toml": sc.to_toml(), "reconstruction": sc.reconstruction,
+            "seed": int(seed), "paths": int(paths), "method": METHODS[mid], "dt": float(sc.dt),
+            "horizon": float(sc.horizon), "noise_scale": float(sc.noise_scale),
+            "record_every": float(times[1] - times[0]) if len(times) > 1 else float(sc.dt),
+            "on_funnel_exit": on_funnel_exit, "mu_clip": float(mu_clip),
+            "brownian_substeps": int(brownian_substeps),
+            "performance": sc.performance.label, "settling_time": float(
+                sc.performance.settling_time or 0.0),
+            "sigma_inf": float(sc.performance.sigma_inf), "hbar": float(sc.graph.hbar),
+            "fuzzybct_version": __version__, "partial": int(partial), "wall_time_s": float(wall),
+            "Conventions": "CF-1.10",
+        },
+    )
+    return ds
