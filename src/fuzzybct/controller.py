@@ -53,6 +53,7 @@ __all__ = [
     "compensator_last",
     "command_filter",
     "adaptive_laws",
+    "young_weights",
     "make_agent_rhs",
 ]
 
@@ -79,7 +80,7 @@ def block_layout(order: int) -> dict[str, slice]:
             "vartheta_hat": slice(3 * n, 3 * n + 1), "phi_hat": slice(3 * n + 1, 3 * n + 2)}
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def consensus_error(q_i, y_i, sum_ay, b_i, y_r):
     """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3).
 
@@ -103,7 +104,7 @@ def consensus_error(q_i, y_i, sum_ay, b_i, y_r):
     return q_i * y_i - sum_ay - b_i * y_r
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def error_transformation(mu):
     """Eqs. (12), (15), R4: from ``mu = z / sigma`` to ``e*`` and ``xi sigma``.
 
@@ -123,8 +124,8 @@ def error_transformation(mu):
     return e, 0.5 * math.pi * (1.0 + e * e)
 
 
-@numba.njit(cache=True, inline="always")
-def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, e1, e2, e3, e4,
+@numba.njit(cache=True, error_model="numpy")
+def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, w1, w2, w3, w4,
                           theta_hat, n11, n12):
     """Eq. (22): the first virtual control ``alpha_i1``.
 
@@ -136,8 +137,13 @@ def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, e1, e2
         ``xi_i`` (eq. (15)), ``q_i``, ``b_i``.
     ydot_r, mu, dsigma : float
         Leader derivative, ``(2/pi) arctan(e*)`` and ``sigmadot``.
-    k1, e1, e2, e3, e4 : float
-        ``k_i1`` and ``varepsilon_i11 .. varepsilon_i14``.
+    k1 : float
+        ``k_i1``.
+    w1, w2, w3, w4 : float
+        Young's-inequality weights of eqs. (19)-(20), precomputed from the
+        design parameters (see :func:`young_weights`):
+        ``(3/4) eps_i11^(4/3)``, ``(3/4) eps_i12^(4/3)``, ``(3/4) eps_i13^2``,
+        ``(3/4) eps_i14^2``.
     theta_hat : float
         ``Thetahat_i``.
     n11, n12 : float
@@ -151,22 +157,20 @@ def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, e1, e2
     """
     xi13 = np.cbrt(xi)
     xi3 = xi * xi * xi
-    e1p = e1 ** (4.0 / 3.0)
-    e2p = e2 ** (4.0 / 3.0)
     inner = (b * ydot_r + mu * dsigma
-             - 0.75 * e1p * zbar1 * xi13 * theta_hat * n11
-             - 0.75 * e3 * e3 * zbar1 * xi3 * theta_hat * n12
+             - w1 * zbar1 * xi13 * theta_hat * n11
+             - w3 * zbar1 * xi3 * theta_hat * n12
              - 0.75 * zbar1 * xi13
-             - 0.75 * e2p * zbar1 * xi13
-             - 0.75 * e4 * e4 * zbar1 * xi3)
+             - w2 * zbar1 * xi13
+             - w4 * zbar1 * xi3)
     alpha = -(k1 + 1.0) / (xi * q) * zeta1 + inner / q
     z4 = zbar1 * zbar1 * zbar1 * zbar1
-    delta1 = 0.75 * e1p * z4 * xi * xi13 * n11 + 0.75 * e3 * e3 * z4 * xi3 * xi * n12
+    delta1 = w1 * z4 * xi * xi13 * n11 + w3 * z4 * xi3 * xi * n12
     return alpha, delta1
 
 
-@numba.njit(cache=True, inline="always")
-def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e3, e4,
+@numba.njit(cache=True, error_model="numpy")
+def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3, w4,
                            theta_hat, n1, n2):
     """Eqs. (26) (step 2) and (28) (steps 3 .. n-1), in the form of R7.
 
@@ -184,8 +188,11 @@ def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e
         ``eta_{j-1}``.
     c : float
         Coupling factor ``c_j`` (R6).
-    k, e1, e2, e3, e4 : float
-        ``k_ij`` and ``varepsilon_ij1 .. varepsilon_ij4``.
+    k : float
+        ``k_ij``.
+    w1, w2, w3, w4 : float
+        ``(3/4) eps_ij1^(4/3)``, ``(3/4) eps_ij2^(4/3)``, ``(3/4) eps_ij3^2``,
+        ``(3/4) eps_ij4^2`` (:func:`young_weights`).
     theta_hat, n1, n2 : float
         ``Thetahat_i``, ``||Phi_ij1||^(4/3)``, ``||Phi_ij2||^2``.
 
@@ -195,20 +202,18 @@ def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e
     delta_j : float
         ``Delta`` share of this step divided by ``delta_i``.
     """
-    e1p = e1 ** (4.0 / 3.0)
-    e2p = e2 ** (4.0 / 3.0)
     kappa = KAPPA * c * c * c * c
     alpha = (-(k + 1.0) * zeta + astar_dot_prev
-             - 0.75 * e1p * zbar * theta_hat * n1
-             - 0.75 * e3 * e3 * zbar * theta_hat * n2
-             - 0.75 * e2p * zbar - 0.75 * e4 * e4 * zbar - 0.75 * zbar
+             - w1 * zbar * theta_hat * n1
+             - w3 * zbar * theta_hat * n2
+             - w2 * zbar - w4 * zbar - 0.75 * zbar
              - kappa * zbar - c * eta_prev)
     z4 = zbar * zbar * zbar * zbar
-    return alpha, 0.75 * e1p * z4 * n1 + 0.75 * e3 * e3 * z4 * n2
+    return alpha, w1 * z4 * n1 + w3 * z4 * n2
 
 
-@numba.njit(cache=True, inline="always")
-def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e3, e4,
+@numba.njit(cache=True, error_model="numpy")
+def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3, w4,
                          theta_hat, vartheta_hat, eps_tanh, n1, n2):
     """Eq. (31): the intermediate control ``ubar_i`` (with ``kappa_n``, ``c_n``, R8).
 
@@ -220,8 +225,11 @@ def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e3,
         ``alphastar'_{n-1}`` and ``eta_{n-1}``.
     c : float
         ``c_n`` (R6).
-    k, e1, e2, e3, e4 : float
-        ``k_in`` and ``varepsilon_in1 .. varepsilon_in4``.
+    k : float
+        ``k_in``.
+    w1, w2, w3, w4 : float
+        ``(3/4) eps_in1^(4/3)``, ``(3/4) eps_in2^(4/3)``, ``(3/4) eps_in3^2``,
+        ``(3/4) eps_in4^2`` (:func:`young_weights`).
     theta_hat, vartheta_hat : float
         Adaptive estimates.
     eps_tanh : float
@@ -237,19 +245,17 @@ def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, e1, e2, e3,
     delta_n : float
         ``Delta`` share of the last step divided by ``delta_i``.
     """
-    e1p = e1 ** (4.0 / 3.0)
-    e2p = e2 ** (4.0 / 3.0)
     kappa = KAPPA * c * c * c * c
     zb3 = zbar * zbar * zbar
     th = math.tanh(zb3 / eps_tanh)
-    ubar = ((k + 1.0) * zeta + 0.75 * e1p * zbar * theta_hat * n1 + 0.75 * e2p * zbar
-            + 0.75 * e3 * e3 * zbar * theta_hat * n2 + 0.75 * e4 * e4 * zbar
+    ubar = ((k + 1.0) * zeta + w1 * zbar * theta_hat * n1 + w2 * zbar
+            + w3 * zbar * theta_hat * n2 + w4 * zbar
             + kappa * zbar - astar_dot_prev + c * eta_prev + vartheta_hat * th)
     z4 = zb3 * zbar
-    return ubar, th, 0.75 * e1p * z4 * n1 + 0.75 * e3 * e3 * z4 * n2
+    return ubar, th, w1 * z4 * n1 + w3 * z4 * n2
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def fault_tolerant_law(zbar, phi_hat, ubar, eps_u):
     """Eq. (33): ``alphabar = -zbar^3 phihat^2 ubar^2 / sqrt(zbar^6 phihat^2 ubar^2 + eps^2)``.
 
@@ -269,12 +275,12 @@ def fault_tolerant_law(zbar, phi_hat, ubar, eps_u):
     return -zb3 * pu2 / math.sqrt(zb3 * zb3 * pu2 + eps_u * eps_u)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def _sgn(v):
     return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def compensator_first(eta1, eta2, astar1, alpha1, xi_q, k1, lam1):
     """Eq. (17): ``eta_1' = -(k_1+1) eta_1 + xi q (alphastar_1 - alpha_1) + xi q eta_2
     - lambda_1 xi q sgn(eta_1)``."""
@@ -282,28 +288,28 @@ def compensator_first(eta1, eta2, astar1, alpha1, xi_q, k1, lam1):
             - lam1 * xi_q * _sgn(eta1))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def compensator_middle(eta, eta_prev, eta_next, astar, alpha, c, k, lam):
     """Eq. (23) and its step-``o`` form (R9): ``eta_j' = -(k_j+1) eta_j +
     (alphastar_j - alpha_j) - c_j eta_{j-1} + eta_{j+1} - lambda_j sgn(eta_j)``."""
     return -(k + 1.0) * eta + (astar - alpha) - c * eta_prev + eta_next - lam * _sgn(eta)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def compensator_last(eta, eta_prev, c, k, lam):
     """Step ``n`` compensator (R9): ``eta_n' = -(k_n+1) eta_n - c_n eta_{n-1}
     - lambda_n sgn(eta_n)``."""
     return -(k + 1.0) * eta - c * eta_prev - lam * _sgn(eta)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def command_filter(alpha, astar, tau):
     """R10: first-order command filter ``tau alphastar' + alphastar = alpha``; returns
     ``alphastar'`` (used by the next step, no numerical differentiation)."""
     return (alpha - astar) / tau
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def adaptive_laws(delta_sum, zbar_n, ubar, tanh_term, theta_hat, vartheta_hat, phi_hat,
                   delta, delta_bar, gamma, gamma_bar, psi, psi_bar):
     """Eq. (34): the three adaptive laws.
@@ -321,6 +327,23 @@ def adaptive_laws(delta_sum, zbar_n, ubar, tanh_term, theta_hat, vartheta_hat, p
     return (delta * delta_sum - delta_bar * theta_hat,
             gamma * zb3 * tanh_term - gamma_bar * vartheta_hat,
             psi * zb3 * ubar - psi_bar * phi_hat)
+
+
+def young_weights(eps):
+    """Young's-inequality weights ``[(3/4) e1^(4/3), (3/4) e2^(4/3), (3/4) e3^2, (3/4) e4^2]``.
+
+    Parameters
+    ----------
+    eps : array_like, shape (..., 4)
+        ``varepsilon_ij1 .. varepsilon_ij4`` of eqs. (19)-(20).
+
+    Returns
+    -------
+    ndarray, shape (..., 4)
+    """
+    e = np.asarray(eps, dtype=float)
+    return 0.75 * np.stack([e[..., 0] ** (4.0 / 3.0), e[..., 1] ** (4.0 / 3.0),
+                            e[..., 2] ** 2, e[..., 3] ** 2], axis=-1)
 
 
 def make_agent_rhs(dynamics_dispatch):
@@ -347,7 +370,7 @@ def make_agent_rhs(dynamics_dispatch):
     ``C`` is the tuple of packed constants built by ``fuzzybct.simulate``.
     """
 
-    @numba.njit(cache=False, fastmath=False)
+    @numba.njit(cache=False, error_model="numpy")
     def agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
                   drift, diff, u, omega, fbuf, gbuf):
         (order, boff, aoff, noff, poff, model, indptr, indices, weights, qv, bv,
@@ -393,7 +416,7 @@ def make_agent_rhs(dynamics_dispatch):
         s1 = x1 + s1n
         s2 = x1 * x1 + s2n
         n12 = basis_norm_sq_from_sums(s1, s2, 1 + deg, c2, w1)
-        n11 = basis_norm_sq_from_sums(s1 + s1n2, s2 + s2n2, 1 + 2 * deg, c1, w1) ** (2.0 / 3.0)
+        n11 = np.cbrt(basis_norm_sq_from_sums(s1 + s1n2, s2 + s2n2, 1 + 2 * deg, c1, w1) ** 2)
         eta1 = s[o + 2 * n - 1]
         theta_hat = s[o + 3 * n - 1]
         vartheta_hat = s[o + 3 * n]
@@ -418,7 +441,7 @@ def make_agent_rhs(dynamics_dispatch):
             sx1 += xj
             sx2 += xj * xj
             nj2 = basis_norm_sq_from_sums(sx1, sx2, j + 1, c2, w1)
-            nj1 = basis_norm_sq_from_sums(sx1, sx2, j + 1, c1, w1) ** (2.0 / 3.0)
+            nj1 = np.cbrt(basis_norm_sq_from_sums(sx1, sx2, j + 1, c1, w1) ** 2)
             zeta = xj - s[o + n + j - 1]           # eq. (16)
             etaj = s[o + 2 * n - 1 + j]
             zbar = zeta - etaj

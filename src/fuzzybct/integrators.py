@@ -19,6 +19,25 @@ Schemes
     (strong order 1 for additive noise).  Explicit: stable only for
     ``dt`` below about ``2 / |lambda_max|`` of the closed loop's Jacobian,
     which here means ``dt`` of 1e-5 .. 3e-5 on the paper's scenarios.
+
+``"implicit-em"``
+    Linearly drift-implicit Euler-Maruyama on each follower's block
+    (a Rosenbrock-Euler step, block Jacobi over the network)::
+
+        X_{k+1} = X_k + (I - dt J_i)^{-1} f(X_k, t_k) dt + g(X_k, t_k) dW_k
+
+    where ``J_i`` is the Jacobian of follower ``i``'s block drift (plant,
+    filters, compensators, adaptive laws: ``3 n_i + 2`` states) with respect to
+    its own block, from forward directional differences (step
+    ``1.5e-8 max(1, |x|)``), the neighbours' states frozen at ``t_k``.  The
+    drift is treated linearly implicitly, the diffusion explicitly.  Converges
+    to the Ito solution with strong order 0.5 (1 for additive noise) and weak
+    order 1, like explicit EM, but is stable for stiff linear(ised) drift at
+    any ``dt``.  Cost per step: ``3 n_i + 3`` block evaluations and one small
+    dense solve per follower.  Stability is not accuracy: an implicit scheme
+    can damp a real instability of the loop (DESIGN.md section 3), so every
+    large-step result must be checked by ``fuzzybct study convergence``
+    against a fine explicit reference.
 """
 
 from __future__ import annotations
@@ -27,7 +46,7 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["METHODS", "method_id"]
 
-METHODS: tuple[str, ...] = ("euler-maruyama",)
+METHODS: tuple[str, ...] = ("euler-maruyama", "implicit-em")
 """Names of the available schemes, in kernel order."""
 
 
@@ -53,3 +72,122 @@ def method_id(name: str) -> int:
     except ValueError:
         raise ScenarioError(f"unknown integration method; choose one of {list(METHODS)}",
                             field="method", value=name) from None
+
+
+# ---------------------------------------------------------------------------
+# Building blocks shared by the simulation kernel and the tests
+# ---------------------------------------------------------------------------
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def brownian_increments(generators, nsteps: int, dim: int, dt: float, substeps: int = 1):
+    """Draw the Brownian increments of the next `nsteps` steps for every path.
+
+    Path ``p`` draws ``nsteps * substeps * dim`` standard normals from
+    ``generators[p]`` in one call, in step-major order, and sums each group of
+    `substeps` consecutive fine increments.  Hence (i) the draws are the same
+    however the steps are split into chunks, and (ii) a run at step ``dt`` with
+    ``substeps = m`` sees exactly the Brownian path of a run at ``dt / m`` with
+    ``substeps = 1`` (summed increments), which is what a strong-error
+    comparison against a fine reference needs.
+
+    Parameters
+    ----------
+    generators : sequence of numpy.random.Generator
+        One per path.
+    nsteps, dim : int
+        Steps in this chunk and noise dimension.
+    dt : float
+        Coarse step.
+    substeps : int
+        Fine increments per coarse step.
+
+    Returns
+    -------
+    ndarray, shape (paths, nsteps, dim)
+        Increments ``W(t_{k+1}) - W(t_k)``.
+    """
+    out = np.empty((len(generators), nsteps, dim))
+    for p, gen in enumerate(generators):
+        if substeps == 1:
+            out[p] = gen.standard_normal((nsteps, dim))
+        else:
+            out[p] = gen.standard_normal((nsteps, substeps, dim)).sum(axis=1)
+    out *= np.sqrt(dt / substeps)
+    return out
+
+
+@numba.njit(cache=True)
+def em_update(s, incr, diff, dW, noise_scale, rows, noff):
+    """Update ``s += incr + noise_scale * g dW`` in place.
+
+    With ``incr = f dt`` this is the Euler-Maruyama step; the drift-implicit
+    scheme passes its solved increment instead.
+
+    Parameters
+    ----------
+    s, incr : ndarray, shape (n_state,)
+        State and drift increment of the step.
+    diff : ndarray, shape (n_state, r_max)
+        Diffusion rows; only rows listed in `rows` carry noise.
+    dW : ndarray, shape (n_noise,)
+        This step's increments.
+    noise_scale : float
+    rows : ndarray of int, shape (n_agents, 2)
+        ``[first row, number of noisy rows]`` per agent.
+    noff : ndarray of int, shape (n_agents + 1,)
+        Offsets of each agent's Brownian motion in `dW`.
+    """
+    for a in range(s.shape[0]):
+        s[a] += incr[a]
+    for i in range(rows.shape[0]):
+        r0 = noff[i]
+        r = noff[i + 1] - r0
+        for j in range(rows[i, 1]):
+            a = rows[i, 0] + j
+            acc = 0.0
+            for rr in range(r):
+                acc += diff[a, rr] * dW[r0 + rr]
+            s[a] += noise_scale * acc
+
+
+@numba.njit(cache=True)
+def solve_in_place(A, b):
+    """Solve the small dense system ``A x = b`` (Gaussian elimination, partial pivoting).
+
+    `A` and `b` are overwritten; the solution is left in `b`.  Returns False
+    when `A` is numerically singular (then `b` is unchanged in meaning).
+    """
+    n = b.shape[0]
+    for c in range(n):
+        piv = c
+        big = abs(A[c, c])
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > big:
+                big = abs(A[r, c])
+                piv = r
+        if big == 0.0 or not np.isfinite(big):
+            return False
+        if piv != c:
+            for k in range(n):
+                tmp = A[c, k]
+                A[c, k] = A[piv, k]
+                A[piv, k] = tmp
+            tmp = b[c]
+            b[c] = b[piv]
+            b[piv] = tmp
+        inv = 1.0 / A[c, c]
+        for r in range(c + 1, n):
+            f = A[r, c] * inv
+            if f != 0.0:
+                for k in range(c + 1, n):
+                    A[r, k] -= f * A[c, k]
+                b[r] -= f * b[c]
+    for c in range(n - 1, -1, -1):
+        acc = b[c]
+        for k in range(c + 1, n):
+            acc -= A[c, k] * b[k]
+        b[c] = acc / A[c, c]
+    return True

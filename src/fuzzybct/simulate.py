@@ -29,9 +29,9 @@ import xarray as xr
 from fuzzybct import __version__
 from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario
-from fuzzybct.controller import block_layout, make_agent_rhs
+from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import METHODS, method_id
+from fuzzybct.integrators import METHODS, em_update, method_id, solve_in_place
 from fuzzybct.performance import ftpf_eval
 
 __all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "DIVERGENCE_LIMIT"]
@@ -85,6 +85,7 @@ class Packed:
     leader_kind: int
     leader_params: np.ndarray
     leader_fn: object
+    rows: np.ndarray
 
 
 def pack(sc: Scenario) -> Packed:
@@ -119,7 +120,7 @@ def pack(sc: Scenario) -> Packed:
     soff = np.concatenate([[0], np.cumsum(orders)]).astype(np.int64)
     ctl = sc.controller
     k_all = np.concatenate([c.k for c in ctl]).astype(float)
-    eps_all = np.ascontiguousarray(np.concatenate([c.eps for c in ctl]), dtype=float)
+    eps_all = np.ascontiguousarray(young_weights(np.concatenate([c.eps for c in ctl])))
     lam_all = np.concatenate([c.lam for c in ctl]).astype(float)
     # tau has n-1 entries per agent; pad to n so that the step offsets are shared
     tau_all = np.concatenate([np.append(c.tau, np.nan) for c in ctl]).astype(float)
@@ -158,7 +159,8 @@ def pack(sc: Scenario) -> Packed:
                   perf_kind=int(sc.performance.kind_id),
                   perf_params=np.asarray(sc.performance.params, float),
                   leader_kind=sc.leader.kind_id, leader_params=sc.leader.params,
-                  leader_fn=leader_fn)
+                  leader_fn=leader_fn,
+                  rows=np.stack([boff[:-1], orders], axis=1).astype(np.int64))
 
 
 # ---------------------------------------------------------------------------
@@ -199,7 +201,7 @@ def _build_kernel(dynamics, leader_fn):
     dispatch = _make_dispatch(dynamics)
     agent_rhs = make_agent_rhs(dispatch)
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, error_model="numpy")
     def leader_eval(kind, lp, t):
         if kind == 0:
             arg = lp[1] * t + lp[2]
@@ -208,7 +210,7 @@ def _build_kernel(dynamics, leader_fn):
             return lp[0], 0.0
         return leader_fn(t)
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, error_model="numpy")
     def network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z, es,
                     fbuf, gbuf):
         """Drift and diffusion of the whole network at (s, t); returns the status."""
@@ -233,7 +235,7 @@ def _build_kernel(dynamics, leader_fn):
                 status = 2
         return status
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, error_model="numpy")
     def init_filters(s, C, rho, nu, pk, pp, lk, lp, drift, diff, u, omega, z, es, fbuf, gbuf):
         """R10: alphastar_j(0) = alpha_j(0), evaluated step by step (alpha_j needs
         alphastar'_{j-1}, which is 0 once alphastar_{j-1}(0) = alpha_{j-1}(0))."""
@@ -254,10 +256,52 @@ def _build_kernel(dynamics, leader_fn):
                     # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift
                     s[o] = s[o] + tau_all[soff[i] + j] * drift[boff[i] + n + j]
 
-    @numba.njit(cache=False, parallel=True)
+    @numba.njit(cache=False, error_model="numpy")
+    def implicit_increment(s, t, drift, dt, C, rho, nu, pk, pp, lk, lp, mu_clip, jac, dpert,
+                           diffp, up, omp, fbuf, gbuf, incr):
+        """Linearly drift-implicit increment (I - dt J_i)^{-1} f_i dt per follower block."""
+        orders = C[0]
+        boff = C[1]
+        aoff = C[2]
+        noff = C[3]
+        sigma, dsigma = ftpf_eval(pk, pp, t)
+        y_r, ydot_r = leader_eval(lk, lp, t)
+        for i in range(orders.shape[0]):
+            o = boff[i]
+            L = boff[i + 1] - o
+            n = orders[i]
+            for c in range(L):
+                old = s[o + c]
+                h = 1.4901161193847656e-08 * max(1.0, abs(old))
+                s[o + c] = old + h
+                st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
+                                     dpert[:L], diffp[o:o + n, noff[i]:noff[i + 1]],
+                                     up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
+                                     fbuf, gbuf)
+                if st == 1:  # the forward point left the funnel: difference backwards
+                    h = -h
+                    s[o + c] = old + h
+                    st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu,
+                                         mu_clip, dpert[:L],
+                                         diffp[o:o + n, noff[i]:noff[i + 1]],
+                                         up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
+                                         fbuf, gbuf)
+                s[o + c] = old
+                for r in range(L):
+                    jac[r, c] = 0.0 if st == 1 else (dpert[r] - drift[o + r]) / h
+            for r in range(L):
+                for c in range(L):
+                    jac[r, c] = (1.0 if r == c else 0.0) - dt * jac[r, c]
+                incr[o + r] = drift[o + r] * dt
+            ok = solve_in_place(jac[:L, :L], incr[o:o + L])
+            if not ok:
+                for r in range(L):
+                    incr[o + r] = drift[o + r] * dt
+
+    @numba.njit(cache=False, parallel=True, error_model="numpy")
     def run_chunk(S, alive, exit_t, div_t, sat_count, k0, nsteps, dt, dW, rec_stride,
                   rec_s, rec_z, rec_es, rec_u, rec_om, stats, C, bp, rho_all, nu_all, pk, pp,
-                  lk, lp, noise_scale, mu_clip, method, ts_settle):
+                  lk, lp, noise_scale, mu_clip, method, ts_settle, rows):
         P = S.shape[0]
         ns = S.shape[1]
         N = C[0].shape[0]
@@ -279,6 +323,15 @@ def _build_kernel(dynamics, leader_fn):
             es = np.zeros(N)
             fbuf = np.zeros(ns)
             gbuf = np.zeros((ns, max(R, 1)))
+            lmax = 0
+            for i in range(N):
+                lmax = max(lmax, boff[i + 1] - boff[i])
+            jac = np.zeros((lmax, lmax))
+            dpert = np.zeros(lmax)
+            diffp = np.zeros((ns, max(R, 1)))
+            up = np.zeros(max(M, 1))
+            omp = np.zeros(max(M, 1))
+            incr = np.zeros(ns)
             seg = 0
             t = k0 * dt
             while bp[seg + 1] <= t:
@@ -321,16 +374,17 @@ def _build_kernel(dynamics, leader_fn):
                         ax = abs(s[boff[i] + j])
                         if ax > stats[p, 3, i]:
                             stats[p, 3, i] = ax
-                # Euler-Maruyama step (method 0); noise only on the plant rows
-                for a in range(ns):
-                    s[a] += drift[a] * dt
-                for i in range(N):
-                    for j in range(orders[i]):
-                        a = boff[i] + j
-                        acc = 0.0
-                        for rr in range(noff[i], noff[i + 1]):
-                            acc += diff[a, rr - noff[i]] * dW[p, kk, rr]
-                        s[a] += noise_scale * acc
+                # one step of the chosen scheme (noise only on the plant rows)
+                if method == 0:
+                    for a in range(ns):
+                        drift[a] *= dt
+                else:
+                    implicit_increment(s, t, drift, dt, C, rho_all[seg], nu_all[seg], pk, pp,
+                                       lk, lp, mu_clip, jac, dpert, diffp, up, omp, fbuf, gbuf,
+                                       incr)
+                    for a in range(ns):
+                        drift[a] = incr[a]
+                em_update(s, drift, diff, dW[p, kk], noise_scale, rows, noff)
                 bad = False
                 for a in range(ns):
                     v = s[a]
@@ -341,7 +395,7 @@ def _build_kernel(dynamics, leader_fn):
                     div_t[p] = t + dt
                     break
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, error_model="numpy")
     def rhs_once(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip):
         ns = s.shape[0]
         N = C[0].shape[0]
@@ -359,7 +413,7 @@ def _build_kernel(dynamics, leader_fn):
                          es, fbuf, gbuf)
         return st, drift, diff, u[:M], omega[:M], z, es
 
-    @numba.njit(cache=False)
+    @numba.njit(cache=False, error_model="numpy")
     def init_state(s, C, rho, nu, pk, pp, lk, lp):
         ns = s.shape[0]
         N = C[0].shape[0]
@@ -556,7 +610,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
             kern["run_chunk"](S, alive, exit_t, div_t, sat, k0, nsteps, dt, dW, rec_stride, rs, rz, re, ru, ro,
                               stats, pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
                               pk.perf_params, pk.leader_kind, pk.leader_params,
-                              float(sc.noise_scale), mu_clip, mid, ts_settle)
+                              float(sc.noise_scale), mu_clip, mid, ts_settle, pk.rows)
             r0 = k0 // rec_stride
             out_s[:, r0:r0 + nrec_chunk] = rs
             out_z[:, r0:r0 + nrec_chunk] = rz
@@ -582,15 +636,13 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
 def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):
     """Compile the kernel (a call with zero steps) so that timing and the
     progress estimate do not include the compilation."""
-    one = np.zeros((1, 1, 1))
     kern["run_chunk"](np.zeros((1, ns)), np.zeros(1, np.bool_), np.zeros(1), np.zeros(1),
                       np.zeros(1, np.int64), 0, 0, sc.dt, np.zeros((1, 1, max(R, 1))), 1,
                       np.zeros((1, 1, ns)), np.zeros((1, 1, N)), np.zeros((1, 1, N)),
                       np.zeros((1, 1, max(M, 1))), np.zeros((1, 1, max(M, 1))),
                       np.zeros((1, 4, N)), pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
                       pk.perf_params, pk.leader_kind, pk.leader_params, float(sc.noise_scale),
-                      mu_clip, mid, 0.0)
-    del one
+                      mu_clip, mid, 0.0, pk.rows)
 
 
 class _Progress:
