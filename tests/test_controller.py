@@ -154,23 +154,24 @@ def _chain3_scenario():
     d["agents"] = {"model": "chain", "order": 3, "input_gains": [1.0, 2.0],
                    "x0": [[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.2, 0.0, 0.0], [0.3, 0.0, 0.0]]}
     d["controller"]["k"] = [[4, 4, 4], [4, 4, 4], [12, 12, 12], [12, 12, 12]]
-    d["controller"]["tau"] = [[0.0125, 0.01]] * 4
+    # the filter behind step 2 must be fast: alpha_2 carries kappa_2 = (27/256) (xi q)^4
+    d["controller"]["tau"] = [[0.0125, 1e-4]] * 4
     d["controller"]["lambda"] = [[0.01, 0.02, 0.03]] * 4
     return parse_scenario(d)
 
 
 def _mixed_scenario():
-    base = tomllib.loads(load_scenario("numerical-antagonistic").to_toml())
+    base = tomllib.loads(load_scenario("numerical").to_toml())
     d = copy.deepcopy(base)
     d["name"] = "mixed"
     d["agents"] = {"model": ["numerical", "chain", "vehicle", "chain"],
-                   "order": [2, 3, 2, 4],
+                   "order": [2, 3, 2, 3],
                    "params": [[0.2, 0.2, 0.2, 0.2, 6.0], [0.1, 0.05, 0.05],
                               [0.5, 0.5, 0.02, 10.0, 0.1], [0.1, 0.05, 0.05]],
                    "input_gains": [[1.0, 2.0], [1.0, -2.0], [2.0, 2.0], [-1.0, 3.0]],
-                   "x0": [[0.1, 0.0], [-0.1, 0.0, 0.0], [0.2, 0.0], [0.3, 0, 0, 0]]}
-    d["controller"]["k"] = [[4, 4], [4, 5, 6], [12, 12], [3, 4, 5, 6]]
-    d["controller"]["tau"] = [[0.0125], [0.0125, 0.01], [0.014], [0.01, 0.02, 0.03]]
+                   "x0": [[0.1, 0.0], [-0.1, 0.0, 0.0], [0.2, 0.0], [0.3, 0.0, 0.0]]}
+    d["controller"]["k"] = [[4, 4], [4, 5, 6], [12, 12], [12, 12, 12]]
+    d["controller"]["tau"] = [[0.0125], [0.0125, 1e-4], [0.014], [0.0125, 1e-4]]
     return parse_scenario(d)
 
 

@@ -34,7 +34,8 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on 
 def _fail(err: Exception) -> None:
     if _STATE["debug"]:
         raise err
-    err_console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+    err_console.print(f"error: {err}", markup=False, highlight=False, emoji=False,
+                      soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -106,6 +107,12 @@ def run(
     from fuzzybct.simulate import simulate
 
     try:
+        if threads is not None:
+            import numba
+
+            if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
+                raise ScenarioError(f"must lie in 1..{numba.config.NUMBA_NUM_THREADS}",
+                                    field="--threads", value=threads)
         check_output_path(out, overwrite=overwrite)
         if mat is not None:
             check_output_path(mat, overwrite=overwrite, field="--mat")
@@ -129,6 +136,24 @@ def run(
     console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""))
     if ds.attrs["partial"]:
         raise typer.Exit(130)
+
+
+@app.command()
+def plot(
+    result: Path = typer.Argument(..., help="Result file (.nc) written by `fuzzybct run`."),
+    out: Path = typer.Option(Path("figures"), help="Output folder (created if missing)."),
+):
+    """Draw the paper's figures (cf. Figs. 2-16) of a result as PNG (300 dpi) and PDF."""
+    from fuzzybct.io import load_result
+    from fuzzybct.plotting import plot_all
+
+    try:
+        ds = load_result(result)
+        files = plot_all(ds, out)
+    except ScenarioError as err:
+        _fail(err)
+    for f in files:
+        console.print(f"wrote {f}", markup=False, highlight=False)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,6 +39,7 @@ from fuzzybct.errors import ScenarioError
 from fuzzybct.faults import FaultSchedule
 from fuzzybct.fuzzy import CENTERS_DIFFUSION, CENTERS_DRIFT, GaussianBasis
 from fuzzybct.graph import SignedDigraph
+from fuzzybct.integrators import method_id
 from fuzzybct.performance import PerformanceFunction, performance_from_config
 
 __all__ = [
@@ -51,6 +52,9 @@ __all__ = [
 ]
 
 Num = Union[int, float]
+
+MAX_PERIODIC_WINDOWS = 1000
+"""Most fault windows per actuator that ``[faults.periodic]`` may create over the horizon."""
 
 
 class _Base(BaseModel):
@@ -138,12 +142,15 @@ class PeriodicCfg(_Base):
 
 
 class WindowCfg(_Base):
-    """One ``[[faults.windows]]`` entry (eq. (10)); agent and actuator 1-based."""
+    """One ``[[faults.windows]]`` entry (eq. (10)); agent and actuator 1-based.
+
+    Without ``end`` the fault is permanent.
+    """
 
     agent: int
     actuator: int
     start: Num
-    end: Num
+    end: Num | None = None  # absent: permanent (FaultSchedule.from_records)
     kind: Literal["TLOE", "PLOE"]
     rho: Num | None = None
     nu: Num | None = None
@@ -364,6 +371,8 @@ class Scenario:
         -------
         Scenario
         """
+        if method is not None:
+            method_id(method)  # refuse an unknown scheme under the field "method"
         raw = copy.deepcopy(self.raw)
         sim = raw.setdefault("simulation", {})
         for key, val in (("dt", dt), ("horizon", horizon), ("noise_scale", noise_scale),
@@ -476,7 +485,7 @@ def _parse(data: dict, source: str) -> Scenario:
     try:
         cfg = ScenarioCfg.model_validate(data)
     except ValidationError as exc:
-        raise _pydantic_to_error(exc) from None
+        raise _pydantic_to_error(exc, data) from None
 
     # graph ------------------------------------------------------------------
     g = cfg.graph
@@ -499,11 +508,14 @@ def _parse(data: dict, source: str) -> Scenario:
         graph = SignedDigraph.from_edges(n, edges, g.leader)
     else:
         adj = g.adjacency if g.adjacency is not None else [[0.0] * n for _ in range(n)]
+        if len(adj) != n and {len(r) for r in adj} == {len(adj)}:
+            raise ScenarioError(f"b needs one entry b_i per follower: graph.adjacency is "
+                                f"{len(adj)} x {len(adj)} (N = {len(adj)}) but graph.leader "
+                                f"has {n} entries", field="graph.leader", value=g.leader)
         if len(adj) != n or any(len(r) != n for r in adj):
-            shape = (len(adj), "x".join(sorted({str(len(r)) for r in adj})) or "0")
             raise ScenarioError(f"adjacency must be square N x N with N = {n} "
-                                f"(len(graph.leader)); got {shape[0]} rows of length {shape[1]}",
-                                field="graph.adjacency", value=adj)
+                                f"(len(graph.leader)); got {len(adj)} rows of lengths "
+                                f"{[len(r) for r in adj]}", field="graph.adjacency", value=adj)
         graph = SignedDigraph(np.asarray(adj, dtype=float), np.asarray(g.leader, dtype=float))
     graph.validate()
 
@@ -515,7 +527,7 @@ def _parse(data: dict, source: str) -> Scenario:
     leader = LeaderSignal(ls.kind, float(ls.amplitude), float(ls.frequency), float(ls.phase),
                           float(ls.offset), float(ls.value), ls.function)
     if ls.kind == "function":
-        leader.compiled_function()  # import now: a bad name is refused at load time
+        _import_user(ls.function, "leader_signal.function")  # a bad name is refused now
 
     # performance --------------------------------------------------------------
     performance = _performance(cfg.performance, "performance")
@@ -544,6 +556,10 @@ def _parse(data: dict, source: str) -> Scenario:
     if sim.record_every <= 0:
         raise ScenarioError("must be > 0", field="simulation.record_every",
                             value=sim.record_every)
+    try:
+        method_id(sim.method)
+    except ScenarioError as err:
+        raise ScenarioError(err.rule, field="simulation.method", value=sim.method) from None
 
     # faults -----------------------------------------------------------------
     n_act = [a.n_actuators for a in agents]
@@ -553,13 +569,35 @@ def _parse(data: dict, source: str) -> Scenario:
     if f.periodic is not None:
         p = f.periodic
         if len(set(n_act)) != 1 or n_act[0] < 2:
-            raise ScenarioError("the periodic schedule of eq. (42) needs M >= 2 actuators "
-                                "on every agent", field="faults.periodic", value=n_act)
-        faults = FaultSchedule.periodic_paper(n, horizon, period=float(p.period), nu=float(p.nu),
-                                              rho=float(p.rho), n_actuators=n_act[0])
+            raise ScenarioError("the periodic schedule of eq. (42) needs the same M >= 2 "
+                                f"actuators on every agent; agents.input_gains gives M_i = "
+                                f"{n_act}", field="faults.periodic")
+        if p.period > 0 and horizon / p.period > 2 * MAX_PERIODIC_WINDOWS:
+            # each window is an object: a long horizon would make loading take minutes
+            raise ScenarioError(
+                f"horizon / period = {horizon / p.period:.6g} would give more than "
+                f"{MAX_PERIODIC_WINDOWS} fault windows per actuator (simulation.horizon = "
+                f"{horizon:g}); lengthen the period or shorten the horizon",
+                field="faults.periodic.period", value=p.period)
+        try:
+            faults = FaultSchedule.periodic_paper(n, horizon, period=float(p.period),
+                                                  nu=float(p.nu), rho=float(p.rho),
+                                                  n_actuators=n_act[0])
+        except ScenarioError as err:
+            # the fault module names bare fields ("period", "fault.rho")
+            key = (err.field or "").split(".")[-1]
+            raise _refield(err, f"faults.periodic.{key}" if key else "faults.periodic",
+                           err.rule.replace(", use Fault.tloe", "")) from None
     elif f.windows:
         records = [w.model_dump(exclude_none=True) for w in f.windows]
-        faults = FaultSchedule.from_records(records, n, n_act)
+        try:
+            faults = FaultSchedule.from_records(records, n, n_act)
+        except ScenarioError as err:
+            # "faults[k].start" -> "faults.windows[k].start" (k is the 0-based entry)
+            field = err.field or "faults.windows"
+            if field.startswith("faults["):
+                field = "faults.windows" + field[len("faults"):]
+            raise _refield(err, field) from None
     else:
         faults = FaultSchedule.healthy(n, n_act)
 
@@ -576,6 +614,18 @@ def _parse(data: dict, source: str) -> Scenario:
 
 def _check_initial_funnel(sc: Scenario) -> None:
     """|z_i1(0)| < sigma(0), required by eq. (12)."""
+    if sc.leader.kind == "function":
+        # the user's function runs here for the first time: refuse any failure now
+        try:
+            y0, yd0 = (float(np.asarray(v)) for v in sc.leader(0.0))
+        except Exception as exc:  # noqa: BLE001 - numba typing errors, bad returns, ...
+            raise ScenarioError(
+                f"calling it at t = 0 failed ({_brief(exc)}); it must be a "
+                "numba-compilable f(t) -> (y_r, ydot_r)", field="leader_signal.function",
+                value=sc.leader.function) from None
+        if not (math.isfinite(y0) and math.isfinite(yd0)):
+            raise ScenarioError(f"f(0) = ({y0}, {yd0}) is not finite",
+                                field="leader_signal.function", value=sc.leader.function)
     z0 = initial_consensus_error(sc)
     s0 = float(sc.performance(0.0))
     for i, z in enumerate(z0):
@@ -636,7 +686,30 @@ def _basis(centers, width, field):
     if width <= 0:
         raise ScenarioError("the Gaussian width must be > 0", field="controller.width",
                             value=width)
-    return GaussianBasis(np.asarray(centers, dtype=float), width=float(width))
+    try:
+        return GaussianBasis(np.asarray(centers, dtype=float), width=float(width))
+    except ScenarioError as err:
+        # fuzzy.py names its own fields ("fuzzy.width", "fuzzy.centers")
+        key = (err.field or "").split(".")[-1]
+        raise _refield(err, "controller.width" if key == "width" else field) from None
+
+
+def _import_user(spec: str, field: str):
+    """Import and compile a user's ``"module:function"``; any failure is a ScenarioError."""
+    try:
+        return _import_njit(spec, field)
+    except ScenarioError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - numba refuses builtins, bad code, ...
+        raise ScenarioError(f"cannot compile it with numba.njit ({_brief(exc)})",
+                            field=field, value=spec) from None
+
+
+def _brief(exc: BaseException, limit: int = 200) -> str:
+    """``"Type: first line of the message"``, shortened (numba's messages run to pages)."""
+    lines = str(exc).strip().splitlines()
+    text = f"{type(exc).__name__}: {lines[0] if lines else ''}".rstrip(": ")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _per_agent(value, n, field, kind=float):
@@ -690,33 +763,42 @@ def _agents(a: AgentsCfg, n: int) -> list[AgentModel]:
     x0 = _vector_per_agent(a.x0, n, "agents.x0")
     out = []
     for i in range(n):
-        name = models[i]
-        prefix = f"agents[{i + 1}]"
-        if ":" in name:
-            dyn = _import_njit(name, "agents.model")
-            if orders[i] is None:
-                raise ScenarioError("a user model needs 'order'", field="agents.order")
-            order, p, l, r = orders[i], params[i] or (), gains[i], noise[i] or 1
-            if l is None:
-                raise ScenarioError("a user model needs 'input_gains'", field="agents.input_gains")
-        else:
-            b = builtin_model(name)
-            order = orders[i] if orders[i] is not None else (b.order or 2)
-            if b.order is not None and order != b.order:
-                raise ScenarioError(f"model {name!r} has order {b.order}", field="agents.order",
-                                    value=order)
-            p = params[i] if params[i] is not None else b.params
-            if len(p) != len(b.params):
-                raise ScenarioError(f"model {name!r} takes {len(b.params)} params "
-                                    f"{list(b.param_names)}", field="agents.params", value=list(p))
-            l = gains[i] if gains[i] is not None else b.input_gains
-            r = noise[i] or b.noise_dim
-            dyn = b.dynamics
-        out.append(AgentModel(name=name, dynamics=dyn, order=int(order),
-                              input_gains=tuple(float(v) for v in l),
-                              params=tuple(float(v) for v in p), noise_dim=int(r),
-                              x0=tuple(x0[i]), field_prefix=prefix))
+        try:
+            out.append(_agent(models[i], orders[i], gains[i], params[i], noise[i], x0[i]))
+        except ScenarioError as err:
+            if f"agent {i + 1}" in err.rule:
+                raise
+            raise _refield(err, err.field, f"{err.rule} (agent {i + 1})") from None
     return out
+
+
+def _agent(name, order, l, p, r, x0) -> AgentModel:
+    """One agent from its broadcast entries; ``None`` means the model's default."""
+    if ":" in name:
+        dyn = _import_user(name, "agents.model")
+        if order is None:
+            raise ScenarioError("a user model needs 'order'", field="agents.order")
+        p = p or ()
+        r = r if r is not None else 1
+        if l is None:
+            raise ScenarioError("a user model needs 'input_gains'", field="agents.input_gains")
+    else:
+        b = builtin_model(name)
+        order = order if order is not None else (b.order or 2)
+        if b.order is not None and order != b.order:
+            raise ScenarioError(f"model {name!r} has order {b.order}", field="agents.order",
+                                value=order)
+        p = p if p is not None else b.params
+        if len(p) != len(b.params):
+            raise ScenarioError(f"model {name!r} takes {len(b.params)} params "
+                                f"{list(b.param_names)}", field="agents.params", value=list(p))
+        l = l if l is not None else b.input_gains
+        r = r if r is not None else b.noise_dim
+        dyn = b.dynamics
+    return AgentModel(name=name, dynamics=dyn, order=int(order),
+                      input_gains=tuple(float(v) for v in l),
+                      params=tuple(float(v) for v in p), noise_dim=int(r),
+                      x0=tuple(x0), field_prefix="agents")
 
 
 def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerParams]:
@@ -734,7 +816,8 @@ def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerPa
         e = np.asarray(eps[i], dtype=float)
         if e.size != 4:
             raise ScenarioError("eps holds the four weights [eps_j1, eps_j2, eps_j3, eps_j4] "
-                                "of eqs. (19)-(20)", field="controller.eps", value=list(e))
+                                "of eqs. (19)-(20)", field="controller.eps",
+                                value=[float(v) for v in e])
         for name, arr in (("k", k[i]), ("lambda", lam[i]), ("tau", tau[i]), ("eps", e)):
             bad = arr[~(arr > 0)]
             if bad.size:
@@ -760,12 +843,25 @@ def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerPa
 def _check_finite(obj, path):
     if isinstance(obj, float) and not math.isfinite(obj):
         raise ScenarioError("NaN and infinity are not allowed", field=path or "<root>", value=obj)
+    if isinstance(obj, int) and not isinstance(obj, bool) and abs(obj) > _INT_LIMIT:
+        raise ScenarioError(f"integer out of range (|value| must be <= {_INT_LIMIT})",
+                            field=path or "<root>", value=obj)
     if isinstance(obj, dict):
         for k, v in obj.items():
             _check_finite(v, f"{path}.{k}" if path else str(k))
     elif isinstance(obj, list):
         for i, v in enumerate(obj):
             _check_finite(v, f"{path}[{i}]")
+
+
+_INT_LIMIT = 2 ** 63 - 1  # TOML integers are 64-bit signed
+
+
+def _refield(err: ScenarioError, field: str | None, rule: str | None = None) -> ScenarioError:
+    """The same error under another field name (and optionally another rule text)."""
+    kw = {"value": err.value} if err.has_value else {}
+    return ScenarioError(rule if rule is not None else err.rule, field=field,
+                         source=err.source, **kw)
 
 
 def _model_at(loc) -> tuple[type[BaseModel] | None, list[str]]:
@@ -798,9 +894,11 @@ def _inner_model(annotation):
     return None
 
 
-def _pydantic_to_error(exc: ValidationError) -> ScenarioError:
+def _pydantic_to_error(exc: ValidationError, data=None) -> ScenarioError:
     errors = exc.errors()
-    first = errors[0]
+    # a misspelt key also makes the real key "missing": report the misspelling first
+    unknown = [e for e in errors if e["type"] == "extra_forbidden"]
+    first = unknown[0] if unknown else errors[0]
     loc = first["loc"]
     if first["type"] == "extra_forbidden":
         parent, names = _model_at(loc[:-1])
@@ -815,12 +913,54 @@ def _pydantic_to_error(exc: ValidationError) -> ScenarioError:
     field = ".".join(names) or ".".join(str(p) for p in loc)
     if first["type"] == "missing":
         return ScenarioError("required key is missing", field=field)
-    # a union reports one error per member: summarise
+    # a union reports one error per member: summarise the errors at this field
     same = [e for e in errors if _model_at(e["loc"])[1] == names]
-    value = first.get("input")
-    expected = sorted({_expected(e) for e in same})
-    return ScenarioError(f"wrong type or value: expected {' or '.join(expected)}", field=field,
-                         value=value)
+    expected = {_expected(e) for e in same}
+    if "a number" in expected:
+        expected.discard("an integer")  # Num = int | float: "a number" says it all
+    rule = f"wrong type or value: expected {' or '.join(sorted(expected))}"
+    tails = {_index_tail(e["loc"]) for e in same}
+    if len(tails) == 1:
+        # every member failed at the same element: name it (graph.adjacency[2][3])
+        return ScenarioError(rule, field=field + tails.pop(), value=first.get("input"))
+    # the members disagree on where it failed: show the whole field
+    value = _lookup(data, names)
+    kw = {} if value is _NOT_FOUND else {"value": value}
+    return ScenarioError(rule, field=field, **kw)
+
+
+_NOT_FOUND = object()
+
+
+def _index_tail(loc) -> str:
+    """List indices of a location below the last schema field ("[2][3]"); union tags skipped."""
+    model: type[BaseModel] | None = ScenarioCfg
+    tail = ""
+    for part in loc:
+        if model is not None and not isinstance(part, int):
+            fields = {(f.alias or k): f for k, f in model.model_fields.items()}
+            if part not in fields:
+                break
+            model = _inner_model(fields[part].annotation)
+            tail = ""
+        elif model is None and isinstance(part, int):
+            tail += f"[{part}]"
+    return tail
+
+
+def _lookup(data, names):
+    """The value at a dotted path of _model_at ("faults.windows[0].nu") in the raw data."""
+    obj = data
+    for name in names:
+        key, _, rest = name.partition("[")
+        if not isinstance(obj, dict) or key not in obj:
+            return _NOT_FOUND
+        obj = obj[key]
+        for idx in filter(None, rest.replace("]", "").split("[")):
+            if not isinstance(obj, list) or int(idx) >= len(obj):
+                return _NOT_FOUND
+            obj = obj[int(idx)]
+    return obj
 
 
 def _expected(err) -> str:
@@ -828,7 +968,9 @@ def _expected(err) -> str:
     return {
         "float_type": "a number", "int_type": "an integer", "string_type": "a string",
         "list_type": "a list", "bool_type": "a boolean (true/false)", "dict_type": "a table",
-        "model_type": "a table", "literal_error": err.get("msg", "one of the allowed values"),
+        "model_type": "a table",
+        "literal_error": "one of " + str((err.get("ctx") or {}).get("expected",
+                                                                   "the allowed values")),
         "int_from_float": "an integer", "model_attributes_type": "a table",
     }.get(t, err.get("msg", t))
 

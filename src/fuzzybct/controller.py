@@ -346,6 +346,87 @@ def young_weights(eps):
                             e[..., 2] ** 2, e[..., 3] ** 2], axis=-1)
 
 
+@numba.njit(cache=True, error_model="numpy")
+def halfgrid_norm_sq(g, krow, hs):
+    """``||Phi||^2`` of eq. (8) for centres on a half-integer grid, with no ``exp``.
+
+    With one centre per rule in every dimension the basis depends on the input
+    only through ``S1 = sum_j x_j`` (the ``S2`` part cancels, see
+    :mod:`fuzzybct.fuzzy`).  For centres ``c_r = h_r / 2`` with integer ``h_r``
+    the rule weights factor as ``G^(h_r) K_r`` with ``G = exp(S1 / (2 w^2))``
+    (one ``exp``, shared by every basis on the same input) and
+    ``K_r = exp(-d c_r^2 / (2 w^2))`` (a table per input dimension ``d``).
+
+    Parameters
+    ----------
+    g : float
+        ``G``; the caller keeps ``|log G| max|h_r|`` small (fallback otherwise).
+    krow : ndarray, shape (P,)
+        ``K_r`` for the input's dimension.
+    hs : ndarray of int64, shape (P,)
+        ``h_r = 2 c_r``.
+
+    Returns
+    -------
+    float
+    """
+    ig = 1.0 / g
+    se = 0.0
+    se2 = 0.0
+    for r in range(hs.shape[0]):
+        h = hs[r]
+        base = g if h >= 0 else ig
+        w = krow[r]
+        for _ in range(abs(h)):
+            w *= base
+        se += w
+        se2 += w * w
+    return se2 / (se * se)
+
+
+HALFGRID_LOG_LIMIT = 60.0
+"""The half-grid path is used while ``|S1| / (2 w^2) * max|h_r| < 60`` and the
+table covers the dimension; otherwise the log-domain evaluation of
+:func:`fuzzybct.fuzzy.basis_norm_sq_from_sums` is used."""
+
+
+@numba.njit(cache=True, error_model="numpy")
+def fuzzy_norm_pair(s1, d, fz, want1, want2):
+    """``(||Phi_1||^2, ||Phi_2||^2)`` of the drift and diffusion bases on one input.
+
+    Parameters
+    ----------
+    s1 : float
+        Sum of the input vector's entries.
+    d : int
+        Input dimension.
+    fz : tuple
+        ``(c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab)`` from the packed scenario.
+    want1, want2 : bool
+        Which of the two norms to compute (the other is returned as 0).
+
+    Returns
+    -------
+    n1sq, n2sq : float
+    """
+    c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab, hmax = fz
+    a = inv2w2 * s1
+    n1 = 0.0
+    n2 = 0.0
+    if halfgrid and d < k1tab.shape[0] and abs(a) * hmax < HALFGRID_LOG_LIMIT:
+        g = math.exp(a)
+        if want1:
+            n1 = halfgrid_norm_sq(g, k1tab[d], h1)
+        if want2:
+            n2 = halfgrid_norm_sq(g, k2tab[d], h2)
+    else:
+        if want1:
+            n1 = basis_norm_sq_from_sums(s1, 0.0, d, c1, inv2w2)
+        if want2:
+            n2 = basis_norm_sq_from_sums(s1, 0.0, d, c2, inv2w2)
+    return n1, n2
+
+
 def make_agent_rhs(dynamics_dispatch):
     """Build the numba function that evaluates one follower's closed loop.
 
@@ -375,7 +456,8 @@ def make_agent_rhs(dynamics_dispatch):
                   drift, diff, u, omega, fbuf, gbuf):
         (order, boff, aoff, noff, poff, model, indptr, indices, weights, qv, bv,
          k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat,
-         c1, c2, w1, c_last) = C
+         c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab, hmax) = C
+        fz = (c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab, hmax)
         n = order[i]
         o = boff[i]
         q = qv[i]
@@ -383,9 +465,7 @@ def make_agent_rhs(dynamics_dispatch):
         # ---- eq. (11): consensus error from own and neighbours' outputs
         sum_ay = 0.0
         s1n = 0.0  # sums over neighbours' x_m1 and x_m2 for the fuzzy inputs (R5)
-        s2n = 0.0
         s1n2 = 0.0
-        s2n2 = 0.0
         deg = indptr[i + 1] - indptr[i]
         for e in range(indptr[i], indptr[i + 1]):
             m = indices[e]
@@ -393,10 +473,7 @@ def make_agent_rhs(dynamics_dispatch):
             ym = s[om]
             sum_ay += weights[e] * ym
             s1n += ym
-            s2n += ym * ym
-            vm = s[om + 1]
-            s1n2 += vm
-            s2n2 += vm * vm
+            s1n2 += s[om + 1]
         x1 = s[o]
         z = consensus_error(q, x1, sum_ay, b, y_r)
         mu = z / sigma
@@ -414,9 +491,9 @@ def make_agent_rhs(dynamics_dispatch):
         so = soff[i]
         # ---- fuzzy norms for step 1 (R5): X_i12 = [x_i1, x_m1], X_i11 = [.., x_m2]
         s1 = x1 + s1n
-        s2 = x1 * x1 + s2n
-        n12 = basis_norm_sq_from_sums(s1, s2, 1 + deg, c2, w1)
-        n11 = np.cbrt(basis_norm_sq_from_sums(s1 + s1n2, s2 + s2n2, 1 + 2 * deg, c1, w1) ** 2)
+        _, n12 = fuzzy_norm_pair(s1, 1 + deg, fz, False, True)
+        n11, _ = fuzzy_norm_pair(s1 + s1n2, 1 + 2 * deg, fz, True, False)
+        n11 = np.cbrt(n11 * n11)
         eta1 = s[o + 2 * n - 1]
         theta_hat = s[o + 3 * n - 1]
         vartheta_hat = s[o + 3 * n]
@@ -432,16 +509,14 @@ def make_agent_rhs(dynamics_dispatch):
                                              k_all[so], lam_all[so])
         # running sums over xbar_ij = [x_i1 .. x_ij] for steps j >= 2 (R5)
         sx1 = x1
-        sx2 = x1 * x1
         ubar = 0.0
         tanh_term = 0.0
         zbar_n = 0.0
         for j in range(1, n):
             xj = s[o + j]
             sx1 += xj
-            sx2 += xj * xj
-            nj2 = basis_norm_sq_from_sums(sx1, sx2, j + 1, c2, w1)
-            nj1 = np.cbrt(basis_norm_sq_from_sums(sx1, sx2, j + 1, c1, w1) ** 2)
+            nj1, nj2 = fuzzy_norm_pair(sx1, j + 1, fz, True, True)
+            nj1 = np.cbrt(nj1 * nj1)
             zeta = xj - s[o + n + j - 1]           # eq. (16)
             etaj = s[o + 2 * n - 1 + j]
             zbar = zeta - etaj

@@ -149,7 +149,7 @@ def em_update(s, incr, diff, dW, noise_scale, rows, noff):
             a = rows[i, 0] + j
             acc = 0.0
             for rr in range(r):
-                acc += diff[a, rr] * dW[r0 + rr]
+                acc += diff[a, r0 + rr] * dW[r0 + rr]
             s[a] += noise_scale * acc
 
 

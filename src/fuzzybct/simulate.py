@@ -31,10 +31,12 @@ from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario
 from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import METHODS, em_update, method_id, solve_in_place
+from fuzzybct.integrators import (METHODS, brownian_increments, em_update, method_id,
+                                  solve_in_place)
 from fuzzybct.performance import ftpf_eval
 
-__all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "DIVERGENCE_LIMIT"]
+__all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "initial_state", "on_manifold",
+           "DIVERGENCE_LIMIT"]
 
 DIVERGENCE_LIMIT = 1e12
 """A path whose state exceeds this magnitude (or is not finite) is stopped as diverged."""
@@ -128,13 +130,13 @@ def pack(sc: Scenario) -> Packed:
                        c.eps_tanh, c.eps_u] for c in ctl], dtype=float)
     sgn_l = np.concatenate([a.input_signs for a in sc.agents]).astype(float)
     l_all = np.concatenate([np.asarray(a.input_gains, float) for a in sc.agents])
-    c1 = np.asarray(sc.drift_basis.centers, dtype=float)
-    c2 = np.asarray(sc.diffusion_basis.centers, dtype=float)
-    w1 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
+    deg = np.diff(np.asarray(indptr))
+    dmax = int(max(1 + 2 * (deg.max() if deg.size else 0), orders.max())) + 1
+    fz = _pack_fuzzy(sc, dmax)
     C = (orders, boff, aoff, noff, poff, model, np.asarray(indptr, np.int64),
          np.asarray(indices, np.int64), np.asarray(weights, float),
          np.asarray(sc.graph.q, float), np.asarray(sc.graph.leader, float),
-         k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat, c1, c2, w1, 0)
+         k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat) + fz
     # initial state: x(0); alphastar(0) = alpha(0) (R10) is set by the kernel's init
     s0 = np.zeros(int(boff[-1]))
     for i, a in enumerate(sc.agents):
@@ -161,6 +163,25 @@ def pack(sc: Scenario) -> Packed:
                   leader_kind=sc.leader.kind_id, leader_params=sc.leader.params,
                   leader_fn=leader_fn,
                   rows=np.stack([boff[:-1], orders], axis=1).astype(np.int64))
+
+
+def _pack_fuzzy(sc: Scenario, dmax: int) -> tuple:
+    """Constants of the two fuzzy bases; half-grid tables when the centres allow them."""
+    c1 = np.asarray(sc.drift_basis.centers, dtype=float)
+    c2 = np.asarray(sc.diffusion_basis.centers, dtype=float)
+    if sc.drift_basis.width != sc.diffusion_basis.width:
+        raise ScenarioError("both fuzzy bases must share one Gaussian width",
+                            field="controller.width")
+    inv2w2 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
+    h1, h2 = 2.0 * c1, 2.0 * c2
+    hmax = float(max(np.abs(h1).max(), np.abs(h2).max()))
+    halfgrid = bool(np.all(h1 == np.round(h1)) and np.all(h2 == np.round(h2)) and hmax <= 16
+                    and inv2w2 * dmax * (hmax / 2) ** 2 < 600)
+    d = np.arange(dmax)[:, None]
+    k1 = np.exp(-inv2w2 * d * c1[None, :] ** 2) if halfgrid else np.zeros((1, c1.size))
+    k2 = np.exp(-inv2w2 * d * c2[None, :] ** 2) if halfgrid else np.zeros((1, c2.size))
+    return (c1, c2, inv2w2, halfgrid, np.round(h1).astype(np.int64),
+            np.round(h2).astype(np.int64), k1, k2, hmax)
 
 
 # ---------------------------------------------------------------------------
@@ -388,7 +409,7 @@ def _build_kernel(dynamics, leader_fn):
                 bad = False
                 for a in range(ns):
                     v = s[a]
-                    if not (abs(v) < 1e12):
+                    if not (abs(v) < DIVERGENCE_LIMIT):
                         bad = True
                 if bad:
                     alive[p] = False
@@ -483,7 +504,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              method: str | None = None, record_every: float | None = None,
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
-             progress: bool | None = None, ftpf: str | None = None) -> xr.Dataset:
+             progress: bool | None = None, ftpf: str | None = None,
+             chunk_steps: int | None = None) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -515,6 +537,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         about two seconds.
     ftpf : {"improved", "classic"}, optional
         Swap the funnel for the comparison FTPF (R2).
+    chunk_steps : int, optional
+        Steps per kernel call (rounded to a multiple of the record stride);
+        default: about 32 MB of Brownian increments.  Results do not depend on it.
 
     Returns
     -------
@@ -578,8 +603,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     # chunk: a multiple of the record stride, about 32 MB of increments
     per_step = paths * max(R, 1) * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
+    if chunk_steps is not None:
+        chunk = max(rec_stride, int(chunk_steps) // rec_stride * rec_stride)
     chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))
-    sqdt = math.sqrt(dt / brownian_substeps)
     ts_settle = sc.performance.settling_time
     ts_settle = float(ts_settle) if ts_settle is not None else 0.0
     n_threads_before = numba.get_num_threads()
@@ -593,14 +619,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         k0 = 0
         while k0 <= n_steps and alive.any():
             nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
-            dW = np.empty((paths, nsteps, max(R, 1)))
-            for p in range(paths):
-                if brownian_substeps == 1:
-                    dW[p] = gens[p].standard_normal((nsteps, max(R, 1)))
-                else:
-                    dW[p] = gens[p].standard_normal(
-                        (nsteps, brownian_substeps, max(R, 1))).sum(axis=1)
-            dW *= sqdt
+            dW = brownian_increments(gens, nsteps, max(R, 1), dt, brownian_substeps)
             nrec_chunk = (nsteps - 1) // rec_stride + 1
             rs = np.full((paths, nrec_chunk, ns), np.nan)
             rz = np.full((paths, nrec_chunk, N), np.nan)
@@ -771,3 +790,41 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
         },
     )
     return ds
+
+
+def on_manifold(scenario: Scenario, passes: int | None = None) -> Scenario:
+    """Return the scenario with ``x_{i,j+1}(0) = alphastar_ij(0)`` for ``j = 1 .. n-1``.
+
+    Starting on the virtual-control manifold (``zeta_ij(0) = 0`` for
+    ``j >= 2``) avoids the explosive start-up of higher-order agents: with
+    ``x_ij(0) = 0`` the cubic and quartic adaptive laws (34) see a huge
+    ``zbar_in(0)``.  ``x_i1(0)`` is kept.  The virtual controls depend on the
+    neighbours' states, so the assignment is repeated to a fixed point.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    passes : int, optional
+        Number of sweeps (default ``2 * max order``).
+
+    Returns
+    -------
+    Scenario
+    """
+    import tomllib
+
+    from fuzzybct.config import parse_scenario
+
+    data = tomllib.loads(scenario.to_toml())
+    x0 = [list(a.x0) for a in scenario.agents]
+    nmax = max(a.order for a in scenario.agents)
+    sc = scenario
+    for _ in range(passes or 2 * nmax):
+        s = initial_state(sc)
+        pk = pack(sc)
+        for i, a in enumerate(sc.agents):
+            for j in range(1, a.order):
+                x0[i][j] = float(s[pk.block_off[i] + a.order + j - 1])
+        data["agents"]["x0"] = x0
+        sc = parse_scenario(data, source=scenario.source)
+    return sc
