@@ -289,6 +289,16 @@ def _import_njit(spec: str, field_name: str) -> Callable:
 def builtin_model(name: str) -> _Builtin:
     """Return the description of a built-in model (``numerical``, ``vehicle``, ``chain``).
 
+    Parameters
+    ----------
+    name : str
+        The model's name.
+
+    Returns
+    -------
+    _Builtin
+        Its dynamics function, order, default parameters and input gains.
+
     Raises
     ------
     ScenarioError

@@ -21,6 +21,9 @@ from fuzzybct.errors import ScenarioError
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Fuzzy adaptive fault-tolerant bipartite consensus tracking "
                        "(stochastic multi-agent systems, signed digraphs, FTPF).")
+study_app = typer.Typer(no_args_is_help=True,
+                        help="Studies: convergence of the integrators, noise level, topologies.")
+app.add_typer(study_app, name="study")
 console = Console()
 err_console = Console(stderr=True)
 _STATE = {"debug": False}

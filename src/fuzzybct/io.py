@@ -142,6 +142,15 @@ def save_mat(ds: xr.Dataset, path, *, overwrite: bool = False) -> Path:
 def load_result(path) -> xr.Dataset:
     """Open a result file written by :func:`save_dataset` (fully loaded in memory).
 
+    Parameters
+    ----------
+    path : str or Path
+        A netCDF file written by fuzzybct.
+
+    Returns
+    -------
+    xarray.Dataset
+
     Raises
     ------
     ScenarioError
