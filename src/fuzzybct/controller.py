@@ -80,7 +80,7 @@ def block_layout(order: int) -> dict[str, slice]:
             "vartheta_hat": slice(3 * n, 3 * n + 1), "phi_hat": slice(3 * n + 1, 3 * n + 2)}
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def consensus_error(q_i, y_i, sum_ay, b_i, y_r):
     """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3).
 
@@ -104,7 +104,7 @@ def consensus_error(q_i, y_i, sum_ay, b_i, y_r):
     return q_i * y_i - sum_ay - b_i * y_r
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def error_transformation(mu):
     """Eqs. (12), (15), R4: from ``mu = z / sigma`` to ``e*`` and ``xi sigma``.
 
@@ -124,7 +124,7 @@ def error_transformation(mu):
     return e, 0.5 * math.pi * (1.0 + e * e)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, w1, w2, w3, w4,
                           theta_hat, n11, n12):
     """Eq. (22): the first virtual control ``alpha_i1``.
@@ -169,7 +169,7 @@ def virtual_control_first(zeta1, zbar1, xi, q, b, ydot_r, mu, dsigma, k1, w1, w2
     return alpha, delta1
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3, w4,
                            theta_hat, n1, n2):
     """Eqs. (26) (step 2) and (28) (steps 3 .. n-1), in the form of R7.
@@ -212,7 +212,7 @@ def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w
     return alpha, w1 * z4 * n1 + w3 * z4 * n2
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3, w4,
                          theta_hat, vartheta_hat, eps_tanh, n1, n2):
     """Eq. (31): the intermediate control ``ubar_i`` (with ``kappa_n``, ``c_n``, R8).
@@ -255,7 +255,7 @@ def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3,
     return ubar, th, w1 * z4 * n1 + w3 * z4 * n2
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def fault_tolerant_law(zbar, phi_hat, ubar, eps_u):
     """Eq. (33): ``alphabar = -zbar^3 phihat^2 ubar^2 / sqrt(zbar^6 phihat^2 ubar^2 + eps^2)``.
 
@@ -275,12 +275,12 @@ def fault_tolerant_law(zbar, phi_hat, ubar, eps_u):
     return -zb3 * pu2 / math.sqrt(zb3 * zb3 * pu2 + eps_u * eps_u)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _sgn(v):
     return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def compensator_first(eta1, eta2, astar1, alpha1, xi_q, k1, lam1):
     """Eq. (17): ``eta_1' = -(k_1+1) eta_1 + xi q (alphastar_1 - alpha_1) + xi q eta_2
     - lambda_1 xi q sgn(eta_1)``."""
@@ -288,28 +288,28 @@ def compensator_first(eta1, eta2, astar1, alpha1, xi_q, k1, lam1):
             - lam1 * xi_q * _sgn(eta1))
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def compensator_middle(eta, eta_prev, eta_next, astar, alpha, c, k, lam):
     """Eq. (23) and its step-``o`` form (R9): ``eta_j' = -(k_j+1) eta_j +
     (alphastar_j - alpha_j) - c_j eta_{j-1} + eta_{j+1} - lambda_j sgn(eta_j)``."""
     return -(k + 1.0) * eta + (astar - alpha) - c * eta_prev + eta_next - lam * _sgn(eta)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def compensator_last(eta, eta_prev, c, k, lam):
     """Step ``n`` compensator (R9): ``eta_n' = -(k_n+1) eta_n - c_n eta_{n-1}
     - lambda_n sgn(eta_n)``."""
     return -(k + 1.0) * eta - c * eta_prev - lam * _sgn(eta)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def command_filter(alpha, astar, tau):
     """R10: first-order command filter ``tau alphastar' + alphastar = alpha``; returns
     ``alphastar'`` (used by the next step, no numerical differentiation)."""
     return (alpha - astar) / tau
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def adaptive_laws(delta_sum, zbar_n, ubar, tanh_term, theta_hat, vartheta_hat, phi_hat,
                   delta, delta_bar, gamma, gamma_bar, psi, psi_bar):
     """Eq. (34): the three adaptive laws.
@@ -346,51 +346,73 @@ def young_weights(eps):
                             e[..., 2] ** 2, e[..., 3] ** 2], axis=-1)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def halfgrid_norm_sq(g, krow, hs):
     """``||Phi||^2`` of eq. (8) for centres on a half-integer grid, with no ``exp``.
 
     With one centre per rule in every dimension the basis depends on the input
     only through ``S1 = sum_j x_j`` (the ``S2`` part cancels, see
-    :mod:`fuzzybct.fuzzy`).  For centres ``c_r = h_r / 2`` with integer ``h_r``
-    the rule weights factor as ``G^(h_r) K_r`` with ``G = exp(S1 / (2 w^2))``
-    (one ``exp``, shared by every basis on the same input) and
-    ``K_r = exp(-d c_r^2 / (2 w^2))`` (a table per input dimension ``d``).
+    :mod:`fuzzybct.fuzzy`).  For centres ``c_r = h_r / 2`` with integer
+    ``|h_r| <= 4`` the rule weights factor as ``G^(h_r) K_r`` with
+    ``G = exp(S1 / (2 w^2))`` (one ``exp``, shared by every basis on the same
+    input) and ``K_r = exp(-d c_r^2 / (2 w^2))`` (a table per input dimension ``d``).
 
     Parameters
     ----------
     g : float
-        ``G``; the caller keeps ``|log G| max|h_r|`` small (fallback otherwise).
+        ``G``; the caller keeps ``4 |log G|`` small (fallback otherwise).
     krow : ndarray, shape (P,)
         ``K_r`` for the input's dimension.
     hs : ndarray of int64, shape (P,)
-        ``h_r = 2 c_r``.
+        ``h_r = 2 c_r``, each in ``-4 .. 4``.
 
     Returns
     -------
     float
     """
+    p1 = g
+    p2 = g * g
+    p3 = p2 * g
+    p4 = p2 * p2
     ig = 1.0 / g
+    q2 = ig * ig
+    q3 = q2 * ig
+    q4 = q2 * q2
     se = 0.0
     se2 = 0.0
     for r in range(hs.shape[0]):
         h = hs[r]
-        base = g if h >= 0 else ig
-        w = krow[r]
-        for _ in range(abs(h)):
-            w *= base
+        if h == 0:
+            w = 1.0
+        elif h == 1:
+            w = p1
+        elif h == -1:
+            w = ig
+        elif h == 2:
+            w = p2
+        elif h == -2:
+            w = q2
+        elif h == 3:
+            w = p3
+        elif h == -3:
+            w = q3
+        elif h == 4:
+            w = p4
+        else:
+            w = q4
+        w *= krow[r]
         se += w
         se2 += w * w
     return se2 / (se * se)
 
 
 HALFGRID_LOG_LIMIT = 60.0
-"""The half-grid path is used while ``|S1| / (2 w^2) * max|h_r| < 60`` and the
-table covers the dimension; otherwise the log-domain evaluation of
-:func:`fuzzybct.fuzzy.basis_norm_sq_from_sums` is used."""
+"""The half-grid path is used while ``|S1| / (2 w^2) * max|h_r| < 60``, every
+``|h_r| <= 4`` and the table covers the dimension; otherwise the log-domain
+evaluation of :func:`fuzzybct.fuzzy.basis_norm_sq_from_sums` is used."""
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def fuzzy_norm_pair(s1, d, fz, want1, want2):
     """``(||Phi_1||^2, ||Phi_2||^2)`` of the drift and diffusion bases on one input.
 
@@ -451,7 +473,7 @@ def make_agent_rhs(dynamics_dispatch):
     ``C`` is the tuple of packed constants built by ``fuzzybct.simulate``.
     """
 
-    @numba.njit(cache=False, error_model="numpy")
+    @numba.njit(cache=False, error_model="numpy", inline="always")
     def agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
                   drift, diff, u, omega, fbuf, gbuf):
         (order, boff, aoff, noff, poff, model, indptr, indices, weights, qv, bv,

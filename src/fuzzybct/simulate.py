@@ -175,7 +175,7 @@ def _pack_fuzzy(sc: Scenario, dmax: int) -> tuple:
     inv2w2 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
     h1, h2 = 2.0 * c1, 2.0 * c2
     hmax = float(max(np.abs(h1).max(), np.abs(h2).max()))
-    halfgrid = bool(np.all(h1 == np.round(h1)) and np.all(h2 == np.round(h2)) and hmax <= 16
+    halfgrid = bool(np.all(h1 == np.round(h1)) and np.all(h2 == np.round(h2)) and hmax <= 4
                     and inv2w2 * dmax * (hmax / 2) ** 2 < 600)
     d = np.arange(dmax)[:, None]
     k1 = np.exp(-inv2w2 * d * c1[None, :] ** 2) if halfgrid else np.zeros((1, c1.size))
