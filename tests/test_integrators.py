@@ -136,3 +136,21 @@ def test_solve_in_place_matches_numpy():
         assert solve_in_place(A.copy(), x)
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
     assert not solve_in_place(np.zeros((2, 2)), np.ones(2))
+
+
+def test_lu_factor_and_solve_match_numpy():
+    from fuzzybct.integrators import lu_factor_in_place, lu_solve_in_place
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 8, 11):
+        A = rng.normal(size=(n, n))
+        A[0, 0] = 0.0  # forces a pivot
+        LU = A.copy()
+        piv = np.zeros(n, np.int64)
+        assert lu_factor_in_place(LU, piv)
+        for _ in range(3):
+            b = rng.normal(size=n)
+            x = b.copy()
+            lu_solve_in_place(LU, piv, x)
+            np.testing.assert_allclose(A @ x, b, rtol=1e-9, atol=1e-10)
+    assert not lu_factor_in_place(np.zeros((3, 3)), np.zeros(3, np.int64))

@@ -29,7 +29,9 @@ Schemes
     where ``J_i`` is the Jacobian of follower ``i``'s block drift (plant,
     filters, compensators, adaptive laws: ``3 n_i + 2`` states) with respect to
     its own block, from forward directional differences (step
-    ``1.5e-8 max(1, |x|)``), the neighbours' states frozen at ``t_k``.  The
+    ``1.5e-8 max(1, |x|)``), the neighbours' states frozen at ``t_k``; with
+    ``jacobian_every = m`` the Jacobian (and the LU factors of ``I - dt J_i``)
+    is recomputed every ``m`` steps only (a W-method, still first order).  The
     drift is treated linearly implicitly, the diffusion explicitly.  Converges
     to the Ito solution with strong order 0.5 (1 for additive noise) and weak
     order 1, like explicit EM, but is stable for stiff linear(ised) drift at
@@ -191,3 +193,74 @@ def solve_in_place(A, b):
             acc -= A[c, k] * b[k]
         b[c] = acc / A[c, c]
     return True
+
+
+@numba.njit(cache=True)
+def lu_factor_in_place(A, piv):
+    """LU factorisation with partial pivoting of a small dense matrix, in place.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        Overwritten by ``L`` (unit lower, below the diagonal) and ``U``.
+    piv : ndarray of int64, shape (n,)
+        Receives the row swapped with row ``c`` at elimination step ``c``.
+
+    Returns
+    -------
+    bool
+        False when `A` is numerically singular.
+    """
+    n = A.shape[0]
+    for c in range(n):
+        p = c
+        big = abs(A[c, c])
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > big:
+                big = abs(A[r, c])
+                p = r
+        piv[c] = p
+        if big == 0.0 or not np.isfinite(big):
+            return False
+        if p != c:
+            for k in range(n):
+                tmp = A[c, k]
+                A[c, k] = A[p, k]
+                A[p, k] = tmp
+        inv = 1.0 / A[c, c]
+        for r in range(c + 1, n):
+            A[r, c] *= inv
+            f = A[r, c]
+            if f != 0.0:
+                for k in range(c + 1, n):
+                    A[r, k] -= f * A[c, k]
+    return True
+
+
+@numba.njit(cache=True)
+def lu_solve_in_place(LU, piv, b):
+    """Solve ``A x = b`` with the factors of :func:`lu_factor_in_place`; `b` becomes `x`.
+
+    Parameters
+    ----------
+    LU : ndarray, shape (n, n)
+    piv : ndarray of int64, shape (n,)
+    b : ndarray, shape (n,)
+    """
+    n = b.shape[0]
+    for c in range(n):
+        p = piv[c]
+        if p != c:
+            tmp = b[c]
+            b[c] = b[p]
+            b[p] = tmp
+    for r in range(n):
+        acc = b[r]
+        for k in range(r):
+            acc -= LU[r, k] * b[k]
+        b[r] = acc
+    for r in range(n - 1, -1, -1):
+        acc = b[r]
+        for k in range(r + 1, n):
+            acc -= LU[r, k] * b[k]
+        b[r] = acc / LU[r, r]

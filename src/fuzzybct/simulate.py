@@ -31,8 +31,8 @@ from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario
 from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import (METHODS, brownian_increments, em_update, method_id,
-                                  solve_in_place)
+from fuzzybct.integrators import (METHODS, brownian_increments, em_update,
+                                  lu_factor_in_place, lu_solve_in_place, method_id)
 from fuzzybct.performance import ftpf_eval
 
 __all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "initial_state", "on_manifold",
@@ -279,8 +279,13 @@ def _build_kernel(dynamics, leader_fn):
 
     @numba.njit(cache=False, error_model="numpy")
     def implicit_increment(s, t, drift, dt, C, rho, nu, pk, pp, lk, lp, mu_clip, jac, dpert,
-                           diffp, up, omp, fbuf, gbuf, incr):
-        """Linearly drift-implicit increment (I - dt J_i)^{-1} f_i dt per follower block."""
+                           diffp, up, omp, fbuf, gbuf, incr, wstore, pstore, okstore, refresh):
+        """Linearly drift-implicit increment (I - dt J_i)^{-1} f_i dt per follower block.
+
+        ``W_i = I - dt J_i`` is recomputed and LU-factorised when `refresh` is
+        true; its factors are kept in ``wstore[i]``, ``pstore[i]`` and reused
+        otherwise (a W-method with a frozen Jacobian).  A singular ``W_i`` gives
+        the explicit increment."""
         orders = C[0]
         boff = C[1]
         aoff = C[2]
@@ -291,6 +296,12 @@ def _build_kernel(dynamics, leader_fn):
             o = boff[i]
             L = boff[i + 1] - o
             n = orders[i]
+            if not refresh:
+                for r in range(L):
+                    incr[o + r] = drift[o + r] * dt
+                if okstore[i]:
+                    lu_solve_in_place(wstore[i, :L, :L], pstore[i, :L], incr[o:o + L])
+                continue
             for c in range(L):
                 old = s[o + c]
                 h = 1.4901161193847656e-08 * max(1.0, abs(old))
@@ -312,17 +323,17 @@ def _build_kernel(dynamics, leader_fn):
                     jac[r, c] = 0.0 if st == 1 else (dpert[r] - drift[o + r]) / h
             for r in range(L):
                 for c in range(L):
-                    jac[r, c] = (1.0 if r == c else 0.0) - dt * jac[r, c]
+                    wstore[i, r, c] = (1.0 if r == c else 0.0) - dt * jac[r, c]
                 incr[o + r] = drift[o + r] * dt
-            ok = solve_in_place(jac[:L, :L], incr[o:o + L])
-            if not ok:
-                for r in range(L):
-                    incr[o + r] = drift[o + r] * dt
+            okstore[i] = lu_factor_in_place(wstore[i, :L, :L], pstore[i, :L])
+            if okstore[i]:
+                lu_solve_in_place(wstore[i, :L, :L], pstore[i, :L], incr[o:o + L])
 
     @numba.njit(cache=False, parallel=True, error_model="numpy")
     def run_chunk(S, alive, exit_t, div_t, sat_count, k0, nsteps, dt, dW, rec_stride,
                   rec_s, rec_z, rec_es, rec_u, rec_om, stats, C, bp, rho_all, nu_all, pk, pp,
-                  lk, lp, noise_scale, mu_clip, method, ts_settle, rows):
+                  lk, lp, noise_scale, mu_clip, method, ts_settle, rows, W, Wp, Wok,
+                  jac_every):
         P = S.shape[0]
         ns = S.shape[1]
         N = C[0].shape[0]
@@ -402,7 +413,7 @@ def _build_kernel(dynamics, leader_fn):
                 else:
                     implicit_increment(s, t, drift, dt, C, rho_all[seg], nu_all[seg], pk, pp,
                                        lk, lp, mu_clip, jac, dpert, diffp, up, omp, fbuf, gbuf,
-                                       incr)
+                                       incr, W[p], Wp[p], Wok[p], k % jac_every == 0)
                     for a in range(ns):
                         drift[a] = incr[a]
                 em_update(s, drift, diff, dW[p, kk], noise_scale, rows, noff)
@@ -505,7 +516,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
              progress: bool | None = None, ftpf: str | None = None,
-             chunk_steps: int | None = None) -> xr.Dataset:
+             chunk_steps: int | None = None, jacobian_every: int = 1) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -537,6 +548,11 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         about two seconds.
     ftpf : {"improved", "classic"}, optional
         Swap the funnel for the comparison FTPF (R2).
+    jacobian_every : int
+        For ``method="implicit-em"``: recompute each follower's block Jacobian
+        every this many steps (at steps ``k`` with ``k % jacobian_every == 0``)
+        and reuse it in between (a W-method; still first order).  1 (default)
+        recomputes it at every step.
     chunk_steps : int, optional
         Steps per kernel call (rounded to a multiple of the record stride);
         default: about 32 MB of Brownian increments.  Results do not depend on it.
@@ -575,6 +591,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         raise ScenarioError("must be an integer >= 1", field="brownian_substeps",
                             value=brownian_substeps)
     mid = method_id(sc.method)
+    if int(jacobian_every) != jacobian_every or jacobian_every < 1:
+        raise ScenarioError("must be an integer >= 1", field="jacobian_every",
+                            value=jacobian_every)
+    jac_every = int(jacobian_every)
     paths = int(paths)
     mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
     pk = pack(sc)
@@ -598,6 +618,11 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     exit_t = np.full(paths, np.nan)
     div_t = np.full(paths, np.nan)
     sat = np.zeros(paths, dtype=np.int64)
+    lmax = int((3 * pk.orders + 2).max())
+    shape = (paths, N, lmax) if mid == 1 else (paths, 1, 1)
+    W = np.zeros(shape + (shape[-1],))      # LU factors of I - dt J per follower (implicit)
+    Wp = np.zeros(shape, dtype=np.int64)
+    Wok = np.zeros(shape[:2], dtype=np.bool_)
     gens = [np.random.Generator(np.random.PCG64(s))
             for s in np.random.SeedSequence(seed).spawn(paths)]
     # chunk: a multiple of the record stride, about 32 MB of increments
@@ -629,7 +654,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
             kern["run_chunk"](S, alive, exit_t, div_t, sat, k0, nsteps, dt, dW, rec_stride, rs, rz, re, ru, ro,
                               stats, pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
                               pk.perf_params, pk.leader_kind, pk.leader_params,
-                              float(sc.noise_scale), mu_clip, mid, ts_settle, pk.rows)
+                              float(sc.noise_scale), mu_clip, mid, ts_settle, pk.rows, W,
+                              Wp, Wok, jac_every)
             r0 = k0 // rec_stride
             out_s[:, r0:r0 + nrec_chunk] = rs
             out_z[:, r0:r0 + nrec_chunk] = rz
@@ -649,7 +675,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     return _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
                        div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
                        on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
-                       brownian_substeps=brownian_substeps)
+                       brownian_substeps=brownian_substeps, jacobian_every=jac_every)
 
 
 def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):
@@ -661,7 +687,8 @@ def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):
                       np.zeros((1, 1, max(M, 1))), np.zeros((1, 1, max(M, 1))),
                       np.zeros((1, 4, N)), pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
                       pk.perf_params, pk.leader_kind, pk.leader_params, float(sc.noise_scale),
-                      mu_clip, mid, 0.0, pk.rows)
+                      mu_clip, mid, 0.0, pk.rows, np.zeros((1, 1, 1, 1)),
+                      np.zeros((1, 1, 1), np.int64), np.zeros((1, 1), np.bool_), 1)
 
 
 class _Progress:
@@ -699,7 +726,7 @@ class _Progress:
 
 def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t, div_t,
                 sat, *, seed, paths, mid, partial, wall, on_funnel_exit, mu_clip,
-                brownian_substeps) -> xr.Dataset:
+                brownian_substeps, jacobian_every=1) -> xr.Dataset:
     N = sc.n_agents
     nmax = int(pk.orders.max())
     Mmax = max(a.n_actuators for a in sc.agents)
@@ -781,7 +808,7 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
             "horizon": float(sc.horizon), "noise_scale": float(sc.noise_scale),
             "record_every": float(times[1] - times[0]) if len(times) > 1 else float(sc.dt),
             "on_funnel_exit": on_funnel_exit, "mu_clip": float(mu_clip),
-            "brownian_substeps": int(brownian_substeps),
+            "brownian_substeps": int(brownian_substeps), "jacobian_every": int(jacobian_every),
             "performance": sc.performance.label, "settling_time": float(
                 sc.performance.settling_time or 0.0),
             "sigma_inf": float(sc.performance.sigma_inf), "hbar": float(sc.graph.hbar),
