@@ -144,7 +144,8 @@ def test_lu_factor_and_solve_match_numpy():
     rng = np.random.default_rng(1)
     for n in (1, 2, 8, 11):
         A = rng.normal(size=(n, n))
-        A[0, 0] = 0.0  # forces a pivot
+        if n > 1:
+            A[0, 0] = 0.0  # forces a pivot
         LU = A.copy()
         piv = np.zeros(n, np.int64)
         assert lu_factor_in_place(LU, piv)
