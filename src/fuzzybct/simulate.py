@@ -329,7 +329,7 @@ def _build_kernel(dynamics, leader_fn):
             if okstore[i]:
                 lu_solve_in_place(wstore[i, :L, :L], pstore[i, :L], incr[o:o + L])
 
-    @numba.njit(cache=False, parallel=True, error_model="numpy")
+    @numba.njit(cache=False, parallel=True, error_model="numpy", nogil=True)
     def run_chunk(S, alive, exit_t, div_t, sat_count, k0, nsteps, dt, dW, rec_stride,
                   rec_s, rec_z, rec_es, rec_u, rec_om, stats, C, bp, rho_all, nu_all, pk, pp,
                   lk, lp, noise_scale, mu_clip, method, ts_settle, rows, W, Wp, Wok,
@@ -628,6 +628,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     # chunk: a multiple of the record stride, about 32 MB of increments
     per_step = paths * max(R, 1) * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
+    # keep one chunk to about 2e6 agent-steps (~1 s) so Ctrl-C and progress respond
+    chunk = min(chunk, max(rec_stride, 2_000_000 // (paths * N) // rec_stride * rec_stride))
     if chunk_steps is not None:
         chunk = max(rec_stride, int(chunk_steps) // rec_stride * rec_stride)
     chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))

@@ -1,0 +1,444 @@
+"""Faults while running (issue "Hardening", item 3): Ctrl-C, kill -9, a full disk,
+an unwritable folder and ``--overwrite``.
+
+Decisions these tests pin down (see the docstring of fuzzybct.io):
+
+* Ctrl-C during ``fuzzybct run`` ends the run at the next chunk boundary; what
+  was simulated is written (``attrs["partial"] = 1``) and the exit status is 130.
+* A first Ctrl-C while a file is being written is held back until the file is
+  in place; a second one interrupts at once and the previous file stays.
+* A writer killed outright never leaves a file under the final name: the
+  previous file stays intact.  Its temporary ``.<name>.*.part`` file may stay
+  behind and is not removed by later writes (it could belong to another
+  process writing the same name at that moment).
+* A full disk, a missing permission or a read-only file system is one line,
+  ``output = '<file>': could not write the file (<reason>); nothing was written
+  under this name``, and the command line exits with status 2.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import fuzzybct
+import fuzzybct.io as fio
+import fuzzybct.simulate as simmod
+from fuzzybct.cli import main
+from fuzzybct.errors import ScenarioError
+from fuzzybct.io import load_result, save_dataset
+
+
+def _small(value: float, n: int = 2000) -> xr.Dataset:
+    rng = np.random.default_rng(int(value * 1000))
+    return xr.Dataset({"a": (("x",), rng.random(n) + value)},
+                      attrs={"fuzzybct_version": fuzzybct.__version__, "partial": 0})
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _one_line_error(rc: int, err: str) -> str:
+    assert rc == 2, err
+    lines = err.rstrip("\n").split("\n")
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in err, err
+    return lines[0]
+
+
+def _fake_simulate(*args, **kw):
+    """Stands in for simulate() in command-line tests that only exercise the writing."""
+    ds = _small(1.0)
+    ds["funnel_exit_time"] = (("path",), [np.nan])
+    ds["diverged_time"] = (("path",), [np.nan])
+    ds["max_abs_z_after_settling"] = (("path", "agent"), [[1e-3, 2e-3]])
+    ds.attrs.update({"dt": 1e-5, "method": "euler-maruyama", "wall_time_s": 0.1})
+    return ds
+
+
+def _run_cli(argv, capsys):
+    capsys.readouterr()
+    rc = main(list(argv))
+    return (rc, *capsys.readouterr())
+
+
+# --------------------------------------------------------------------------
+# Ctrl-C
+# --------------------------------------------------------------------------
+
+# `fuzzybct run` as the console script runs it (fuzzybct.cli.main), with a hook
+# that announces each chunk of the simulation on stderr, so that the test knows
+# when the first chunk is done without guessing the compilation time.
+_ANNOUNCING_CLI = textwrap.dedent("""
+    import sys
+    import fuzzybct.simulate as simmod
+    real, count = simmod.brownian_increments, [0]
+    def announcing(*args, **kw):
+        count[0] += 1
+        print(f"test-hook: chunk {count[0]}", file=sys.stderr, flush=True)
+        return real(*args, **kw)
+    simmod.brownian_increments = announcing
+    from fuzzybct.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def _default_sigint():
+    # a shell may start background jobs with SIGINT ignored; Python then never
+    # raises KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _wait_for(proc, text: str, limit_s: float) -> str:
+    """Read proc's stderr until a line contains `text` (or the process ends)."""
+    seen = []
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stderr, selectors.EVENT_READ)
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        if not sel.select(timeout=1.0):
+            if proc.poll() is not None:
+                break
+            continue
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen.append(line)
+        if text in line:
+            return "".join(seen)
+    proc.kill()
+    raise AssertionError(f"never saw {text!r}; stderr so far: {''.join(seen)[-2000:]}")
+
+
+def test_ctrl_c_during_run_writes_the_partial_result(tmp_path):
+    """vehicles, 1 path, 20 s at dt = 1e-5: two chunks of about 1e6 steps; Ctrl-C in
+    the second chunk keeps the first (about 10.5 s) and NaN after it."""
+    out = tmp_path / "r.nc"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _ANNOUNCING_CLI, "run", "vehicles", "--horizon", "20",
+         "--dt", "1e-5", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=_default_sigint, cwd=tmp_path)
+    try:
+        # the compilation (~20 s, more on a loaded machine) comes before chunk 1
+        _wait_for(proc, "test-hook: chunk 2", limit_s=400)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "PARTIAL (interrupted)" in stdout and f"wrote {out}" in stdout.replace("\n", "")
+    assert "Traceback" not in stderr
+    ds = load_result(out)
+    assert ds.attrs["partial"] == 1
+    y = ds.y.isel(path=0, agent=0).values
+    done = np.isfinite(y)
+    n = int(done.sum())
+    assert 0 < n < y.size
+    assert done[:n].all() and np.isnan(y[n:]).all()  # finite, then trailing NaN
+    assert 1.5 < float(ds.time[n - 1]) < 19.0
+    assert np.isfinite(ds.max_abs_z_after_settling.values).all()  # past T_s = 1.5 s
+
+
+def test_ctrl_c_while_writing_is_held_back_until_the_file_is_complete(tmp_path, monkeypatch):
+    out = tmp_path / "x.nc"
+    real = fio._write_bytes
+
+    def interrupted_write(tmp, data):
+        real(tmp, data[: len(data) // 2])
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C in the middle of the write
+        real(tmp, data)
+
+    monkeypatch.setattr(fio, "_write_bytes", interrupted_write)
+    ds = _small(2.0)
+    with pytest.raises(KeyboardInterrupt):
+        save_dataset(ds, out)
+    xr.testing.assert_identical(load_result(out), ds)  # written in full first
+    assert list(tmp_path.iterdir()) == [out]
+
+
+def test_a_second_ctrl_c_interrupts_the_write_and_keeps_the_old_file(tmp_path, monkeypatch):
+    out = tmp_path / "x.nc"
+    first = _small(1.0)
+    save_dataset(first, out)
+    before = _sha(out)
+    real = fio._write_bytes
+
+    def twice_interrupted(tmp, data):
+        real(tmp, data[: len(data) // 2])
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+        raise AssertionError("the second Ctrl-C did not interrupt")
+
+    monkeypatch.setattr(fio, "_write_bytes", twice_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        save_dataset(_small(2.0), out, overwrite=True)
+    assert _sha(out) == before
+    assert list(tmp_path.iterdir()) == [out]  # the temporary file is removed
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# --------------------------------------------------------------------------
+# kill -9 in the middle of a write
+# --------------------------------------------------------------------------
+
+_KILLED_WRITER = textwrap.dedent("""
+    import sys, time
+    import numpy as np, xarray as xr
+    import fuzzybct, fuzzybct.io as fio
+    real = fio._write_bytes
+    def half_then_hang(tmp, data):
+        real(tmp, data[: len(data) // 2])
+        print("half written", tmp, flush=True)
+        time.sleep(600)
+    fio._write_bytes = half_then_hang
+    rng = np.random.default_rng(1)
+    ds = xr.Dataset({"a": (("x",), rng.random(2_000_000))},
+                    attrs={"fuzzybct_version": fuzzybct.__version__})
+    fio.save_dataset(ds, sys.argv[1], overwrite=True)
+""")
+
+
+def test_sigkill_during_a_write_leaves_the_previous_file_intact(tmp_path):
+    out = tmp_path / "x.nc"
+    first = _small(1.0)
+    save_dataset(first, out)
+    before = _sha(out)
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("half written"), proc.stderr.read()
+        part = Path(line.split(" ", 2)[2].strip())
+        assert part.stat().st_size > 0
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert _sha(out) == before
+    xr.testing.assert_identical(load_result(out), first)
+    # the debris: the half-written temporary file, never under the final name
+    debris = sorted(p.name for p in tmp_path.iterdir() if p != out)
+    assert debris == [part.name] and part.name.startswith(".x.nc.") and part.name.endswith(
+        ".part")
+    with pytest.raises(ScenarioError, match="not a readable netCDF file"):
+        load_result(part)
+    # a later write replaces the file and leaves the debris alone (see the docstring)
+    second = _small(3.0)
+    save_dataset(second, out, overwrite=True)
+    xr.testing.assert_identical(load_result(out), second)
+    assert part.exists()
+
+
+# --------------------------------------------------------------------------
+# a full disk
+# --------------------------------------------------------------------------
+
+def _full_disk_after_half(monkeypatch):
+    real = fio._write_bytes
+
+    def full(tmp, data):
+        real(tmp, data[: len(data) // 2])
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(fio, "_write_bytes", full)
+
+
+def test_full_disk_is_one_clear_error_and_no_file(tmp_path, monkeypatch):
+    _full_disk_after_half(monkeypatch)
+    out = tmp_path / "x.nc"
+    with pytest.raises(ScenarioError) as info:
+        save_dataset(_small(1.0), out)
+    msg = str(info.value)
+    assert msg == (f"output = {str(out)!r}: could not write the file (No space left on "
+                   "device); nothing was written under this name")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_full_disk_keeps_the_previous_file(tmp_path, monkeypatch):
+    out = tmp_path / "x.nc"
+    save_dataset(_small(1.0), out)
+    before = _sha(out)
+    _full_disk_after_half(monkeypatch)
+    with pytest.raises(ScenarioError, match="No space left on device"):
+        save_dataset(_small(2.0), out, overwrite=True)
+    assert _sha(out) == before and list(tmp_path.iterdir()) == [out]
+
+
+def test_full_disk_on_the_command_line(tmp_path, monkeypatch, capsys):
+    _full_disk_after_half(monkeypatch)
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    out = tmp_path / "r.nc"
+    rc, _, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
+    line = _one_line_error(rc, err)
+    assert str(out) in line and "No space left on device" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_hdf5_error_text_is_reduced_to_its_reason():
+    exc = OSError("Can't close file (file write failed: time = Sun, filename = '/x/.a.nc.q.part',"
+                  " file descriptor = 3, errno = 28, error message = 'No space left on device',"
+                  " buf = 0x5, total write size = 2048)")
+    assert fio._reason(exc) == "No space left on device"
+
+
+@pytest.fixture
+def tiny_tmpfs():
+    """A 256 KiB tmpfs (root only): a real full disk."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    where = Path(tempfile.mkdtemp(prefix="fuzzybct-full-"))
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(where)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        where.rmdir()
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], check=False)
+        where.rmdir()
+
+
+def test_a_really_full_disk(tiny_tmpfs):
+    """1.6 MB of random numbers onto 256 KiB, in a child process: a broken HDF5 file
+    object once crashed the interpreter there (segmentation fault at exit)."""
+    script = textwrap.dedent("""
+        import sys, numpy as np, xarray as xr, fuzzybct
+        from fuzzybct.io import save_dataset
+        from fuzzybct.errors import ScenarioError
+        ds = xr.Dataset({"a": (("x",), np.random.default_rng(0).random(200_000))},
+                        attrs={"fuzzybct_version": fuzzybct.__version__})
+        try:
+            save_dataset(ds, sys.argv[1])
+        except ScenarioError as err:
+            print(err)
+    """)
+    out = tiny_tmpfs / "x.nc"
+    r = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+    assert r.stdout.strip() == (f"output = {str(out)!r}: could not write the file (No space "
+                                "left on device); nothing was written under this name")
+    assert list(tiny_tmpfs.iterdir()) == []
+
+
+# --------------------------------------------------------------------------
+# an unwritable folder
+# --------------------------------------------------------------------------
+
+@pytest.fixture
+def unwritable_folder(tmp_path):
+    """A folder this process may not write to: a read-only tmpfs for root (who may
+    write to any mode-0555 folder), a mode-0555 folder for anyone else."""
+    if os.geteuid() != 0:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        try:
+            yield ro
+        finally:
+            ro.chmod(0o755)
+        return
+    ro = Path(tempfile.mkdtemp(prefix="fuzzybct-ro-"))
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        ro.rmdir()
+        pytest.skip(f"cannot mount a read-only tmpfs here: {r.stderr.strip()}")
+    try:
+        yield ro
+    finally:
+        subprocess.run(["umount", str(ro)], check=False)
+        ro.rmdir()
+
+
+def test_unwritable_output_folder(unwritable_folder, monkeypatch, capsys):
+    """`run` refuses a folder it cannot write to before simulating anything."""
+    out = unwritable_folder / "x.nc"
+
+    def must_not_run(*a, **k):
+        raise AssertionError("simulated although the output would be refused")
+
+    monkeypatch.setattr(simmod, "simulate", must_not_run)
+    rc, _, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
+    assert _one_line_error(rc, err) == f"error: --out = {str(out)!r}: the folder is not writable"
+    with pytest.raises(ScenarioError, match="the folder is not writable"):
+        save_dataset(_small(1.0), out)
+    assert list(unwritable_folder.iterdir()) == []
+
+
+def test_permission_refused_at_the_write_is_one_clear_error(tmp_path, monkeypatch):
+    """A folder that looks writable (os.access) but refuses the file (ACLs, root on
+    an immutable folder): the temporary file cannot even be created."""
+    def refuse(*args, **kw):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+
+    monkeypatch.setattr(fio.tempfile, "mkstemp", refuse)
+    with pytest.raises(ScenarioError) as info:
+        save_dataset(_small(1.0), tmp_path / "x.nc")
+    assert str(info.value) == (f"output = {str(tmp_path / 'x.nc')!r}: could not write the "
+                               "file (Permission denied); nothing was written under this name")
+
+
+# --------------------------------------------------------------------------
+# --overwrite
+# --------------------------------------------------------------------------
+
+def test_an_existing_file_is_kept_without_overwrite(tmp_path):
+    out = tmp_path / "x.nc"
+    save_dataset(_small(1.0), out)
+    before = _sha(out)
+    with pytest.raises(ScenarioError, match="file exists; pass --overwrite"):
+        save_dataset(_small(2.0), out)
+    assert _sha(out) == before
+    second = _small(2.0)
+    save_dataset(second, out, overwrite=True)
+    xr.testing.assert_identical(load_result(out), second)
+    assert list(tmp_path.iterdir()) == [out]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+
+
+def test_overwrite_never_replaces_a_directory(tmp_path):
+    (tmp_path / "d.nc").mkdir()
+    with pytest.raises(ScenarioError, match="is a directory"):
+        save_dataset(_small(1.0), tmp_path / "d.nc", overwrite=True)
+
+
+def test_run_refuses_an_existing_file_before_simulating(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "r.nc"
+    save_dataset(_small(1.0), out)
+    before = _sha(out)
+
+    def must_not_run(*a, **k):
+        raise AssertionError("simulated although the output would be refused")
+
+    monkeypatch.setattr(simmod, "simulate", must_not_run)
+    rc, _, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
+    assert "file exists; pass --overwrite" in _one_line_error(rc, err)
+    assert _sha(out) == before
+    # with --overwrite the file is replaced
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    rc, stdout, err = _run_cli(["run", "vehicles", "--out", str(out), "--overwrite"], capsys)
+    assert rc == 0, err
+    xr.testing.assert_identical(load_result(out), _fake_simulate())
+    assert list(tmp_path.iterdir()) == [out]
