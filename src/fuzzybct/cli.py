@@ -229,8 +229,12 @@ def reproduce(
                                                 "otherwise include the saved tables."),
     overwrite: bool = typer.Option(False, help="Replace an earlier reproduction in OUT."),
 ):
-    """Run both examples of Section VI (paper's and comparison FTPF, R13 variants, noise
-    study); write results (netCDF), figures, report.md and report.html."""
+    """Reproduce Section VI: runs, figures, netCDF results, report.md and report.html.
+
+    Both examples under the paper's and the comparison FTPF (R2), the printed noise, the
+    R13 topology variants and a noise study; the plan (runs, paths, dt, estimated time)
+    is printed first.
+    """
     from fuzzybct.report import reproduce as _reproduce
 
     def log(line):

@@ -1,0 +1,943 @@
+"""``fuzzybct reproduce``: run Section VI, write the figures, result files and a report.
+
+:func:`reproduce` runs a :class:`Plan` (by default :func:`default_plan`): both
+examples of Section VI under the paper's FTPF (Lemma 4) and under the
+comparison FTPF (``ftpf="classic"``, an inference: ruling R2), the numerical
+example at the printed noise level, the R13 topology variants, and a short
+noise study.  Every run is saved as netCDF (``results/<run>.nc``) and drawn
+with :func:`fuzzybct.plotting.plot_all` (``figures/<run>/``).
+
+:func:`build_report` then writes ``report.md`` and ``report.html`` **from the
+saved files alone**: every number in the report is computed from the result
+files by :mod:`fuzzybct.analysis` (the test suite recomputes them).  The run
+settings (paths, dt, horizon, method, topology reconstruction, FTPF) are read
+from the files' attributes.
+
+Layout of the output folder::
+
+    results/<run>.nc          one per run of the plan (attrs: reproduce_*)
+    figures/<run>/*.png|pdf   plot_all of each run
+    noise/noise_scale<s>.nc   the noise study's runs, noise.md|csv|png|pdf
+    topologies_<ex>.md        the topology study, when run with --topologies
+    claims.csv                every cell of the claims tables (machine-readable)
+    report.md, report.html    the report (HTML: figures embedded as base64)
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import xarray as xr
+
+from fuzzybct import analysis as an
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["RunSpec", "NoisePlan", "Plan", "default_plan", "estimate_seconds", "plan_lines",
+           "reproduce", "build_report", "report_markdown", "render_html", "cell_markdown",
+           "load_runs", "claims_table", "split_row", "EXAMPLES"]
+
+EXAMPLES = ("numerical", "vehicles")
+THROUGHPUT = 1.0e6
+"""Kernel speed assumed by :func:`estimate_seconds` [agent-steps / s / thread]."""
+FIGURE_SECONDS = 20.0
+"""Assumed cost of plot_all for one run [s] (six figures, PNG 300 dpi + PDF)."""
+COMPILE_SECONDS = 30.0
+"""Assumed cost of compiling the kernel once [s]."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One simulation of the plan.
+
+    Attributes
+    ----------
+    id : str
+        File stem and column name in the report.
+    scenario : str
+        Built-in scenario.
+    example : {"numerical", "vehicles"}
+    role : {"paper", "comparison", "printed-noise", "variant"}
+    ftpf : {"improved", "classic"}
+    noise_scale : float or None
+        None: the scenario's (the printed noise, 1).
+    dt, horizon, record_every : float
+    paths, seed : int
+    method : str
+    note : str
+        Why the run is set up so; ``{dt}``, ``{horizon}``, ``{paths}``,
+        ``{noise_scale}``, ``{settling_time}`` are filled in from the result
+        file when the report is written (no number typed by hand).
+    figures : bool
+        Draw the run's figures.
+    """
+
+    id: str
+    scenario: str
+    example: str
+    role: str
+    ftpf: str = "improved"
+    noise_scale: float | None = None
+    dt: float = 1e-5
+    horizon: float = 20.0
+    paths: int = 4
+    record_every: float = 0.01
+    method: str = "euler-maruyama"
+    seed: int = 0
+    note: str = ""
+    figures: bool = True
+
+
+@dataclass(frozen=True)
+class NoisePlan:
+    """The noise study of the report (:mod:`fuzzybct.studies.noise`).
+
+    Attributes
+    ----------
+    scenario : str
+    scales : tuple of float
+    paths : int
+    dt, horizon, record_every : float
+    seed : int
+    """
+
+    scenario: str = "numerical"
+    scales: tuple = (0.01, 0.03, 0.1, 0.3, 1.0)
+    paths: int = 4
+    dt: float = 1e-6
+    horizon: float = 2.0
+    record_every: float = 0.01
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What :func:`reproduce` runs.
+
+    Attributes
+    ----------
+    runs : tuple of RunSpec
+    noise : NoisePlan or None
+    """
+
+    runs: tuple
+    noise: NoisePlan | None = field(default_factory=NoisePlan)
+
+
+_NOTE_NOISE = ("noise scaled by {noise_scale}: at the printed noise explicit EM paths leave "
+               "the funnel or diverge early (run numerical-printed-noise, noise study)")
+_NOTE_CLASSIC = ("comparison FTPF of refs [25]-[28] in its inferred form (R2), same paths "
+                 "and seed as the paper's FTPF run")
+
+
+def default_plan(paths: int = 4) -> Plan:
+    """The default reproduction (about 10 minutes on 2 cores).
+
+    Parameters
+    ----------
+    paths : int
+        Paths of every run (the stiff vehicle variants get ``max(1, paths // 4)``;
+        the noise study ``paths`` per scale).
+
+    Returns
+    -------
+    Plan
+        - ``numerical`` and ``numerical-classic``: 20 s, explicit EM at
+          dt = 1e-5, noise scale 0.01 (the largest of the noise study at which
+          dt = 1e-5 holds);
+        - ``numerical-printed-noise``: noise scale 1, dt = 1e-6, 1 s;
+        - ``vehicles`` and ``vehicles-classic``: 20 s, dt = 1e-5, printed noise;
+        - ``numerical-leader-only`` (20 s, dt = 1e-5, noise 0.01),
+          ``numerical-antagonistic`` (dt = 1e-6, 2 s: it leaves the funnel or
+          diverges well before), ``vehicles-cooperative`` and
+          ``vehicles-antagonistic`` (dt = 1e-7, 0.3 s: too stiff for larger
+          steps, ends before T_s);
+        - the noise study of ``numerical``: scales 0.01 .. 1, dt = 1e-6, 2 s.
+
+    Raises
+    ------
+    ScenarioError
+        If `paths` < 1.
+    """
+    if int(paths) != paths or paths < 1:
+        raise ScenarioError("must be an integer >= 1", field="--paths", value=paths)
+    P = int(paths)
+    stiff = max(1, P // 4)
+    runs = (
+        RunSpec("numerical", "numerical", "numerical", "paper", noise_scale=0.01, paths=P,
+                note=_NOTE_NOISE),
+        RunSpec("numerical-classic", "numerical", "numerical", "comparison", ftpf="classic",
+                noise_scale=0.01, paths=P, note=_NOTE_CLASSIC + "; " + _NOTE_NOISE),
+        RunSpec("numerical-printed-noise", "numerical", "numerical", "printed-noise",
+                noise_scale=1.0, dt=1e-6, horizon=1.0, paths=P,
+                note="the printed noise; dt = {dt} s because explicit EM at larger steps "
+                     "diverges sooner with noise; {horizon} s suffice: the paths stop early"),
+        RunSpec("numerical-leader-only", "numerical-leader-only", "numerical", "variant",
+                noise_scale=0.01, paths=P, note="R13 variant; " + _NOTE_NOISE),
+        RunSpec("numerical-antagonistic", "numerical-antagonistic", "numerical", "variant",
+                noise_scale=0.01, dt=1e-6, horizon=2.0, paths=P,
+                note="R13 variant; dt = {dt} s and {horizon} s: explicit EM at larger steps "
+                     "diverges before the loop shows its behaviour, and the paths stop well "
+                     "before the horizon; " + _NOTE_NOISE),
+        RunSpec("vehicles", "vehicles", "vehicles", "paper", paths=P),
+        RunSpec("vehicles-classic", "vehicles", "vehicles", "comparison", ftpf="classic",
+                paths=P, note=_NOTE_CLASSIC),
+        RunSpec("vehicles-cooperative", "vehicles-cooperative", "vehicles", "variant",
+                dt=1e-7, horizon=0.3, paths=stiff, record_every=0.001,
+                note="R13 variant, too stiff for explicit EM at larger steps (inputs of about "
+                     "1e6 in the first microseconds): dt = {dt} s, {paths} path(s), "
+                     "{horizon} s, which ends before T_s = {settling_time} s"),
+        RunSpec("vehicles-antagonistic", "vehicles-antagonistic", "vehicles", "variant",
+                dt=1e-7, horizon=0.3, paths=stiff, record_every=0.001,
+                note="R13 variant, too stiff for explicit EM at larger steps: dt = {dt} s, "
+                     "{paths} path(s), {horizon} s, which ends before T_s = "
+                     "{settling_time} s"),
+    )
+    return Plan(runs=runs, noise=NoisePlan(paths=P))
+
+
+def _n_agents(scenario: str) -> int:
+    from fuzzybct.config import load_scenario
+
+    return load_scenario(scenario).n_agents
+
+
+def estimate_seconds(plan: Plan, *, cores: int | None = None) -> dict[str, float]:
+    """A rough upper bound of the plan's wall time.
+
+    Parameters
+    ----------
+    plan : Plan
+    cores : int, optional
+        Default ``os.cpu_count()``.
+
+    Returns
+    -------
+    dict
+        run id (and ``"noise study"``, ``"compile"``) -> seconds, from
+        ``paths * horizon / dt * N`` agent-steps at :data:`THROUGHPUT` per
+        thread (paths run in parallel over the cores), plus
+        :data:`FIGURE_SECONDS` per plotted run.  Paths that stop early cost
+        less; a loaded machine costs more.
+    """
+    cores = int(cores or os.cpu_count() or 1)
+    out = {"compile": COMPILE_SECONDS}
+    for r in plan.runs:
+        steps = r.paths * r.horizon / r.dt * _n_agents(r.scenario)
+        out[r.id] = steps / (THROUGHPUT * min(cores, r.paths)) + (FIGURE_SECONDS if r.figures
+                                                                    else 0.0)
+    if plan.noise is not None:
+        n = plan.noise
+        steps = len(n.scales) * n.paths * n.horizon / n.dt * _n_agents(n.scenario)
+        out["noise study"] = steps / (THROUGHPUT * min(cores, n.paths)) + 5.0
+    return out
+
+
+def plan_lines(plan: Plan) -> list[str]:
+    """The plan as printable lines (runs, paths, dt, horizon, estimated time).
+
+    Parameters
+    ----------
+    plan : Plan
+
+    Returns
+    -------
+    list of str
+    """
+    est = estimate_seconds(plan)
+    lines = ["plan:"]
+    for r in plan.runs:
+        noise = "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
+        lines.append(f"  {r.id:26s} {r.scenario:24s} FTPF {r.ftpf:8s} noise {noise:7s} "
+                     f"{r.method} dt {r.dt:g} s, {r.horizon:g} s, {r.paths} path(s)"
+                     f"  ~{est[r.id]:.0f} s")
+    if plan.noise is not None:
+        n = plan.noise
+        lines.append(f"  noise study: {n.scenario}, scales {', '.join(f'{s:g}' for s in n.scales)}"
+                     f", dt {n.dt:g} s, {n.horizon:g} s, {n.paths} path(s) per scale"
+                     f"  ~{est['noise study']:.0f} s")
+    total = sum(est.values())
+    lines.append(f"estimated total: about {total / 60:.1f} min (an upper bound for the "
+                 "simulations; paths that leave the funnel stop early; load slows it down)")
+    return lines
+
+
+# ---------------------------------------------------------------------------
+# running the plan
+# ---------------------------------------------------------------------------
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise ScenarioError("is a file, expected a folder", field="--out", value=str(out))
+    if out.is_dir() and not overwrite:
+        for name in ("report.md", "report.html", "results"):
+            if (out / name).exists():
+                raise ScenarioError("already holds a reproduction (use --overwrite)",
+                                    field="--out", value=str(out))
+
+
+def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool = False,
+              overwrite: bool = False, log: Callable[[str], None] | None = None,
+              progress: bool | None = None) -> dict[str, Path]:
+    """Run the plan, save every result and figure, and write the report.
+
+    Parameters
+    ----------
+    out : path
+        Output folder (created).
+    plan : Plan, optional
+        Default :func:`default_plan` with `paths`.
+    paths : int
+        Paths per run of the default plan.
+    topologies : bool
+        Also run the topology studies (:mod:`fuzzybct.studies.topologies`,
+        several minutes each) into `out`; otherwise the report includes the
+        saved tables ``docs/results/topologies_<example>.md`` if present.
+    overwrite : bool
+        Replace an earlier reproduction in `out`.
+    log : callable, optional
+        Called with each progress line (default: nothing is printed).
+    progress : bool, optional
+        Progress bars of the simulations.
+
+    Returns
+    -------
+    dict
+        ``"report.md"``, ``"report.html"``, ``"claims.csv"`` -> path.
+
+    Raises
+    ------
+    ScenarioError
+        For a bad output folder or plan.
+    """
+    from fuzzybct.io import save_dataset
+    from fuzzybct.plotting import plot_all
+    from fuzzybct.simulate import simulate
+
+    say = log or (lambda line: None)
+    plan = plan or default_plan(paths)
+    out = Path(out)
+    _check_out(out, overwrite)
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for line in plan_lines(plan):
+        say(line)
+    n_steps = len(plan.runs) + (plan.noise is not None) + 2 * bool(topologies)
+    for k, r in enumerate(plan.runs):
+        noise = "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
+        say(f"[{k + 1}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise {noise}, "
+            f"dt {r.dt:g} s, {r.horizon:g} s, {r.paths} path(s)")
+        ds = simulate(r.scenario, paths=r.paths, seed=r.seed, dt=r.dt, horizon=r.horizon,
+                      noise_scale=r.noise_scale, method=r.method, record_every=r.record_every,
+                      ftpf=r.ftpf, progress=progress)
+        ds.attrs.update({"reproduce_run": r.id, "reproduce_role": r.role,
+                         "reproduce_example": r.example, "reproduce_ftpf": r.ftpf,
+                         "reproduce_note": r.note, "reproduce_order": k})
+        save_dataset(ds, out / "results" / f"{r.id}.nc", overwrite=overwrite)
+        fe = an.funnel_exit_probability(ds)
+        say(f"    simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
+            f"{fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}")
+        if r.figures:
+            t1 = time.perf_counter()
+            plot_all(ds, out / "figures" / r.id)
+            say(f"    figures in {time.perf_counter() - t1:.1f} s")
+    if plan.noise is not None:
+        from fuzzybct.studies.noise import noise_study, write_noise
+
+        n = plan.noise
+        say(f"[{len(plan.runs) + 1}/{n_steps}] noise study of {n.scenario}")
+        res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt, horizon=n.horizon,
+                          seed=n.seed, record_every=n.record_every, progress=progress,
+                          log=lambda line: say("    " + line))
+        write_noise(res, out / "noise", overwrite=overwrite)
+    if topologies:
+        from fuzzybct.studies.topologies import topology_study, write_topologies
+
+        for j, ex in enumerate(EXAMPLES):
+            say(f"[{len(plan.runs) + 2 + j}/{n_steps}] topology study of {ex}")
+            res, meta = topology_study(ex, workers=2, log=lambda line: say("    " + line))
+            write_topologies(res, meta, out, overwrite=overwrite)
+    files = build_report(out)
+    say(f"total wall time {time.perf_counter() - t0:.0f} s")
+    for f in files.values():
+        say(f"wrote {f}")
+    return files
+
+
+# ---------------------------------------------------------------------------
+# the report, from the files
+# ---------------------------------------------------------------------------
+
+def load_runs(out) -> list[xr.Dataset]:
+    """The results of a reproduction, in plan order.
+
+    Parameters
+    ----------
+    out : path
+        The reproduction's folder (``results/*.nc``).
+
+    Returns
+    -------
+    list of xarray.Dataset
+
+    Raises
+    ------
+    ScenarioError
+        If there is no result file.
+    """
+    from fuzzybct.io import load_result
+
+    files = sorted(Path(out, "results").glob("*.nc"))
+    if not files:
+        raise ScenarioError("no result files (results/*.nc)", field="--out", value=str(out))
+    runs = [load_result(f) for f in files]
+    return sorted(runs, key=lambda ds: int(ds.attrs.get("reproduce_order", 0)))
+
+
+def _rid(ds: xr.Dataset) -> str:
+    return str(ds.attrs.get("reproduce_run", ds.attrs.get("scenario", "?")))
+
+
+def _ex(ds: xr.Dataset) -> str:
+    ex = ds.attrs.get("reproduce_example")
+    if ex:
+        return str(ex)
+    name = str(ds.attrs.get("scenario", ""))
+    return "vehicles" if name.startswith("vehicles") else "numerical"
+
+
+def _note(ds: xr.Dataset) -> str:
+    note = str(ds.attrs.get("reproduce_note", ""))
+    vals = {"dt": an.fmt(ds.attrs["dt"]), "horizon": an.fmt(ds.attrs["horizon"]),
+            "paths": str(int(ds.sizes["path"])), "noise_scale": an.fmt(ds.attrs["noise_scale"]),
+            "settling_time": an.fmt(ds.attrs.get("settling_time", float("nan")))}
+    try:
+        return note.format(**vals)
+    except (KeyError, IndexError, ValueError):
+        return note
+
+
+def _esc(text: str) -> str:
+    """Escape the pipes of a markdown table cell (an escaped pipe stays escaped)."""
+    return re.sub(r"(?<!\\)\|", r"\\|", str(text)).replace("\n", " ")
+
+
+def split_row(line: str) -> list[str]:
+    """Split a markdown table row into its cells (escaped pipes do not split).
+
+    Parameters
+    ----------
+    line : str
+
+    Returns
+    -------
+    list of str
+    """
+    s = line.strip()
+    if s.startswith("|"):
+        s = s[1:]
+    if s.endswith("|") and not s.endswith("\\|"):
+        s = s[:-1]
+    return [c.strip() for c in re.split(r"(?<!\\)\|", s)]
+
+
+def cell_markdown(cell: an.Cell) -> str:
+    """How a claim cell is printed in the report: ``text — **verdict**``.
+
+    Parameters
+    ----------
+    cell : fuzzybct.analysis.Cell
+
+    Returns
+    -------
+    str
+    """
+    return _esc(f"{cell.text} — **{cell.verdict}**")
+
+
+def _run_header(ds: xr.Dataset) -> str:
+    noise = an.fmt(ds.attrs["noise_scale"])
+    return _esc(f"`{_rid(ds)}` — topology: {ds.attrs.get('reconstruction') or 'not recorded'}; "
+                f"FTPF: {ds.attrs.get('performance', '?')}; noise scale {noise}; "
+                f"{ds.attrs.get('method', '?')}, dt = {an.fmt(ds.attrs['dt'])} s; "
+                f"{int(ds.sizes['path'])} path(s); horizon {an.fmt(ds.attrs['horizon'])} s")
+
+
+def _row_title(cid: str) -> str:
+    group, _, sub = cid.partition(".")
+    if group == "C1" and sub == "sup":
+        return "C1 read literally: max_i sup_(t>=T_s) E abs(z_i1(t))"
+    if group == "C1":
+        return f"C1, agent {sub}: E max_(t>=T_s) abs(z_{sub}1)"
+    if group == "C5":
+        return f"C5, fault window from {sub} s: E max_(t in window) max_i abs(z_i1)"
+    if group == "C6":
+        return "C6, " + an.TRANSIENT_NAMES[sub]
+    if group == "C7":
+        return f"C7: {an.SIGNALS[sub]}"
+    if group == "C8":
+        return f"C8, step j = {sub}: late max abs(eta_ij)"
+    return f"{group}: {an.CLAIMS[group]['title']}"
+
+
+def _quote(cid: str, example: str) -> str:
+    group = cid.split(".")[0]
+    q = an.CLAIMS[group]["quote"]
+    return q[example] if q else ""
+
+
+def claims_table(runs: list[xr.Dataset], example: str) -> tuple[list[str], list[list[str]],
+                                                                   dict]:
+    """The claims table of one example: header, rows, and the cells behind them.
+
+    Parameters
+    ----------
+    runs : list of xarray.Dataset
+        All results of the reproduction (those of other examples are skipped).
+    example : {"numerical", "vehicles"}
+
+    Returns
+    -------
+    header : list of str
+        ``claim``, ``paper's words``, ``measured``, ``bound``, one column per
+        run (its id, topology, FTPF, noise, dt, paths), ``overall verdict``.
+    rows : list of list of str
+        One row per claim (sub-claims per agent, window, signal, step).
+    cells : dict
+        run id -> list of :class:`fuzzybct.analysis.Cell`.
+    """
+    sel = [ds for ds in runs if _ex(ds) == example]
+    cells = {_rid(ds): an.claim_cells(ds, _rid(ds)) for ds in sel}
+    order: list[str] = []
+    for ds in sel:
+        for c in cells[_rid(ds)]:
+            if c.claim not in order:
+                order.append(c.claim)
+    comp = _comparisons(sel)
+    header = ["claim", "paper's words", "measured", "bound"] + [_run_header(ds) for ds in sel] \
+        + ["overall verdict"]
+    paper = next((ds for ds in sel if ds.attrs.get("reproduce_role") == "paper"), sel[0])
+    sinf = an.fmt(paper.attrs.get("sigma_inf", float("nan")))
+    rows = []
+    seen_groups = set()
+    for cid in order:
+        group = cid.split(".")[0]
+        quote = _quote(cid, example) if group not in seen_groups else "(as above)"
+        seen_groups.add(group)
+        spec = an.CLAIMS.get(cid, an.CLAIMS[group])
+        bound = spec["bound"]
+        if bound == "sigma_inf":
+            bound = f"sigma_inf = {sinf}"
+        measured = spec["measured"]
+        if group == "C6":
+            measured = an.TRANSIENT_MEASURED[cid.split(".", 1)[1]]
+        row = [_esc(f"**{cid}** {_row_title(cid)}"), _esc(quote), _esc(measured), _esc(bound)]
+        verdicts = {}
+        for ds in sel:
+            rid = _rid(ds)
+            c = next((c for c in cells[rid] if c.claim == cid), None)
+            if c is None:
+                row.append("n/a")
+                continue
+            row.append(cell_markdown(c))
+            verdicts[rid] = c.verdict
+        if group == "C6":
+            key = cid.split(".", 1)[1]
+            ov = "; ".join(f"{a} vs {b}: {r['verdict']}" for (a, b), rr in comp.items()
+                           for r in rr if r["metric"] == key) or "n/a (no comparison run)"
+        else:
+            ov = an.overall_verdict(verdicts)
+        row.append(_esc(ov))
+        rows.append(row)
+    return header, rows, cells
+
+
+def _comparisons(sel: list[xr.Dataset]) -> dict:
+    """(paper run, comparison run) -> compare_transient rows, for runs of one example."""
+    paper = [ds for ds in sel if ds.attrs.get("reproduce_role") == "paper"]
+    comp = [ds for ds in sel if ds.attrs.get("reproduce_role") == "comparison"]
+    out = {}
+    for a in paper:
+        for b in comp:
+            if a.attrs.get("scenario") == b.attrs.get("scenario"):
+                out[(_rid(a), _rid(b))] = an.compare_transient(a, b)
+    return out
+
+
+_RANK = {"fails": 3, "undecided": 2, "holds": 1, "n/a": 0, "see": 0}
+
+
+def _group_verdicts(cells: dict) -> dict[str, dict[str, str]]:
+    """claim group -> run -> the worst verdict keyword over the group's rows."""
+    out: dict[str, dict[str, str]] = {}
+    for rid, cs in cells.items():
+        for c in cs:
+            g = c.claim.split(".")[0]
+            k = an.verdict_keyword(c.verdict)
+            cur = out.setdefault(g, {}).get(rid)
+            if cur is None or _RANK.get(k, 0) > _RANK.get(cur, 0):
+                out[g][rid] = k
+    return out
+
+
+def _summary_table(runs: list[xr.Dataset]) -> list[str]:
+    """One row per claim group, one column per example: the overall verdicts."""
+    exs = [ex for ex in EXAMPLES if any(_ex(ds) == ex for ds in runs)]
+    per_ex = {}
+    for ex in exs:
+        sel = [ds for ds in runs if _ex(ds) == ex]
+        cells = {_rid(ds): an.claim_cells(ds, _rid(ds)) for ds in sel}
+        gv = _group_verdicts(cells)
+        comp = _comparisons(sel)
+        per_ex[ex] = (gv, comp)
+    rows = []
+    for g, spec in an.CLAIMS.items():
+        if "." in g:
+            continue
+        row = [_esc(f"**{g}** {spec['title']}")]
+        for ex in exs:
+            gv, comp = per_ex[ex]
+            if g == "C6":
+                parts = []
+                for (a, b), rr in comp.items():
+                    parts.append(f"{a} vs {b}: " + ", ".join(
+                        f"{r['metric']} {an.verdict_keyword(r['verdict'])}" for r in rr))
+                row.append(_esc("; ".join(parts) or "n/a"))
+            else:
+                row.append(_esc(an.overall_verdict(gv.get(g, {}))))
+        rows.append(row)
+    return _md_table(["claim"] + [f"{ex} example" for ex in exs], rows)
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return lines
+
+
+def _find_topologies(out: Path, example: str) -> tuple[Path | None, str]:
+    p = out / f"topologies_{example}.md"
+    if p.is_file():
+        return p, "computed by this reproduction (--topologies)"
+    repo = Path(__file__).resolve().parents[2] / "docs" / "results" / f"topologies_{example}.md"
+    if repo.is_file():
+        return repo, ("the saved table docs/results/topologies_" + example + ".md of "
+                      f"`fuzzybct study topologies {example}` (not recomputed by this run; "
+                      "use --topologies)")
+    return None, ""
+
+
+def _demote(md: str, levels: int = 2) -> str:
+    return "\n".join(("#" * levels + line) if line.startswith("#") else line
+                     for line in md.splitlines())
+
+
+def report_markdown(out) -> str:
+    """The report as markdown, computed from the files in `out`.
+
+    Parameters
+    ----------
+    out : path
+        A reproduction folder (``results/*.nc``, optional ``noise/*.nc``,
+        figures, topology tables).
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ScenarioError
+        If there is no result file.
+    """
+    from fuzzybct import __version__
+
+    out = Path(out)
+    runs = load_runs(out)
+    L: list[str] = []
+    L += ["# Reproduction of Section VI of the paper", "",
+          f"Written by `fuzzybct reproduce` (fuzzybct {__version__}). Every number below is "
+          "computed from the result files in `results/` and `noise/` by `fuzzybct.analysis`; "
+          "the run settings are read from the files' attributes.", ""]
+    # --- runs
+    L += ["## Runs", "",
+          "Each run below is one netCDF file in `results/`; its figures are in "
+          "`figures/<run>/`. Topologies are reconstructions (Figs. 1 and 9 of the paper are "
+          "missing; ruling R13); the comparison FTPF is an inferred form (R2).", ""]
+    head = ["run", "scenario", "topology (R13 reconstruction)", "FTPF", "noise scale",
+            "method", "dt [s]", "horizon [s]", "paths", "record every [s]", "seed",
+            "wall [s]", "left the funnel", "diverged", "note"]
+    rows = []
+    total = 0.0
+    for ds in runs:
+        fe = an.funnel_exit_probability(ds)
+        total += float(ds.attrs.get("wall_time_s", 0.0))
+        rows.append([_esc(x) for x in (
+            f"`{_rid(ds)}`", ds.attrs.get("scenario", ""), ds.attrs.get("reconstruction", ""),
+            ds.attrs.get("performance", ""), an.fmt(ds.attrs["noise_scale"]),
+            ds.attrs.get("method", ""), an.fmt(ds.attrs["dt"]), an.fmt(ds.attrs["horizon"]),
+            str(int(ds.sizes["path"])), an.fmt(ds.attrs.get("record_every", float("nan"))),
+            str(ds.attrs.get("seed", "")), f"{float(ds.attrs.get('wall_time_s', 0)):.1f}",
+            f"{fe['exited']}/{fe['n']}", f"{fe['diverged']}/{fe['n']}", _note(ds))])
+    L += _md_table(head, rows)
+    L += ["", f"Simulation wall time of these runs (kernel only): {total:.0f} s.", ""]
+    # --- claims
+    L += ["## Claims", "",
+          "One row per claim of the paper, quoted; one column per run, with the run's "
+          "topology reconstruction, FTPF, noise, step and path count in its header. Each cell: "
+          "the measured value, mean over the paths with its 95 % confidence interval "
+          "(Student t; one path: no interval), then the verdict.", "",
+          "Verdicts: **holds** = the interval lies below the bound and no path left the "
+          "funnel or diverged; **fails** = it lies above, or paths stopped (leaving the funnel "
+          "violates every claim after it); **undecided** = the interval contains the bound; "
+          "**n/a** = the run's horizon does not reach the claim (e.g. it ends before T_s or "
+          "before the first fault). C8 holds when the late size of eta_ij is below "
+          f"{an.fmt(an.ETA_DECAY_RATIO)} of its peak on [0, T_s). The overall verdict names "
+          "the runs for which a claim holds and those for which it fails.", ""]
+    L += ["### Summary", "",
+          "Per claim and example, over all runs of the example (a run counts as failing a "
+          "claim when any of the claim's rows fails for it); details in the tables below.", ""]
+    L += _summary_table(runs) + [""]
+    all_cells = []
+    for ex in EXAMPLES:
+        if not any(_ex(ds) == ex for ds in runs):
+            continue
+        header, rows, cells = claims_table(runs, ex)
+        for v in cells.values():
+            all_cells += v
+        title = "numerical example (Figs. 2-8)" if ex == "numerical" else \
+            "practical example: vehicles (Figs. 10-16)"
+        L += [f"### Claims: {title}", ""]
+        L += _md_table(header, rows)
+        L += [""]
+    # --- C6 comparison
+    L += ["## C6: the paper's FTPF against the comparison FTPF", "",
+          "The comparison FTPF of refs. [25]-[28] is not printed in the paper; it is inferred "
+          "as the same form with the rate fixed to 1 (ruling R2). Both runs of a pair share "
+          "seed, paths and step, hence their Brownian paths; the difference is taken path by "
+          "path. Smaller is better for every metric; **holds** = the interval of the "
+          "difference (paper - comparison) lies below 0.", ""]
+    for ex in EXAMPLES:
+        sel = [ds for ds in runs if _ex(ds) == ex]
+        for (a, b), rr in _comparisons(sel).items():
+            da = next(ds for ds in sel if _rid(ds) == a)
+            db = next(ds for ds in sel if _rid(ds) == b)
+            L += [f"`{a}` (FTPF: {da.attrs.get('performance')}) against `{b}` (FTPF: "
+                  f"{db.attrs.get('performance')}); topology: {da.attrs.get('reconstruction')}.",
+                  ""]
+            head = ["metric", f"`{a}`", f"`{b}`", "difference", "verdict"]
+            body = [[_esc(r["name"]), r["paper"].text(), r["comparison"].text(),
+                     r["difference"].text() + (" (paired)" if r["paired"] else " (Welch)"),
+                     _esc(r["verdict"])] for r in rr]
+            L += _md_table(head, body) + [""]
+    # --- noise
+    noise_files = sorted(Path(out, "noise").glob("*.nc"))
+    L += ["## Noise study", ""]
+    if noise_files:
+        from fuzzybct.io import load_result
+        from fuzzybct.studies.noise import noise_markdown, noise_rows, noise_summary
+
+        nds = [load_result(f) for f in noise_files]
+        nrows = noise_rows(nds)
+        d0 = nds[0]
+        L += ["The paper's guarantee is stochastic: SGUUB *in probability* and the funnel "
+              "kept with probability (Theorem 1). This table measures that probability at "
+              "several noise scales (1 = the printed noise), and keeps funnel exit apart "
+              "from divergence of the state: explicit EM's stability limit shrinks as the "
+              "noise grows, so a flagged row may have been ended by the integrator.", ""]
+        L += [noise_markdown(nrows, scenario=str(d0.attrs.get("scenario")),
+                             reconstruction=str(d0.attrs.get("reconstruction"))).rstrip(), ""]
+        L += ["What it shows: " + noise_summary(nrows, float(d0.attrs.get("sigma_inf"))), ""]
+        if (out / "noise" / "noise.png").is_file():
+            L += ["![Noise study: probability of leaving the funnel or diverging, and "
+                  "E max abs(z) after T_s, against the noise scale](noise/noise.png)", ""]
+    else:
+        L += ["Not run in this reproduction (`fuzzybct study noise numerical`).", ""]
+    # --- topologies
+    L += ["## Topology study (R13)", ""]
+    for ex in EXAMPLES:
+        p, where = _find_topologies(out, ex)
+        if p is None:
+            L += [f"`{ex}`: not available (run `fuzzybct study topologies {ex}` or "
+                  "`fuzzybct reproduce --topologies`).", ""]
+            continue
+        L += [f"From {where}.", "", _demote(p.read_text(encoding="utf-8")).strip(), ""]
+    # --- figures
+    L += ["## Figures", ""]
+    for ds in runs:
+        fdir = out / "figures" / _rid(ds)
+        pngs = sorted(fdir.glob("*.png"), key=_fig_order)
+        if not pngs:
+            continue
+        L += [f"### `{_rid(ds)}`", "",
+              f"Topology: {ds.attrs.get('reconstruction')}; FTPF: "
+              f"{ds.attrs.get('performance')}; noise scale {an.fmt(ds.attrs['noise_scale'])}; "
+              f"dt = {an.fmt(ds.attrs['dt'])} s; {int(ds.sizes['path'])} path(s).", ""]
+        for png in pngs:
+            rel = png.relative_to(out).as_posix()
+            L += [f"![{_rid(ds)}: {png.stem.replace('_', ' ')}]({rel})", ""]
+    _write_claims_csv(out, all_cells)
+    return "\n".join(L).rstrip() + "\n"
+
+
+def _fig_order(p: Path):
+    order = {"outputs": 0, "errors": 1, "errors_comparison": 1}
+    return (order.get(p.stem, 2), p.stem)
+
+
+def _write_claims_csv(out: Path, cells: list) -> Path:
+    p = out / "claims.csv"
+    with open(p, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["claim", "run", "value", "text", "verdict"])
+        for c in cells:
+            w.writerow([c.claim, c.run, repr(float(c.value)), c.text, c.verdict])
+    return p
+
+
+def build_report(out) -> dict[str, Path]:
+    """Write ``report.md``, ``report.html`` and ``claims.csv`` from the files in `out`.
+
+    Parameters
+    ----------
+    out : path
+        A reproduction folder.
+
+    Returns
+    -------
+    dict
+        ``"report.md"``, ``"report.html"``, ``"claims.csv"`` -> path.
+
+    Raises
+    ------
+    ScenarioError
+        If there is no result file.
+    """
+    out = Path(out)
+    md = report_markdown(out)
+    pm = out / "report.md"
+    pm.write_text(md, encoding="utf-8")
+    ph = out / "report.html"
+    ph.write_text(render_html(md, out, title="fuzzybct: reproduction of Section VI"),
+                  encoding="utf-8")
+    return {"report.md": pm, "report.html": ph, "claims.csv": out / "claims.csv"}
+
+
+# ---------------------------------------------------------------------------
+# a small markdown -> HTML renderer (the subset the report uses)
+# ---------------------------------------------------------------------------
+
+_CSS = """body{font-family:sans-serif;max-width:1400px;margin:2em auto;padding:0 1em;
+line-height:1.4;font-size:14px}table{border-collapse:collapse;margin:1em 0;font-size:12px}
+td,th{border:1px solid #bbb;padding:3px 6px;vertical-align:top}th{background:#eee}
+img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}code{background:#f3f3f3;
+padding:0 2px}"""
+
+
+def _inline(text: str) -> str:
+    """Inline markdown: escaped pipes, `code`, **bold**, *italic*; everything else escaped."""
+    text = text.replace("\\|", "|")
+    parts = re.split(r"(`[^`]*`)", text)
+    out = []
+    for part in parts:
+        if part.startswith("`") and part.endswith("`") and len(part) >= 2:
+            out.append(f"<code>{html.escape(part[1:-1])}</code>")
+            continue
+        s = html.escape(part)
+        s = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", s)
+        s = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", s)
+        out.append(s)
+    return "".join(out)
+
+
+def _image(alt: str, src: str, base: Path) -> str:
+    p = (base / src)
+    if p.is_file():
+        data = base64.b64encode(p.read_bytes()).decode("ascii")
+        mime = "image/png" if p.suffix.lower() == ".png" else "image/" + p.suffix.lower()[1:]
+        return (f'<figure><img alt="{html.escape(alt)}" src="data:{mime};base64,{data}">'
+                f"<figcaption>{html.escape(alt)}</figcaption></figure>")
+    return f"<p><em>missing figure: {html.escape(src)}</em></p>"
+
+
+def render_html(md: str, base, *, title: str = "report") -> str:
+    """Render the markdown subset of the report as one self-contained HTML page.
+
+    Supported: ATX headings (``#`` .. ``######``), paragraphs, pipe tables
+    (with escaped pipes ``\\|`` inside cells), ``- `` lists, images on a line
+    of their own (``![alt](file)``, embedded as base64 data URIs), inline
+    code, bold and italic.  Everything else is HTML-escaped text.
+
+    Parameters
+    ----------
+    md : str
+    base : path
+        Folder that image paths are relative to.
+    title : str
+        The page title.
+
+    Returns
+    -------
+    str
+    """
+    base = Path(base)
+    lines = md.splitlines()
+    body: list[str] = []
+    para: list[str] = []
+    i = 0
+
+    def flush():
+        if para:
+            body.append("<p>" + _inline(" ".join(para)) + "</p>")
+            para.clear()
+
+    while i < len(lines):
+        line = lines[i]
+        s = line.strip()
+        m = re.match(r"^(#{1,6})\s+(.*)$", s)
+        img = re.match(r"^!\[([^\]]*)\]\(([^)]+)\)$", s)
+        if not s:
+            flush()
+        elif m:
+            flush()
+            k = len(m.group(1))
+            body.append(f"<h{k}>{_inline(m.group(2))}</h{k}>")
+        elif img:
+            flush()
+            body.append(_image(img.group(1), img.group(2), base))
+        elif s.startswith("|") and i + 1 < len(lines) and re.match(
+                r"^\|(\s*:?-+:?\s*\|)+\s*$", lines[i + 1].strip()):
+            flush()
+            head = split_row(s)
+            rows = []
+            i += 2
+            while i < len(lines) and lines[i].strip().startswith("|"):
+                rows.append(split_row(lines[i]))
+                i += 1
+            body.append("<table><thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head)
+                        + "</tr></thead><tbody>" + "".join(
+                            "<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>"
+                            for r in rows) + "</tbody></table>")
+            continue
+        elif s.startswith("- "):
+            flush()
+            items = []
+            while i < len(lines) and lines[i].strip().startswith("- "):
+                items.append(f"<li>{_inline(lines[i].strip()[2:])}</li>")
+                i += 1
+            body.append("<ul>" + "".join(items) + "</ul>")
+            continue
+        else:
+            para.append(s)
+        i += 1
+    flush()
+    return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
+            + "\n".join(body) + "\n</body></html>\n")

@@ -1,0 +1,458 @@
+"""Noise level against the funnel: where the paper's "with probability" meets the simulation.
+
+Theorem 1 promises that all signals are SGUUB *in probability* and that the
+consensus errors stay in the funnel ``|z_i1| < sigma(t)`` (objective (b),
+Remark 2).  :func:`noise_study` scales every diffusion term of a scenario by a
+factor ``s`` (``noise_scale``; ``s = 1`` is the printed noise), simulates
+``paths`` sample paths per scale and measures, per scale:
+
+``p_exit``
+    share of paths that left the funnel (``|z_i1| >= sigma``; the path stops),
+    with a Wilson 95 % interval;
+``p_div``
+    share of paths whose state diverged (non-finite or above
+    :data:`fuzzybct.simulate.DIVERGENCE_LIMIT`), kept apart from ``p_exit``:
+    explicit Euler-Maruyama's stability limit shrinks as the noise grows
+    (DESIGN.md section 3), so a divergence may be a numerical instability of
+    the integrator rather than a property of the loop; such rows are flagged;
+``zmax``
+    ``E max_{t >= T_s} max_i |z_i1|`` over the paths that ran to the end
+    (the kernel's running maximum over every step), Student-t 95 % interval.
+
+Every row records its ``dt`` and method.  All scales use the same seed, so the
+scales share their Brownian paths (the increments are scaled, not redrawn).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import xarray as xr
+
+from fuzzybct.analysis import (Estimate, fmt, funnel_exit_probability, mean_ci, path_status,
+                               wilson_interval)
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["NoiseRow", "noise_study", "noise_rows", "noise_row", "noise_markdown",
+           "noise_figure", "noise_summary", "write_noise", "parse_scales",
+           "DEFAULT_SCALES"]
+
+DEFAULT_SCALES = (0.01, 0.03, 0.1, 0.3, 1.0)
+
+
+@dataclass(frozen=True)
+class NoiseRow:
+    """One noise scale of the study.
+
+    Attributes
+    ----------
+    scale : float
+        ``noise_scale`` (1 = the paper's printed noise).
+    dt : float
+    method : str
+    paths : int
+    horizon : float
+    exited, diverged : int
+        Paths that left the funnel / diverged.
+    p_exit, p_div : tuple of float
+        ``(p, lo, hi)``, Wilson 95 %.
+    median_stop : float
+        Median time at which the stopped paths stopped (NaN if none).
+    zmax : Estimate
+        ``E max_{t >= T_s} max_i |z_i1|`` over the paths that ran to the end.
+    flag : str
+        Empty, or why the row needs care (divergence ended paths).
+    """
+
+    scale: float
+    dt: float
+    method: str
+    paths: int
+    horizon: float
+    exited: int
+    diverged: int
+    p_exit: tuple
+    p_div: tuple
+    median_stop: float
+    zmax: Estimate
+    flag: str
+
+
+def parse_scales(text: str) -> list[float]:
+    """Parse ``"0.01,0.03,0.1"`` into a list of positive floats.
+
+    Parameters
+    ----------
+    text : str
+
+    Returns
+    -------
+    list of float
+
+    Raises
+    ------
+    ScenarioError
+        ``field="--scales"`` for an empty list or a value that is not a
+        finite number >= 0.
+    """
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            v = float(part)
+        except ValueError:
+            raise ScenarioError("must be a comma-separated list of numbers", field="--scales",
+                                value=text) from None
+        if not (math.isfinite(v) and v >= 0):
+            raise ScenarioError("every scale must be a finite number >= 0", field="--scales",
+                                value=part)
+        out.append(v)
+    if not out:
+        raise ScenarioError("needs at least one scale", field="--scales", value=text)
+    return out
+
+
+def noise_row(ds: xr.Dataset) -> NoiseRow:
+    """Summarise one result of the study (one noise scale).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulate.simulate`.
+
+    Returns
+    -------
+    NoiseRow
+    """
+    fe = funnel_exit_probability(ds)
+    st = path_status(ds)
+    zm = np.asarray(ds.max_abs_z_after_settling.transpose("path", "agent").values, float)
+    zm = zm[st["alive"]]
+    with np.errstate(invalid="ignore"):
+        per = np.array([np.nanmax(r) if np.isfinite(r).any() else np.nan for r in zm])
+    flag = ""
+    if fe["diverged"]:
+        flag = (f"divergence ended {fe['diverged']}/{fe['n']} paths: a numerical (explicit EM "
+                f"at dt = {fmt(ds.attrs['dt'])}) or real instability; rerun at a smaller dt "
+                "to tell")
+    return NoiseRow(scale=float(ds.attrs["noise_scale"]), dt=float(ds.attrs["dt"]),
+                    method=str(ds.attrs["method"]), paths=fe["n"],
+                    horizon=float(ds.attrs["horizon"]), exited=fe["exited"],
+                    diverged=fe["diverged"], p_exit=fe["p_exit"], p_div=fe["p_div"],
+                    median_stop=fe["median_stop_time"], zmax=mean_ci(per), flag=flag)
+
+
+def noise_rows(datasets: Sequence[xr.Dataset]) -> list[NoiseRow]:
+    """:func:`noise_row` of every result, sorted by noise scale.
+
+    Parameters
+    ----------
+    datasets : sequence of xarray.Dataset
+
+    Returns
+    -------
+    list of NoiseRow
+    """
+    return sorted((noise_row(ds) for ds in datasets), key=lambda r: (r.scale, r.dt))
+
+
+def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: int = 4,
+                dt: float | None = None, horizon: float | None = None, seed: int = 0,
+                method: str | None = None, record_every: float | None = None,
+                threads: int | None = None, progress: bool | None = None,
+                log: Callable[[str], None] | None = None) -> list[xr.Dataset]:
+    """Simulate a scenario at several noise scales (same seed, same Brownian paths).
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        A built-in name, a TOML file or a loaded scenario.
+    scales : sequence of float
+        Values of ``noise_scale``.
+    paths : int
+        Sample paths per scale.
+    dt, horizon, method : optional
+        Override the scenario's values (default horizon: ``T_s + 2`` s, at
+        most the scenario's horizon).
+    seed : int
+        Root seed; every scale uses it.
+    record_every : float, optional
+        Sampling interval (default ``max(dt, 0.01)``).
+    threads : int, optional
+        Kernel threads.
+    progress : bool, optional
+        Progress bar of each simulation.
+    log : callable, optional
+        Called with one line per scale (progress messages).
+
+    Returns
+    -------
+    list of xarray.Dataset
+        One result per scale, in the order of `scales`.
+
+    Raises
+    ------
+    ScenarioError
+        For bad options.
+    """
+    from fuzzybct.config import Scenario, load_scenario
+    from fuzzybct.simulate import simulate
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if not scales:
+        raise ScenarioError("needs at least one scale", field="--scales", value=scales)
+    if horizon is None:
+        Ts = sc.performance.settling_time or 0.0
+        horizon = min(sc.horizon, float(Ts) + 2.0)
+    dt_used = float(dt if dt is not None else sc.dt)
+    if record_every is None:
+        record_every = max(dt_used, 0.01)
+    out = []
+    for k, s in enumerate(scales):
+        ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=horizon, noise_scale=float(s),
+                      method=method, record_every=record_every, threads=threads,
+                      progress=progress)
+        out.append(ds)
+        if log is not None:
+            r = noise_row(ds)
+            log(f"[{k + 1}/{len(scales)}] noise scale {fmt(s)}: left the funnel "
+                f"{r.exited}/{r.paths}, diverged {r.diverged}/{r.paths} "
+                f"(dt = {fmt(r.dt)}, wall {ds.attrs['wall_time_s']:.1f} s)")
+    return out
+
+
+def _p(t) -> str:
+    p, lo, hi = t
+    return f"{fmt(p)} [{fmt(lo)}, {fmt(hi)}]"
+
+
+def noise_markdown(rows: Sequence[NoiseRow], *, scenario: str = "",
+                   reconstruction: str = "") -> str:
+    """The study's table in markdown (with its caption and flags).
+
+    Parameters
+    ----------
+    rows : sequence of NoiseRow
+    scenario : str
+        Named in the caption.
+    reconstruction : str
+        The topology reconstruction (R13), stated in the caption.
+
+    Returns
+    -------
+    str
+    """
+    head = ("| noise scale | dt [s] | method | paths | horizon [s] | left the funnel | "
+            "P(left) [95 % CI] | diverged | P(diverged) [95 % CI] | median stop [s] | "
+            "E max_{t>=T_s} max_i abs(z_i1) [95 % CI] | flag |")
+    lines = []
+    if scenario:
+        cap = f"Noise study of `{scenario}`"
+        if reconstruction:
+            cap += f" (topology: {reconstruction})"
+        lines += [cap + ".", ""]
+    lines += [head, "|" + "---|" * 12]
+    for r in rows:
+        lines.append(
+            f"| {fmt(r.scale)} | {fmt(r.dt)} | {r.method} | {r.paths} | {fmt(r.horizon)} | "
+            f"{r.exited}/{r.paths} | {_p(r.p_exit)} | {r.diverged}/{r.paths} | "
+            f"{_p(r.p_div)} | {fmt(r.median_stop)} | "
+            f"{r.zmax.text() if r.zmax.n else 'n/a (no path ran to the end)'} | "
+            f"{'**' + r.flag + '**' if r.flag else ''} |")
+    return "\n".join(lines) + "\n"
+
+
+def noise_summary(rows: Sequence[NoiseRow], sigma_inf: float | None = None) -> str:
+    """A plain-words reading of the table (computed from the rows).
+
+    Parameters
+    ----------
+    rows : sequence of NoiseRow
+    sigma_inf : float, optional
+        The funnel's final width, to compare ``zmax`` with.
+
+    Returns
+    -------
+    str
+    """
+    if not rows:
+        return ""
+    safe = [r for r in rows if r.exited == 0 and r.diverged == 0]
+    bad = [r for r in rows if r.exited or r.diverged]
+    parts = []
+    if safe:
+        parts.append("no path left the funnel or diverged at noise scale "
+                     + ", ".join(fmt(r.scale) for r in safe))
+    if bad:
+        parts.append("paths stopped at noise scale " + ", ".join(
+            f"{fmt(r.scale)} ({r.exited}/{r.paths} left the funnel, "
+            f"{r.diverged}/{r.paths} diverged)" for r in bad))
+    text = "; ".join(parts) + "."
+    if any(r.diverged for r in rows):
+        text += (" Rows with divergence are flagged: explicit Euler-Maruyama's stability limit "
+                 "shrinks as the noise grows, so these paths may have been ended by the "
+                 "integrator rather than by the loop.")
+    if sigma_inf is not None and safe:
+        worst = max(safe, key=lambda r: r.zmax.value if r.zmax.n else -1)
+        if worst.zmax.n:
+            text += (f" Where every path held, E max |z_i1| after T_s was at most "
+                     f"{fmt(worst.zmax.value)} against sigma_inf = {fmt(sigma_inf)}.")
+    for r in bad:
+        if r.scale != 1.0:
+            continue
+        kept = r.paths - r.exited - r.diverged
+        p, lo, hi = wilson_interval(kept, r.paths)
+        text += (f" At the printed noise (scale 1) {kept}/{r.paths} paths ran to the end of "
+                 f"the {fmt(r.horizon)} s horizon ({r.exited} left the funnel, {r.diverged} "
+                 f"diverged, median stop at {fmt(r.median_stop)} s, dt = {fmt(r.dt)} s): the "
+                 "simulation does not reproduce the funnel at the printed noise. The paper's "
+                 "guarantee is one in probability; the measured probability of keeping the "
+                 f"funnel over the horizon is {fmt(p)} [{fmt(lo)}, {fmt(hi)}] (Wilson 95 %).")
+    return text
+
+
+def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
+                 title: str = ""):
+    """Funnel-exit / divergence probability and E max |z| against the noise scale.
+
+    Parameters
+    ----------
+    rows : sequence of NoiseRow
+    sigma_inf : float, optional
+        Drawn as a horizontal line in the right panel.
+    title : str
+        Figure title (scenario, topology, dt).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Left: P(left the funnel) and P(diverged) with Wilson intervals (log x).
+        Right: E max_{t >= T_s} max_i |z_i1| with its interval (log-log).
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.16, 3.0), layout="constrained")
+    ax, ax2 = fig.subplots(1, 2)
+    s = np.array([max(r.scale, 1e-12) for r in rows])
+    for key, lab, col, mk in (("p_exit", "left the funnel", "tab:red", "o"),
+                              ("p_div", "diverged", "tab:purple", "s")):
+        p = np.array([getattr(r, key)[0] for r in rows])
+        lo = np.array([getattr(r, key)[1] for r in rows])
+        hi = np.array([getattr(r, key)[2] for r in rows])
+        ax.errorbar(s, p, yerr=[p - lo, hi - p], color=col, marker=mk, capsize=3,
+                    label=f"P({lab}), Wilson 95 %", gid=f"noise:{key}")
+    ax.set_xscale("log")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("noise scale (1 = printed)")
+    ax.set_ylabel("probability over the horizon")
+    ax.legend(loc="center left", fontsize=7)
+    flagged = [r for r in rows if r.flag]
+    for r in flagged:
+        ax.annotate("flag: div.", (max(r.scale, 1e-12), r.p_div[0]),
+                    textcoords="offset points", xytext=(-14, -12), fontsize=6,
+                    color="tab:purple")
+    z = np.array([r.zmax.value if r.zmax.n else np.nan for r in rows])
+    zlo = np.array([r.zmax.lo if r.zmax.n > 1 else np.nan for r in rows])
+    zhi = np.array([r.zmax.hi if r.zmax.n > 1 else np.nan for r in rows])
+    ok = np.isfinite(z)
+    if ok.any():
+        err = np.vstack([np.where(np.isfinite(zlo), z - zlo, 0), np.where(np.isfinite(zhi),
+                                                                          zhi - z, 0)])
+        ax2.errorbar(s[ok], z[ok], yerr=err[:, ok], color="tab:blue", marker="o", capsize=3,
+                     label="E max$_{t\\geq T_s}$ max$_i |z_{i1}|$", gid="noise:zmax")
+        ax2.set_yscale("log")
+    else:
+        ax2.text(0.5, 0.5, "no path ran to the end", transform=ax2.transAxes, ha="center")
+    if sigma_inf is not None:
+        ax2.axhline(sigma_inf, color="black", linestyle="--", linewidth=0.9,
+                    label=f"$\\sigma_\\infty$ = {sigma_inf:g}", gid="noise:sigma_inf")
+    ax2.set_xscale("log")
+    ax2.set_xlabel("noise scale (1 = printed)")
+    ax2.set_ylabel("E max$_{t\\geq T_s}$ max$_i |z_{i1}|$\n(paths that ran to the end)")
+    ax2.legend(loc="best", fontsize=7)
+    if title:
+        import textwrap
+
+        fig.suptitle("\n".join(textwrap.wrap(title, 150)), fontsize=7)
+    return fig
+
+
+def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
+                overwrite: bool = False, save_results: bool = True) -> dict[str, Path]:
+    """Write the study: results (netCDF), table (markdown, CSV) and figure (PNG, PDF).
+
+    Parameters
+    ----------
+    datasets : sequence of xarray.Dataset
+        The results of :func:`noise_study`.
+    out : path
+        Folder (created if missing).
+    stem : str
+        File name stem.
+    overwrite : bool
+        Replace existing files.
+    save_results : bool
+        Also write one ``<stem>_scale<s>.nc`` per scale.
+
+    Returns
+    -------
+    dict
+        ``"markdown"``, ``"csv"``, ``"png"``, ``"pdf"`` -> path, and
+        ``"results"`` -> list of paths.
+
+    Raises
+    ------
+    ScenarioError
+        If a file exists (and not `overwrite`) or cannot be written.
+    """
+    from fuzzybct.io import check_output_path, save_dataset
+    from fuzzybct.plotting import save_figure
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
+                            value=str(out)) from None
+    rows = noise_rows(datasets)
+    ds0 = datasets[0]
+    scen = str(ds0.attrs.get("scenario", ""))
+    recon = str(ds0.attrs.get("reconstruction", ""))
+    sinf = float(ds0.attrs.get("sigma_inf", float("nan")))
+    files: dict = {"results": []}
+    if save_results:
+        for ds in datasets:
+            p = out / f"{stem}_scale{fmt(ds.attrs['noise_scale'])}.nc"
+            files["results"].append(save_dataset(ds, p, overwrite=overwrite))
+    md = out / f"{stem}.md"
+    check_output_path(md, overwrite=overwrite)
+    md.write_text(noise_markdown(rows, scenario=scen, reconstruction=recon) + "\n"
+                  + noise_summary(rows, sinf) + "\n", encoding="utf-8")
+    files["markdown"] = md
+    cp = out / f"{stem}.csv"
+    check_output_path(cp, overwrite=overwrite)
+    with open(cp, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["noise_scale", "dt", "method", "paths", "horizon", "exited", "p_exit",
+                    "p_exit_lo", "p_exit_hi", "diverged", "p_div", "p_div_lo", "p_div_hi",
+                    "median_stop", "zmax", "zmax_lo", "zmax_hi", "zmax_n", "flag"])
+        for r in rows:
+            w.writerow([r.scale, r.dt, r.method, r.paths, r.horizon, r.exited, *r.p_exit,
+                        r.diverged, *r.p_div, r.median_stop, r.zmax.value, r.zmax.lo,
+                        r.zmax.hi, r.zmax.n, r.flag])
+    files["csv"] = cp
+    title = (f"noise study: {scen} (topology: {recon}); dt = "
+             f"{', '.join(sorted({fmt(r.dt) for r in rows}))} s, "
+             f"{', '.join(sorted({r.method for r in rows}))}, "
+             f"{rows[0].paths} paths, horizon {fmt(rows[0].horizon)} s")
+    fig = noise_figure(rows, sigma_inf=sinf if math.isfinite(sinf) else None, title=title)
+    png, pdf = save_figure(fig, out, stem)
+    files["png"], files["pdf"] = png, pdf
+    return files

@@ -1,0 +1,636 @@
+"""Which topologies could Figs. 1 and 9 have shown? (ruling R13)
+
+The paper's topology figures are missing.  The text fixes (Section VI):
+
+- four followers and one leader; the bipartition V1 = {1, 3, 4}, V2 = {2},
+  i.e. the gauge S = [+1, -1, +1, +1] of Lemma 2;
+- ``hbar(L + B) = 1`` (numerical example) or ``2`` (vehicles), exactly;
+- Assumption 1 (a spanning tree rooted at the leader, structural balance);
+- ``|z_i1(0)| < sigma(0)`` with the printed initial outputs (eq. 12).
+
+:func:`enumerate_candidates` lists every signed digraph with unit follower
+weights ``a_im in {-1, 0, +1}`` and leader weights ``b_i in {-|b|, 0, +|b|}``
+(``|b| = 1`` numerical, ``2`` vehicles) that satisfies all of it.
+:func:`topology_study` simulates each with the printed gains and no noise
+(explicit Euler-Maruyama) and classifies it:
+
+``holds``
+    ran the whole horizon inside the funnel;
+``left the funnel``
+    ``|z_i1| >= sigma`` at some step (a property of the loop: DESIGN.md
+    section 3 found dt = 1e-6 and 1e-7 to agree on such exits);
+``too stiff``
+    diverged within the first ``stiff_time`` seconds (0.05 s) at ``dt`` *and*
+    again at ``dt / 10``: undecidable at these steps;
+``diverged``
+    diverged at ``dt`` and at ``dt / 10`` (later than ``stiff_time``), or at
+    ``dt`` while a shortened retry survived: undecided.
+
+A run that diverges at ``dt`` is retried at ``dt / 10``, by default over the
+whole horizon: at dt = 1e-5 nearly every coupled numerical graph diverges
+between 0.4 and 0.8 s (explicit EM's stability limit shrinks as sigma(t) does),
+so a retry of the first milliseconds only would leave them all undecided.  The
+retry's outcome (held, left the funnel, diverged) is the candidate's outcome.
+
+Signs.  Under Assumption 1 the undirected graph with the leader is connected,
+so the gauge S is unique and an edge can only have the sign ``S_i S_m`` (and
+``b_i`` the sign ``S_i``): any other sign breaks either structural balance or
+the partition.  So :func:`enumerate_candidates` by default ranges over edge
+*presence* (2^16 graphs for N = 4), each present edge carrying its forced
+sign; ``signs="all"`` ranges over every sign (3^(N^2), for small N) and must
+give the same list (tested).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["Candidate", "TopologyResult", "enumerate_candidates", "candidates_for",
+           "candidate_scenario", "simulate_candidate", "topology_study", "topology_markdown",
+           "write_topologies", "EXAMPLES", "PAPER_GAUGE"]
+
+PAPER_GAUGE = (1, -1, 1, 1)
+"""Lemma 2's S for V1 = {1, 3, 4}, V2 = {2} (Section VI)."""
+
+EXAMPLES = {
+    "numerical": {"base": "numerical", "leader_weight": 1.0, "hbar": 1.0, "horizon": 1.5},
+    "vehicles": {"base": "vehicles", "leader_weight": 2.0, "hbar": 2.0, "horizon": 2.0},
+}
+"""The two examples: base scenario (agents, gains, x0), |b_i|, the text's hbar and
+the default horizon of the study."""
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A signed digraph consistent with the paper's text.
+
+    Attributes
+    ----------
+    index : int
+        Position in the enumeration (1-based).
+    adjacency : tuple of tuple of int
+        ``a_im`` (follower i receives from m), 0-based rows/columns.
+    leader : tuple of float
+        ``b_i``.
+    hbar : float
+        Minimum singular value of L + B.
+    q : tuple of float
+        ``q_i = sum_m |a_im| + |b_i|``.
+    """
+
+    index: int
+    adjacency: tuple
+    leader: tuple
+    hbar: float
+    q: tuple
+
+    @property
+    def edges(self) -> str:
+        """The follower edges as text, 1-based: ``"a_34 = +1, a_43 = +1"`` or ``"none"``."""
+        out = [f"a_{i + 1}{m + 1} = {v:+d}" for i, row in enumerate(self.adjacency)
+               for m, v in enumerate(row) if v]
+        return ", ".join(out) if out else "none"
+
+    @property
+    def label(self) -> str:
+        """A reconstruction label, as the built-in scenarios carry."""
+        b = ", ".join(f"{v:g}" for v in self.leader)
+        return f"topology study candidate {self.index}: b = [{b}], follower edges: {self.edges}"
+
+
+def enumerate_candidates(x0: Sequence[float], *, gauge: Sequence[int] = PAPER_GAUGE,
+                         leader_weight: float = 1.0, target_hbar: float = 1.0,
+                         sigma0: float = 1.05, y_r0: float = 0.0, tol: float = 1e-9,
+                         signs: str = "forced", chunk: int = 65536) -> list[Candidate]:
+    """Every signed digraph with unit weights that satisfies the paper's text.
+
+    Parameters
+    ----------
+    x0 : sequence of float
+        Initial outputs ``y_i(0)`` (one per follower; N = len(x0)).
+    gauge : sequence of int
+        The required S of Lemma 2 (+1 for V1, -1 for V2).
+    leader_weight : float
+        ``|b_i|`` of a leader link.
+    target_hbar : float
+        The text's ``hbar(L + B)``; kept when within `tol`.
+    sigma0 : float
+        ``sigma(0)`` of the FTPF: kept when ``|z_i1(0)| < sigma0`` for all i.
+    y_r0 : float
+        ``y_r(0)``.
+    tol : float
+        Tolerance on hbar.
+    signs : {"forced", "all"}
+        ``"forced"``: edges carry the sign the gauge forces (see the module
+        notes); ``"all"``: every sign in {-1, 0, +1} (3^(N^2) graphs).
+    chunk : int
+        Graphs per vectorised batch.
+
+    Returns
+    -------
+    list of Candidate
+        In enumeration order (leader links as the low bits).
+
+    Raises
+    ------
+    ScenarioError
+        For a bad `signs` or a gauge of the wrong length.
+    """
+    from fuzzybct.graph import SignedDigraph
+
+    x0 = np.asarray(x0, float)
+    S = np.asarray(gauge, float)
+    n = x0.size
+    if S.size != n:
+        raise ScenarioError("needs one sign per follower", field="gauge", value=tuple(gauge))
+    if signs not in ("forced", "all"):
+        raise ScenarioError("must be 'forced' or 'all'", field="signs", value=signs)
+    pairs = [(i, m) for i in range(n) for m in range(n) if i != m]
+    slots = n + len(pairs)                 # leader links first, then follower edges
+    base = 2 if signs == "forced" else 3
+    total = base ** slots
+    out: list[Candidate] = []
+    for start in range(0, total, chunk):
+        codes = np.arange(start, min(total, start + chunk), dtype=np.int64)
+        digits = np.empty((codes.size, slots), np.int64)
+        c = codes.copy()
+        for k in range(slots):
+            digits[:, k] = c % base
+            c //= base
+        if signs == "forced":
+            val = digits.astype(float)                      # 0 / 1: presence
+            b = val[:, :n] * S[None, :] * leader_weight
+            sgn = np.array([S[i] * S[m] for i, m in pairs])
+            a_vals = val[:, n:] * sgn[None, :]
+        else:
+            val = digits.astype(float) - 1.0                # -1 / 0 / +1
+            b = val[:, :n] * leader_weight
+            a_vals = val[:, n:]
+        G = codes.size
+        A = np.zeros((G, n, n))
+        for k, (i, m) in enumerate(pairs):
+            A[:, i, m] = a_vals[:, k]
+        q = np.abs(A).sum(axis=2) + np.abs(b)
+        # structural balance with the given gauge: S_i S_m a_im >= 0 and S_i b_i >= 0
+        bal = ((S[None, :, None] * S[None, None, :] * A >= 0).all(axis=(1, 2))
+               & (S[None, :] * b >= 0).all(axis=1))
+        # spanning tree rooted at the leader
+        reach = b != 0
+        for _ in range(n):
+            reach = reach | ((A != 0) & reach[:, None, :]).any(axis=2)
+        tree = reach.all(axis=1)
+        z0 = q * x0[None, :] - np.einsum("gim,m->gi", A, x0) - b * y_r0
+        inside = (np.abs(z0) < sigma0).all(axis=1)
+        keep = bal & tree & inside
+        if not keep.any():
+            continue
+        M = q[:, :, None] * np.eye(n)[None] - A          # L + |B| = diag(q) - A
+        hb = np.full(G, np.nan)
+        hb[keep] = np.linalg.svd(M[keep], compute_uv=False)[:, -1]
+        keep &= np.abs(hb - target_hbar) <= tol
+        for g in np.flatnonzero(keep):
+            Ag = A[g].astype(int)
+            # independent check with the package's graph code (Assumption 1, Lemma 2)
+            graph = SignedDigraph(Ag, b[g]).validate()
+            if tuple(int(s) for s in graph.gauge) != tuple(int(s) for s in S):
+                continue
+            out.append(Candidate(index=len(out) + 1,
+                                 adjacency=tuple(tuple(int(v) for v in r) for r in Ag),
+                                 leader=tuple(float(v) for v in b[g]),
+                                 hbar=float(graph.hbar), q=tuple(float(v) for v in q[g])))
+    return out
+
+
+def candidates_for(example: str) -> list[Candidate]:
+    """:func:`enumerate_candidates` with the settings of one of the paper's examples.
+
+    Parameters
+    ----------
+    example : {"numerical", "vehicles"}
+
+    Returns
+    -------
+    list of Candidate
+
+    Raises
+    ------
+    ScenarioError
+        For an unknown example.
+    """
+    from fuzzybct.config import load_scenario
+
+    if example not in EXAMPLES:
+        raise ScenarioError(f"must be one of {', '.join(EXAMPLES)}", field="EXAMPLE",
+                            value=example)
+    cfg = EXAMPLES[example]
+    sc = load_scenario(cfg["base"])
+    x0 = [a.x0[0] for a in sc.agents]
+    y_r0 = float(sc.leader(0.0)[0])
+    return enumerate_candidates(x0, leader_weight=cfg["leader_weight"],
+                                target_hbar=cfg["hbar"], sigma0=float(sc.performance(0.0)),
+                                y_r0=y_r0)
+
+
+def candidate_scenario(base, cand: Candidate):
+    """The base scenario (agents, gains, x0, faults) on a candidate's graph.
+
+    Parameters
+    ----------
+    base : str or Scenario
+        The example's scenario.
+    cand : Candidate
+
+    Returns
+    -------
+    Scenario
+        Its graph label names the candidate.
+    """
+    import copy
+
+    from fuzzybct.config import Scenario, load_scenario, parse_scenario
+
+    sc = base if isinstance(base, Scenario) else load_scenario(base)
+    raw = copy.deepcopy(sc.raw)
+    raw["name"] = f"{sc.name}-candidate-{cand.index}"
+    raw["graph"] = {"label": cand.label, "leader": [float(v) for v in cand.leader],
+                    "adjacency": [[int(v) for v in r] for r in cand.adjacency]}
+    return parse_scenario(raw, source=f"topology study ({sc.name})")
+
+
+@dataclass
+class TopologyResult:
+    """One candidate's simulation outcome.
+
+    Attributes
+    ----------
+    candidate : Candidate
+    status : str
+        ``holds``, ``left the funnel``, ``too stiff``, ``diverged``.
+    stop_time : float
+        When the deciding run stopped (NaN: never).
+    zmax : float
+        ``max_{t >= T_s} max_i |z_i1|`` of the run at dt (NaN if it stopped
+        before T_s).
+    umax : float
+        ``max_t max_i |u_ih|`` of the run at dt (up to its stop).
+    dt : float
+    retry : str
+        What the retry at dt / 10 saw, or empty.
+    builtin : str
+        Name of the built-in scenario with this graph, or empty.
+    wall : float
+        Seconds spent.
+    """
+
+    candidate: Candidate
+    status: str
+    stop_time: float
+    zmax: float
+    umax: float
+    dt: float
+    retry: str = ""
+    builtin: str = ""
+    wall: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def _summary(ds) -> tuple[float, float, float, float]:
+    ex = float(ds.funnel_exit_time.values[0])
+    dv = float(ds.diverged_time.values[0])
+    zm = np.asarray(ds.max_abs_z_after_settling.values[0], float)
+    zmax = float(np.nanmax(zm)) if np.isfinite(zm).any() else float("nan")
+    umax = float(np.nanmax(ds.max_abs_u.values[0]))
+    return ex, dv, zmax, umax
+
+
+def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: float = 1.5,
+                       retry_horizon: float | None = None, stiff_time: float = 0.05,
+                       record_every: float = 0.05, threads: int | None = 1) -> TopologyResult:
+    """Simulate one candidate (noise off, printed gains) and classify it.
+
+    A run that diverges at `dt` is retried at ``dt / 10`` (same scenario, no
+    noise) over `retry_horizon`; the retry decides the outcome.
+
+    Parameters
+    ----------
+    base : str or Scenario
+        The example's scenario.
+    cand : Candidate
+    dt : float
+        Step of the main run (explicit Euler-Maruyama).
+    horizon : float
+        Simulated time of the main run.
+    retry_horizon : float, optional
+        Horizon of the retry at ``dt / 10`` (default: `horizon`).
+    stiff_time : float
+        A candidate whose runs diverge before this time at `dt` and at
+        ``dt / 10`` is "too stiff" (undecidable at these steps).
+    record_every : float
+        Sampling interval (coarse: only the running statistics are used).
+    threads : int, optional
+        Kernel threads (one path: 1 is enough).
+
+    Returns
+    -------
+    TopologyResult
+        ``status``: ``holds`` (at dt, or at dt / 10 when dt diverged: see
+        ``retry``), ``left the funnel``, ``too stiff`` or ``diverged`` (at
+        both steps, later than `stiff_time`, or at dt while the shorter retry
+        survived: undecided).
+    """
+    from fuzzybct.simulate import simulate
+
+    t0 = time.perf_counter()
+    sc = candidate_scenario(base, cand)
+    sc = sc.replace(method="euler-maruyama")
+    rec = max(record_every, dt)
+    ds = simulate(sc, paths=1, seed=0, dt=dt, horizon=horizon, noise_scale=0.0,
+                  record_every=rec, threads=threads, progress=False)
+    ex, dv, zmax, umax = _summary(ds)
+    retry = ""
+    used = dt
+    if math.isfinite(ex):
+        status, stop = "left the funnel", ex
+    elif math.isfinite(dv):
+        dt2 = dt / 10
+        rh = float(horizon if retry_horizon is None else min(retry_horizon, horizon))
+        ds2 = simulate(sc, paths=1, seed=0, dt=dt2, horizon=rh, noise_scale=0.0,
+                       record_every=max(dt2, min(rec, rh / 10)), threads=threads,
+                       progress=False)
+        ex2, dv2, zmax2, umax2 = _summary(ds2)
+        if math.isfinite(dv2):
+            stop, used = dv2, dt2
+            zmax, umax = zmax2, umax2
+            status = "too stiff" if (dv < stiff_time and dv2 < stiff_time) else "diverged"
+            outcome = f"diverged at t = {dv2:.3g} s (max abs(u) {umax2:.3g})"
+        elif math.isfinite(ex2):
+            status, stop, used = "left the funnel", ex2, dt2
+            zmax, umax = zmax2, umax2
+            outcome = f"left the funnel at t = {ex2:.3g} s"
+        elif rh < horizon:
+            status, stop = "diverged", dv
+            outcome = f"survived its {rh:g} s (max abs(u) {umax2:.3g}): undecided"
+        else:
+            status, stop, used = "holds", float("nan"), dt2
+            zmax, umax = zmax2, umax2
+            outcome = "held the funnel (the divergence at dt was numerical)"
+        retry = f"dt = {dt:g} diverged at t = {dv:.3g} s; dt = {dt2:g}: {outcome}"
+    else:
+        status, stop = "holds", float("nan")
+    return TopologyResult(candidate=cand, status=status, stop_time=stop, zmax=zmax, umax=umax,
+                          dt=used, retry=retry, wall=time.perf_counter() - t0)
+
+
+def _builtin_graphs(example: str) -> dict:
+    from fuzzybct.config import builtin_scenarios, load_scenario
+
+    out = {}
+    for name in builtin_scenarios():
+        if not name.startswith(example):
+            continue
+        sc = load_scenario(name)
+        key = (tuple(tuple(int(v) for v in r) for r in np.asarray(sc.graph.adjacency)),
+               tuple(float(v) for v in sc.graph.leader))
+        out[key] = name
+    return out
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(base_name: str) -> None:     # pragma: no cover - runs in a subprocess
+    from fuzzybct.config import load_scenario
+    from fuzzybct.simulate import simulate
+
+    sc = load_scenario(base_name)
+    _WORKER["base"] = sc
+    simulate(sc, paths=1, horizon=sc.dt * 2, noise_scale=0.0, threads=1, progress=False)
+
+
+def _worker_run(cand: Candidate, kw: dict) -> TopologyResult:     # pragma: no cover
+    return simulate_candidate(_WORKER["base"], cand, **kw)
+
+
+def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = None,
+                   retry_horizon: float | None = None, stiff_time: float = 0.05,
+                   record_every: float = 0.05, workers: int = 1,
+                   limit: int | None = None,
+                   log: Callable[[str], None] | None = None) -> tuple[list[TopologyResult], dict]:
+    """Enumerate the text-consistent topologies of an example and simulate each.
+
+    Parameters
+    ----------
+    example : {"numerical", "vehicles"}
+    dt : float
+        Step of the main runs (explicit EM); retries use ``dt / 10``.
+    horizon : float, optional
+        Default 1.5 s (numerical, T_s = 0.8) or 2 s (vehicles, T_s = 1.5).
+    retry_horizon : float, optional
+        Horizon of the retries at ``dt / 10`` of runs that diverged (default:
+        the whole horizon).
+    stiff_time : float
+        Runs that diverge before this time at both steps are "too stiff".
+    record_every : float
+        Sampling interval (the statistics are running ones).
+    workers : int
+        Processes (each simulates with one kernel thread); 1 runs in this
+        process.
+    limit : int, optional
+        Simulate only the first `limit` candidates (tests).
+    log : callable, optional
+        Called with one progress line per candidate.
+
+    Returns
+    -------
+    results : list of TopologyResult
+        In enumeration order.
+    meta : dict
+        ``example``, ``count`` (text-consistent graphs), ``simulated``,
+        ``dt``, ``horizon``, ``retry_horizon``, ``wall`` (s), ``counts``
+        (status -> number).
+
+    Raises
+    ------
+    ScenarioError
+        For an unknown example or bad options.
+    """
+    if example not in EXAMPLES:
+        raise ScenarioError(f"must be one of {', '.join(EXAMPLES)}", field="EXAMPLE",
+                            value=example)
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ScenarioError("must be a positive number", field="--dt", value=dt)
+    if int(workers) != workers or workers < 1:
+        raise ScenarioError("must be an integer >= 1", field="--workers", value=workers)
+    cfg = EXAMPLES[example]
+    horizon = float(cfg["horizon"] if horizon is None else horizon)
+    if not (horizon > 0 and math.isfinite(horizon)):
+        raise ScenarioError("must be a positive number", field="--horizon", value=horizon)
+    t0 = time.perf_counter()
+    cands = candidates_for(example)
+    todo = cands if limit is None else cands[:int(limit)]
+    if log is not None:
+        rh = horizon if retry_horizon is None else min(retry_horizon, horizon)
+        log(f"{example}: {len(cands)} text-consistent graphs; simulating {len(todo)} at "
+            f"dt = {dt:g} s over {horizon:g} s (diverged runs retried at {dt / 10:g} s over "
+            f"{rh:g} s), {workers} worker(s)")
+    kw = {"dt": dt, "horizon": horizon, "retry_horizon": retry_horizon,
+          "stiff_time": stiff_time, "record_every": record_every}
+    builtins = _builtin_graphs(example)
+    results: dict[int, TopologyResult] = {}
+
+    def done(res: TopologyResult):
+        c = res.candidate
+        res.builtin = builtins.get((c.adjacency, c.leader), "")
+        results[c.index] = res
+        if log is not None:
+            log(f"[{len(results)}/{len(todo)}] #{c.index} {c.edges}: {res.status}"
+                + (f" at {res.stop_time:.3g} s" if math.isfinite(res.stop_time) else "")
+                + (f" ({res.builtin})" if res.builtin else ""))
+
+    if workers == 1:
+        from fuzzybct.config import load_scenario
+
+        base = load_scenario(cfg["base"])
+        for c in todo:
+            done(simulate_candidate(base, c, **kw))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(cfg["base"],)) as pool:
+            futs = [pool.submit(_worker_run, c, kw) for c in todo]
+            for f in as_completed(futs):
+                done(f.result())
+    ordered = [results[c.index] for c in todo]
+    counts: dict[str, int] = {}
+    for r in ordered:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    meta = {"example": example, "count": len(cands), "simulated": len(todo), "dt": dt,
+            "horizon": horizon, "stiff_time": stiff_time,
+            "retry_horizon": horizon if retry_horizon is None else min(retry_horizon, horizon),
+            "workers": int(workers),
+            "wall": time.perf_counter() - t0, "counts": counts,
+            "base": cfg["base"], "leader_weight": cfg["leader_weight"], "hbar": cfg["hbar"]}
+    return ordered, meta
+
+
+def _f(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x:.3g}"
+
+
+STATUS_ORDER = ("holds", "left the funnel", "diverged", "too stiff")
+
+
+def topology_markdown(results: Sequence[TopologyResult], meta: dict) -> str:
+    """The study as markdown: settings, counts, and one row per candidate.
+
+    Parameters
+    ----------
+    results : sequence of TopologyResult
+    meta : dict
+        As returned by :func:`topology_study`.
+
+    Returns
+    -------
+    str
+    """
+    ex = meta["example"]
+    counts = meta["counts"]
+    lines = [
+        f"# Topology study: `{ex}` (R13)",
+        "",
+        f"Text-consistent signed digraphs: **{meta['count']}** (4 followers, unit follower "
+        f"weights a_im in {{-1, 0, +1}}, leader weights b_i in {{0, +-{meta['leader_weight']:g}}}, "
+        f"partition V1 = {{1, 3, 4}}, V2 = {{2}}, hbar(L + B) = {meta['hbar']:g} to 1e-9, "
+        f"Assumption 1, abs(z_i1(0)) < sigma(0) with the printed x0).",
+        "",
+        f"Each was simulated with the printed gains of `{meta['base']}`, noise off, explicit "
+        f"Euler-Maruyama at dt = {meta['dt']:g} s over {meta['horizon']:g} s (one path); runs "
+        f"that diverged were retried at dt = {meta['dt'] / 10:g} s over "
+        f"{meta['retry_horizon']:g} s and the retry decides (too stiff: diverged before "
+        f"{meta.get('stiff_time', 0.05):g} s at both steps). Simulated: "
+        f"{meta['simulated']} of {meta['count']}; wall time {meta['wall']:.0f} s.",
+        "",
+        "| outcome | graphs |",
+        "|---|---|",
+    ]
+    for s in STATUS_ORDER:
+        if s in counts:
+            lines.append(f"| {s} | {counts[s]} |")
+    for s, v in counts.items():
+        if s not in STATUS_ORDER:
+            lines.append(f"| {s} | {v} |")
+    holds = [r for r in results if r.status == "holds"]
+    lines += ["", "Graphs that kept the funnel: " + (", ".join(
+        f"#{r.candidate.index} ({r.candidate.edges}"
+        + (f"; built-in `{r.builtin}`" if r.builtin else "") + f"; max abs(z) after T_s "
+        f"{_f(r.zmax)}, max abs(u) {_f(r.umax)})" for r in holds) or "none") + ".", ""]
+    lines += ["| # | follower edges | b | q | hbar | outcome | stop [s] | "
+              "max abs(z_i1) after T_s | max abs(u) | dt [s] | retry at dt/10 | built-in |",
+              "|" + "---|" * 12]
+    for r in results:
+        c = r.candidate
+        lines.append(
+            f"| {c.index} | {c.edges} | [{', '.join(f'{v:g}' for v in c.leader)}] | "
+            f"[{', '.join(f'{v:g}' for v in c.q)}] | {c.hbar:.6g} | {r.status} | "
+            f"{_f(r.stop_time)} | {_f(r.zmax)} | {_f(r.umax)} | {r.dt:g} | {r.retry} | "
+            f"{r.builtin} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
+                     stem: str | None = None, overwrite: bool = False) -> dict[str, Path]:
+    """Write the study as ``<stem>.md`` and ``<stem>.csv``.
+
+    Parameters
+    ----------
+    results : sequence of TopologyResult
+    meta : dict
+    out : path
+        Folder (created if missing).
+    stem : str, optional
+        Default ``topologies_<example>``.
+    overwrite : bool
+
+    Returns
+    -------
+    dict
+        ``"markdown"``, ``"csv"`` -> path.
+
+    Raises
+    ------
+    ScenarioError
+        If a file exists (and not `overwrite`) or cannot be written.
+    """
+    from fuzzybct.io import check_output_path
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
+                            value=str(out)) from None
+    stem = stem or f"topologies_{meta['example']}"
+    md = check_output_path(out / f"{stem}.md", overwrite=overwrite)
+    cp = check_output_path(out / f"{stem}.csv", overwrite=overwrite)
+    md.write_text(topology_markdown(results, meta), encoding="utf-8")
+    with open(cp, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["index", "edges", "b", "q", "hbar", "status", "stop_time", "zmax_after_Ts",
+                    "umax", "dt", "retry", "builtin"])
+        for r in results:
+            c = r.candidate
+            w.writerow([c.index, c.edges, " ".join(f"{v:g}" for v in c.leader),
+                        " ".join(f"{v:g}" for v in c.q), c.hbar, r.status, r.stop_time, r.zmax,
+                        r.umax, r.dt, r.retry, r.builtin])
+    return {"markdown": md, "csv": cp}

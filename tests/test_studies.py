@@ -1,0 +1,168 @@
+"""Tests of the noise study and the topology study (fuzzybct.studies.noise/topologies)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fuzzybct import cli
+from fuzzybct.config import load_scenario
+from fuzzybct.errors import ScenarioError
+from fuzzybct.graph import SignedDigraph
+from fuzzybct.studies import noise as ns
+from fuzzybct.studies import topologies as tp
+from test_analysis import make_result
+
+# --- topologies: the enumeration ------------------------------------------------
+
+
+def _key(c):
+    return (c.adjacency, c.leader)
+
+
+def test_forced_signs_give_the_same_graphs_as_every_sign():
+    """Reduced space: 3 followers, all 3^9 sign patterns against the forced-sign shortcut."""
+    x0 = [0.1, -0.1, 0.2]
+    forced = tp.enumerate_candidates(x0, gauge=(1, -1, 1), signs="forced")
+    every = tp.enumerate_candidates(x0, gauge=(1, -1, 1), signs="all")
+    assert {_key(c) for c in forced} == {_key(c) for c in every}
+    assert len(forced) > 0
+    for c in forced:     # each one satisfies the text, checked with the graph module
+        g = SignedDigraph(np.array(c.adjacency), c.leader).validate()
+        assert g.partition == ([0, 2], [1])
+        assert abs(g.hbar - 1.0) <= 1e-9
+        z0 = g.q * np.array(x0) - np.array(c.adjacency) @ np.array(x0)
+        assert (np.abs(z0) < 1.05).all()
+
+
+def test_known_graphs_in_and_out_of_the_reduced_space():
+    x0 = [0.1, -0.1, 0.2]
+    keys = {_key(c) for c in tp.enumerate_candidates(x0, gauge=(1, -1, 1), signs="all")}
+    none = ((0, 0, 0), (0, 0, 0), (0, 0, 0))
+    assert (none, (1.0, -1.0, 1.0)) in keys                      # leader-only
+    # cooperative pair 1 <-> 3: L + B = [[2, 0, -1], [0, 1, 0], [-1, 0, 2]], eigenvalues 1, 1, 3
+    pair13 = ((0, 0, 1), (0, 0, 0), (1, 0, 0))
+    assert (pair13, (1.0, -1.0, 1.0)) in keys
+    # a_13 alone: the block [[2, -1], [0, 1]] has hbar = sqrt(3 - sqrt(5)) = 0.874, not 1
+    assert (((0, 0, 1), (0, 0, 0), (0, 0, 0)), (1.0, -1.0, 1.0)) not in keys
+    wrong = ((0, 1, 0), (1, 0, 0), (0, 0, 0))                     # a_12 = +1: breaks V2 = {2}
+    assert all(k[0] != wrong for k in keys)
+    no_leader_2 = (none, (1.0, 0.0, 1.0))                         # agent 2 unreachable
+    assert no_leader_2 not in keys
+
+
+def test_numerical_count_matches_the_independent_prototype():
+    cands = tp.candidates_for("numerical")
+    assert len(cands) == 152            # DESIGN.md section 3 (independent prototype)
+    keys = {_key(c) for c in cands}
+    for name in ("numerical", "numerical-leader-only", "numerical-antagonistic"):
+        g = load_scenario(name).graph
+        key = (tuple(tuple(int(v) for v in r) for r in np.asarray(g.adjacency)),
+               tuple(float(v) for v in g.leader))
+        assert key in keys, name
+    assert all(abs(c.hbar - 1.0) <= 1e-9 for c in cands)
+
+
+def test_vehicles_builtins_are_candidates():
+    keys = {_key(c) for c in tp.candidates_for("vehicles")}
+    for name in ("vehicles", "vehicles-cooperative", "vehicles-antagonistic"):
+        g = load_scenario(name).graph
+        key = (tuple(tuple(int(v) for v in r) for r in np.asarray(g.adjacency)),
+               tuple(float(v) for v in g.leader))
+        assert key in keys, name
+
+
+def test_enumeration_refuses_bad_options():
+    with pytest.raises(ScenarioError):
+        tp.enumerate_candidates([0.1, 0.2], gauge=(1, -1, 1))
+    with pytest.raises(ScenarioError):
+        tp.enumerate_candidates([0.1, 0.2], gauge=(1, -1), signs="some")
+    with pytest.raises(ScenarioError):
+        tp.candidates_for("boats")
+
+
+# --- topologies: simulation ---------------------------------------------------------
+
+def test_leader_only_candidate_holds_and_a_coupled_vehicle_one_is_too_stiff():
+    num = tp.candidates_for("numerical")
+    leader_only = next(c for c in num if c.edges == "none")
+    r = tp.simulate_candidate("numerical", leader_only, dt=1e-5, horizon=0.9)
+    assert r.status == "holds" and math.isnan(r.stop_time)
+    assert 0 < r.zmax < 0.05 and r.umax > 0
+    veh = tp.candidates_for("vehicles")
+    coop = next(c for c in veh if c.edges == "a_34 = +1, a_43 = +1")
+    r = tp.simulate_candidate("vehicles", coop, dt=1e-5, horizon=0.05)
+    assert r.status == "too stiff"
+    assert r.stop_time < 0.05 and r.dt == pytest.approx(1e-6)
+    assert "dt = 1e-05 diverged" in r.retry and "dt = 1e-06: diverged" in r.retry
+
+
+def test_topology_markdown_counts(tmp_path):
+    cands = tp.candidates_for("numerical")[:2]
+    res = [tp.TopologyResult(cands[0], "holds", float("nan"), 1e-3, 200.0, 1e-5,
+                             builtin="numerical-leader-only"),
+           tp.TopologyResult(cands[1], "left the funnel", 0.6, float("nan"), 1e4, 1e-6)]
+    meta = {"example": "numerical", "count": 152, "simulated": 2, "dt": 1e-5, "horizon": 1.5,
+            "retry_horizon": 1.5, "stiff_time": 0.05, "wall": 3.0,
+            "counts": {"holds": 1, "left the funnel": 1}, "base": "numerical",
+            "leader_weight": 1.0, "hbar": 1.0}
+    files = tp.write_topologies(res, meta, tmp_path)
+    md = files["markdown"].read_text()
+    assert "**152**" in md and "| holds | 1 |" in md and "| left the funnel | 1 |" in md
+    assert "built-in `numerical-leader-only`" in md
+    assert files["csv"].read_text().count("\n") == 3
+    with pytest.raises(ScenarioError):
+        tp.write_topologies(res, meta, tmp_path)                     # exists, no overwrite
+
+
+# --- noise study ------------------------------------------------------------------
+
+def test_noise_row_counts_and_flags_divergence():
+    ds = make_result(exit_t=[np.nan, 1.0, np.nan, np.nan], div_t=[np.nan, np.nan, 2.0, np.nan])
+    r = ns.noise_row(ds)
+    assert (r.exited, r.diverged, r.paths) == (1, 1, 4)
+    assert r.p_exit[0] == 0.25 and r.p_div[0] == 0.25
+    assert r.zmax.n == 2 and r.zmax.value == pytest.approx(0.03)
+    assert "divergence ended 1/4 paths" in r.flag
+    clean = ns.noise_row(make_result(exit_t=[np.nan, 1.0, np.nan, np.nan]))
+    assert clean.flag == ""
+
+
+def test_parse_scales():
+    assert ns.parse_scales("0.01, 0.1,1") == [0.01, 0.1, 1.0]
+    for bad in ("", "a,b", "-1", "nan"):
+        with pytest.raises(ScenarioError):
+            ns.parse_scales(bad)
+
+
+def test_tiny_noise_study(tmp_path):
+    res = ns.noise_study("numerical", [0.01, 1.0], paths=2, dt=1e-5, horizon=0.9)
+    rows = ns.noise_rows(res)
+    assert [r.scale for r in rows] == [0.01, 1.0]
+    assert all(r.dt == 1e-5 for r in rows)
+    for r, ds in zip(rows, res):
+        assert r.exited == int(np.isfinite(ds.funnel_exit_time.values).sum())
+        assert r.diverged == int(np.isfinite(ds.diverged_time.values).sum())
+        assert bool(r.flag) == (r.diverged > 0)
+    assert rows[0].exited == rows[0].diverged == 0                  # noise 0.01 holds at 1e-5
+    assert rows[0].zmax.n == 2 and rows[0].zmax.value < 0.05
+    assert rows[1].exited + rows[1].diverged == 2                   # the printed noise does not
+    md = ns.noise_markdown(rows, scenario="numerical")
+    assert md.count("| 1e-05 |") == 2
+    files = ns.write_noise(res, tmp_path)
+    assert files["png"].is_file() and len(files["results"]) == 2
+    assert "noise_scale" in files["csv"].read_text()
+
+
+def test_cli_study_noise_refuses_bad_scales(capsys):
+    rc = cli.main(["study", "noise", "numerical", "--scales", "0.1,x"])
+    assert rc == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_cli_study_topologies_refuses_unknown_example(tmp_path, capsys):
+    rc = cli.main(["study", "topologies", "boats", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "error: " in capsys.readouterr().err
