@@ -1,0 +1,1464 @@
+"""Performance benchmark of the closed-loop kernel (``fuzzybct bench``).
+
+What is measured
+----------------
+``peer_numpy``, ``kernel_1thread``, ``kernel_2threads``
+    Agent-steps per second (paths x followers x steps / seconds) on the same
+    closed loop (``vehicles``, explicit Euler-Maruyama, ``dt = 1e-5``, the
+    scenario's noise), 256 paths, for the NumPy peer of
+    ``benchmarks/peer_numpy.py`` and for :func:`fuzzybct.simulate.simulate`
+    with one and two threads.  Seconds are those of the time-stepping loop,
+    drawing the Brownian increments included, compilation and result
+    assembly excluded.  Before timing, the peer and the kernel are run on the
+    same Brownian increments and their trajectories compared
+    (``peer_agreement``).
+``W1`` .. ``W4``
+    The workloads of the issue, 20 s of simulated time each: ``W1``
+    ``vehicles`` with 1 path, ``W2`` with 1000 paths, ``W3`` ``numerical``
+    with 256 paths at noise scale 0.01, ``W4`` ``vehicles-cooperative`` with
+    256 paths (stiff: several step sizes are probed).  ``wall_s`` is the whole
+    :func:`~fuzzybct.simulate.simulate` call after compilation (time stepping
+    plus packing and result assembly).  A run longer than the profile's
+    ``max_agent_steps`` is measured on a shorter horizon (and, in the quick
+    profile, fewer paths) and extrapolated linearly in paths x steps; such
+    numbers carry ``extrapolated: true`` and ``wall_s_extrapolated_from``.
+``W2_peer``
+    The NumPy peer on W2 at explicit EM's stable ``dt = 1e-5``, always
+    extrapolated: the median time per step of a measured run with the same
+    1000 paths, times the 2e6 steps of 20 s.
+``scaling``
+    Time per step (one path, one thread, noise 0) and peak resident memory for
+    structurally balanced signed graphs with N = 16 .. 4096 followers: a
+    directed ring with two antagonistic cuts
+    (:func:`fuzzybct.graph.ring_with_cuts`) and a sparse random balanced
+    digraph (:func:`fuzzybct.graph.random_balanced`, mean in-degree 3, rows
+    rescaled so that ``sum_m |a_im| <= 1``: the loop's stiffness grows like
+    ``q_i^4``, DESIGN.md section 3).  The exponent ``p`` of
+    ``time per step ~ (N + |E|)^p`` is fitted by least squares in log-log.
+``roofline``
+    Work per agent-step counted from the code (:data:`WORK_TABLE`), the
+    machine's measured throughput for each kind of operation (numba
+    micro-benchmarks, one thread), and the fraction of that bound the kernel
+    reaches (see :func:`roofline`).
+
+Every timing is repeated (``repeats``, at least 3) and the median reported,
+with the individual values.  Ratios (speed-ups) come from timings taken side
+by side in one run.  Nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["BenchProfile", "QUICK", "FULL", "TINY", "PeakRSS", "run_bench", "bench_table",
+           "write_bench_json", "get_key", "load_peer", "peer_agreement", "throughput",
+           "workload", "w2_peer", "w4", "scaling", "scaling_scenario", "accuracy_matched",
+           "roofline", "machine_throughput", "work_per_agent_step", "WORK_TABLE",
+           "REQUIRED_KEYS"]
+
+HORIZON = 20.0
+"""Simulated seconds of the W workloads (the paper's figures)."""
+
+DEFAULT_ACCURACY_DT = {"vehicles": ("euler-maruyama", 1e-5),
+                       "numerical": ("euler-maruyama", 1e-5)}
+"""Documented step sizes used when no convergence study result is found:
+explicit EM at 1e-5 holds the funnel on ``vehicles`` (max |z| after T_s about
+4e-4) and ``numerical`` (3.3e-3 against 3.25e-3 at 1e-6), DESIGN.md section 3."""
+
+AGREEMENT_RTOL = 1e-9
+"""Peer-vs-kernel tolerance (relative to each state component's largest
+magnitude along the run).  Both sides evaluate the same formulas in a
+different order (the kernel reads the fuzzy basis through the input mean with
+one ``exp`` and a table of powers, takes ``cbrt(x*x)`` where the peer forms
+``exp`` per rule and normalises, ...), so single evaluations differ by a few
+ulp (about 1e-16 relative, tested at random states in tests/test_controller.py).
+Over 2000 steps the stable loop at ``dt = 1e-5`` carries such differences
+along with a growth of at most about 1e3 (measured: below 1e-12); 1e-9 keeps
+a margin of that, while a wrong gain, index or noise column gives 1e-6 .. 1."""
+
+
+# ---------------------------------------------------------------------------
+# Profiles
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchProfile:
+    """Sizes of one benchmark run.
+
+    Attributes
+    ----------
+    name : str
+    repeats : int
+        Repetitions of every timing (median reported); >= 3 except in the
+        test-only ``TINY`` profile.
+    seed : int
+    max_agent_steps : float
+        Largest ``paths * followers * steps`` of one timed W run; longer
+        workloads run a shorter horizon and are extrapolated.
+    max_paths : int or None
+        Cap on the paths of a measured W run (None: the workload's own).
+    throughput_paths, throughput_steps_kernel, throughput_steps_peer : int
+        The peer-vs-kernel throughput runs.
+    agree_seeds, agree_paths, agree_steps :
+        The peer-vs-kernel trajectory comparison.
+    w2_peer_steps : int
+        Steps of the measured peer run on W2 (1000 paths).
+    w4_candidates : tuple of (str, float)
+        (method, dt) probed on ``vehicles-cooperative``.
+    w4_probe_paths : int
+        Paths of each W4 probe (before extrapolation to 256).
+    w4_max_agent_steps : float
+        Budget of each W4 probe.
+    scaling_sizes : tuple of int
+    scaling_steps : (int, int)
+        Short and long horizon (steps) of every scaling size; memory is
+        measured for both, time from the long one.
+    roofline_n : int
+        Size of the micro-benchmark loops.
+    """
+
+    name: str
+    repeats: int = 3
+    seed: int = 0
+    max_agent_steps: float = 1e8
+    max_paths: int | None = None
+    throughput_paths: int = 256
+    throughput_steps_kernel: int = 2000
+    throughput_steps_peer: int = 200
+    agree_seeds: tuple = (0, 1, 2)
+    agree_paths: int = 2
+    agree_steps: int = 2000
+    w2_peer_steps: int = 200
+    w4_candidates: tuple = (("euler-maruyama", 1e-5), ("euler-maruyama", 1e-6),
+                            ("euler-maruyama", 1e-7), ("implicit-em", 1e-3))
+    w4_probe_paths: int = 8
+    w4_max_agent_steps: float = 5e7
+    scaling_sizes: tuple = (16, 64, 256, 1024, 4096)
+    scaling_steps: tuple = (200, 1000)
+    roofline_n: int = 2_000_000
+
+
+FULL = BenchProfile(name="full", max_agent_steps=math.inf, max_paths=None)
+"""The workloads exactly as defined (hours on two cores: W2 alone is 8e9 agent-steps)."""
+
+QUICK = BenchProfile(name="quick", max_agent_steps=1e6, max_paths=None,
+                     throughput_steps_kernel=400, throughput_steps_peer=40,
+                     agree_seeds=(0,), agree_steps=2000, w2_peer_steps=20,
+                     w4_candidates=(("euler-maruyama", 1e-5), ("euler-maruyama", 1e-6),
+                                    ("euler-maruyama", 1e-7), ("implicit-em", 1e-3)),
+                     w4_probe_paths=2, w4_max_agent_steps=5e5,
+                     scaling_sizes=(16, 64, 256, 512), scaling_steps=(50, 200),
+                     roofline_n=300_000)
+"""CI profile: about a minute and a half on two cores, compilation included."""
+
+TINY = BenchProfile(name="tiny", repeats=1, max_agent_steps=2e4, max_paths=4,
+                    throughput_paths=4, throughput_steps_kernel=20, throughput_steps_peer=5,
+                    agree_seeds=(0,), agree_paths=1, agree_steps=50, w2_peer_steps=3,
+                    w4_candidates=(("euler-maruyama", 1e-5), ("implicit-em", 1e-3)),
+                    w4_probe_paths=1, w4_max_agent_steps=2e3, scaling_sizes=(8, 16, 32),
+                    scaling_steps=(10, 20), roofline_n=20_000)
+"""For the tests only: every code path, tiny sizes, one repeat (timings meaningless)."""
+
+PROFILES = {"quick": QUICK, "full": FULL, "tiny": TINY}
+
+
+# ---------------------------------------------------------------------------
+# Helpers: timing, memory, the peer
+# ---------------------------------------------------------------------------
+
+
+def _median(values) -> float:
+    return float(statistics.median(values))
+
+
+def _status_kb(key: str) -> float | None:
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return float(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+class PeakRSS:
+    """Peak resident set size of this process over a ``with`` block.
+
+    On Linux the high-water mark ``VmHWM`` is reset at entry (writing ``5`` to
+    ``/proc/self/clear_refs``) and read at exit, so the peak belongs to the
+    block alone.  Where that is impossible the process-lifetime
+    ``ru_maxrss`` is reported and :attr:`reset` is False.
+    """
+
+    def __enter__(self):
+        self.reset = False
+        try:
+            with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
+                fh.write("5")
+            self.reset = True
+        except OSError:
+            pass
+        self.rss_before_mb = (_status_kb("VmRSS") or 0.0) / 1024.0
+        return self
+
+    def __exit__(self, *exc):
+        hwm = _status_kb("VmHWM") if self.reset else None
+        if hwm is None:
+            ru = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            hwm = ru / 1024.0 if sys.platform == "darwin" else float(ru)
+        self.peak_mb = hwm / 1024.0
+        return False
+
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def load_peer():
+    """Import the NumPy peer from the repository's ``benchmarks/peer_numpy.py``.
+
+    Returns
+    -------
+    module
+
+    Raises
+    ------
+    ScenarioError
+        If the file is not there (an installed package without the
+        repository checkout).
+    """
+    path = _repo_root() / "benchmarks" / "peer_numpy.py"
+    if not path.is_file():
+        raise ScenarioError("the NumPy peer is part of the repository, not of the installed "
+                            "package: run the benchmark from a checkout",
+                            field="benchmarks/peer_numpy.py")
+    name = "fuzzybct_bench_peer_numpy"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _kernel_state(ds) -> np.ndarray:
+    """The kernel's per-agent state blocks, shape (paths, time, N, 3n+2), for n = 2."""
+    return np.concatenate([ds.x.values, ds.alpha_star.values, ds.eta.values,
+                           ds.theta_hat.values[..., None], ds.vartheta_hat.values[..., None],
+                           ds.phi_hat.values[..., None]], axis=-1)
+
+
+def _finite(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+# ---------------------------------------------------------------------------
+# Peer agreement
+# ---------------------------------------------------------------------------
+
+
+def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2), *,
+                   paths: int = 2, nsteps: int = 2000, dt: float = 1e-5) -> dict:
+    """Run the NumPy peer and the kernel on the same Brownian increments and compare.
+
+    Both draw path ``p``'s increments from ``SeedSequence(seed).spawn(paths)[p]``
+    with :func:`fuzzybct.integrators.brownian_increments` (one column per
+    follower).  The kernel records every step (``record_every = dt``).
+
+    Parameters
+    ----------
+    cases : sequence of (str, float)
+        (built-in scenario, noise scale).
+    seeds : sequence of int
+    paths, nsteps : int
+    dt : float
+
+    Returns
+    -------
+    dict
+        ``max_rel_dev`` (the largest, over cases, seeds, paths, steps, agents
+        and state components, of ``|kernel - peer|`` divided by that
+        component's largest ``|kernel|`` along the run), ``max_rel_dev_u``
+        (the same for the commanded inputs), ``rtol`` (:data:`AGREEMENT_RTOL`)
+        and its reason, ``agree`` (both below ``rtol`` and no path stopped on
+        one side only), and the per-case values.
+    """
+    from fuzzybct.config import load_scenario
+    from fuzzybct.simulate import simulate
+
+    peer = load_peer()
+    per_case = []
+    worst = 0.0
+    worst_u = 0.0
+    same_stops = True
+    for name, noise in cases:
+        sc = load_scenario(name)
+        for seed in seeds:
+            ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt,
+                          record_every=dt, noise_scale=noise, progress=False)
+            k = _kernel_state(ds)
+            r = peer.simulate_peer(sc, paths=paths, seed=seed, nsteps=nsteps, dt=dt,
+                                   noise_scale=noise)
+            dev = _rel_dev(k, r.state, axes=(1,))
+            dev_u = _rel_dev(ds.u.values, r.u, axes=(1,))
+            stops_k = (np.isfinite(ds.funnel_exit_time.values)
+                       | np.isfinite(ds.diverged_time.values))
+            stops_p = np.isfinite(r.stop_time)
+            same = bool(np.array_equal(stops_k, stops_p))
+            same_stops &= same
+            worst = max(worst, dev)
+            worst_u = max(worst_u, dev_u)
+            per_case.append({"scenario": name, "noise_scale": noise, "seed": seed,
+                             "max_rel_dev": dev, "max_rel_dev_u": dev_u,
+                             "stopped_kernel": int(stops_k.sum()),
+                             "stopped_peer": int(stops_p.sum()), "same_stops": same})
+    return {"max_rel_dev": worst, "max_rel_dev_u": worst_u, "rtol": AGREEMENT_RTOL,
+            "rtol_reason": AGREEMENT_RTOL_REASON, "paths": paths, "steps": nsteps, "dt": dt,
+            "agree": bool(worst < AGREEMENT_RTOL and worst_u < AGREEMENT_RTOL and same_stops),
+            "cases": per_case}
+
+
+AGREEMENT_RTOL_REASON = (
+    "same formulas evaluated in a different order (fuzzy basis through the input mean with "
+    "one exp vs exp per rule, cbrt vs pow, ...): ~1e-16 per evaluation, carried by the "
+    "stable loop over 2000 steps with growth below ~1e3; a wrong gain or index gives 1e-6..1")
+
+
+def _rel_dev(a, b, axes) -> float:
+    """max |a - b| / max_along(|a|) with the normaliser taken per component over `axes`
+    (and paths); NaN where both are NaN is ignored, NaN on one side only counts as inf."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    both_nan = np.isnan(a) & np.isnan(b)
+    one_nan = np.isnan(a) ^ np.isnan(b)
+    if one_nan.any():
+        return math.inf
+    scale = np.nanmax(np.abs(a), axis=(0,) + tuple(axes), keepdims=True)
+    scale = np.where(scale > 0, scale, 1.0)
+    d = np.where(both_nan, 0.0, np.abs(a - b)) / scale
+    return float(np.max(d)) if d.size else 0.0
+
+
+# ---------------------------------------------------------------------------
+# Throughput: peer vs kernel
+# ---------------------------------------------------------------------------
+
+
+def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
+                noise_scale=None, seed=0, record_every=None):
+    """One simulate() call; returns (loop seconds, call seconds, dataset)."""
+    from fuzzybct.simulate import simulate
+
+    rec = record_every if record_every is not None else nsteps * dt
+    c0 = _cpu_s()
+    t0 = time.perf_counter()
+    ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt, method=method,
+                  noise_scale=noise_scale, record_every=rec, threads=threads, progress=False)
+    call = time.perf_counter() - t0
+    ds.attrs["bench_cpu_s"] = _cpu_s() - c0
+    return float(ds.attrs["wall_time_s"]), call, ds
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process so far (all threads, user + system)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
+    """Agent-steps per second of the peer and of the kernel (1 and 2 threads).
+
+    ``vehicles``, explicit EM, ``dt = 1e-5``, noise scale 1 (the scenario's),
+    ``profile.throughput_paths`` paths.  The three are timed in turn within one
+    repetition, so that a change of the machine's load affects them alike.
+
+    Parameters
+    ----------
+    profile : BenchProfile
+    log : callable
+        Receives one line per repetition.
+
+    Returns
+    -------
+    dict
+        ``peer_numpy``, ``kernel_1thread``, ``kernel_2threads``, each with
+        ``agent_steps_per_s`` (median), the repeats, paths and steps.
+    """
+    import numba
+
+    from fuzzybct.config import load_scenario
+
+    peer = load_peer()
+    sc = load_scenario("vehicles")
+    N = sc.n_agents
+    P = profile.throughput_paths
+    dt = 1e-5
+    two = min(2, numba.config.NUMBA_NUM_THREADS)
+    rates = {"peer_numpy": [], "kernel_1thread": [], "kernel_2threads": []}
+    cpu_share = {k: [] for k in rates}
+    pp = peer.NumpyPeer(sc)
+    for rep in range(profile.repeats):
+        c0, t0 = _cpu_s(), time.perf_counter()
+        r = peer.simulate_peer(pp, paths=P, seed=profile.seed,
+                               nsteps=profile.throughput_steps_peer, dt=dt, noise_scale=1.0,
+                               record_every=profile.throughput_steps_peer)
+        cpu_share["peer_numpy"].append((_cpu_s() - c0) / (time.perf_counter() - t0))
+        rates["peer_numpy"].append(P * N * profile.throughput_steps_peer / r.wall_s)
+        for key, th in (("kernel_1thread", 1), ("kernel_2threads", two)):
+            t0 = time.perf_counter()
+            loop, _, ds = _kernel_run(sc, paths=P, nsteps=profile.throughput_steps_kernel, dt=dt,
+                                      threads=th, noise_scale=1.0, seed=profile.seed)
+            cpu_share[key].append(ds.attrs["bench_cpu_s"] / (time.perf_counter() - t0))
+            rates[key].append(P * N * profile.throughput_steps_kernel / loop)
+        log(f"  throughput repeat {rep + 1}/{profile.repeats}: peer "
+            f"{rates['peer_numpy'][-1]:.3g}, kernel 1 thread {rates['kernel_1thread'][-1]:.3g}, "
+            f"{two} threads {rates['kernel_2threads'][-1]:.3g} agent-steps/s")
+    out = {}
+    for key, vals in rates.items():
+        steps = (profile.throughput_steps_peer if key == "peer_numpy"
+                 else profile.throughput_steps_kernel)
+        out[key] = {"agent_steps_per_s": _median(vals), "repeats": vals,
+                    "cpu_cores_used": _median(cpu_share[key]),
+                    "cpu_cores_used_note": "process CPU seconds / wall seconds of the call: "
+                                           "below the thread count when the machine's other "
+                                           "work holds the cores",
+                    "paths": P,
+                    "agents": N, "steps": steps, "dt": dt, "scenario": "vehicles",
+                    "method": "euler-maruyama", "noise_scale": 1.0,
+                    "threads": 1 if key != "kernel_2threads" else two}
+    out["kernel_2threads"]["speedup_vs_peer"] = (out["kernel_2threads"]["agent_steps_per_s"]
+                                                 / out["peer_numpy"]["agent_steps_per_s"])
+    out["kernel_1thread"]["speedup_vs_peer"] = (out["kernel_1thread"]["agent_steps_per_s"]
+                                                / out["peer_numpy"]["agent_steps_per_s"])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Accuracy-matched step sizes
+# ---------------------------------------------------------------------------
+
+
+def accuracy_matched(scenario: str, noise_scale: float, search_dirs=None,
+                     step_cost: Callable[[str, float], float] | None = None) -> dict:
+    """The method and ``dt`` a workload is run at.
+
+    Looks for a result of :func:`fuzzybct.studies.convergence_study`
+    (``*convergence*.nc`` under ``docs/results`` of the working directory and
+    of the repository, whose ``summary`` names this scenario and noise scale
+    and has a converged reference) and takes, among the methods with a
+    validated ``dt``, the one with the least cost per simulated second,
+    ``step_cost(method, dt) / dt``.  Without such a result it uses
+    :data:`DEFAULT_ACCURACY_DT`.
+
+    Parameters
+    ----------
+    scenario : str
+    noise_scale : float
+    search_dirs : sequence of Path, optional
+    step_cost : callable, optional
+        Seconds per step of a method at a dt (measured by :func:`workload`);
+        default: 1 for explicit EM, 8 for any other scheme (the drift-implicit
+        step's cost, :mod:`fuzzybct.integrators`).
+
+    Returns
+    -------
+    dict
+        ``method``, ``dt``, ``source`` (how the choice was made).
+    """
+    if step_cost is None:
+        def step_cost(m, dt):
+            return 1.0 if m == "euler-maruyama" else 8.0
+    dirs = search_dirs if search_dirs is not None else [Path.cwd() / "docs" / "results",
+                                                        _repo_root() / "docs" / "results"]
+    seen = set()
+    for d in dirs:
+        d = Path(d)
+        if not d.is_dir():
+            continue
+        for f in sorted(d.glob("*convergence*.nc")):
+            if f.resolve() in seen:
+                continue
+            seen.add(f.resolve())
+            summ = _convergence_summary(f)
+            if not summ or summ.get("scenario") != scenario:
+                continue
+            if not math.isclose(float(summ.get("noise_scale", -1)), noise_scale):
+                continue
+            valid = {m: v for m, v in (summ.get("validated_dt") or {}).items() if v}
+            if not valid:
+                continue
+            costs = {k: float(step_cost(k, float(v))) for k, v in valid.items()}
+            m = min(valid, key=lambda k: costs[k] / float(valid[k]))
+            return {"method": m, "dt": float(valid[m]),
+                    "source": f"convergence study {f.name}: validated_dt {valid}, cost per "
+                              f"step {costs}, least cost per simulated second"}
+    m, dt = DEFAULT_ACCURACY_DT.get(scenario, ("euler-maruyama", 1e-5))
+    return {"method": m, "dt": dt,
+            "source": "documented default (no convergence study result for this scenario "
+                      "and noise scale): explicit EM holds the funnel at dt = 1e-5 "
+                      "(DESIGN.md section 3)"}
+
+
+def _convergence_summary(path: Path) -> dict | None:
+    try:
+        import xarray as xr
+
+        with xr.open_dataset(path) as ds:
+            text = ds.attrs.get("summary")
+        return json.loads(text) if text else None
+    except Exception:  # noqa: BLE001 - an unreadable file is just not a study result
+        return None
+
+
+# ---------------------------------------------------------------------------
+# W1 .. W3: a workload, measured or extrapolated
+# ---------------------------------------------------------------------------
+
+
+def _plan(paths: int, agents: int, steps: int, profile: BenchProfile, budget=None):
+    """Paths and steps actually run for a workload of `paths` x `steps`."""
+    budget = profile.max_agent_steps if budget is None else budget
+    p = paths if profile.max_paths is None else min(paths, profile.max_paths)
+    if p * agents * steps <= budget:
+        return p, steps
+    s = int(max(10, min(steps, budget // (p * agents))))
+    return p, s
+
+
+def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
+             profile: BenchProfile, record_samples: int = 200, memory: bool = False,
+             log: Callable[[str], None] = print) -> dict:
+    """Time one 20 s workload at its accuracy-matched method and dt.
+
+    Parameters
+    ----------
+    name : str
+        ``"W1"`` ...
+    scenario : str
+        Built-in scenario.
+    paths : int
+        Paths of the workload as defined.
+    noise_scale : float or None
+        None: the scenario's own.
+    profile : BenchProfile
+    record_samples : int
+        The full run records ``record_samples + 1`` samples (``record_every =
+        20 s / record_samples``); a shortened run records as many over its
+        shorter horizon, so that its memory is that of the full run.
+    memory : bool
+        Also measure the peak resident memory of the call.
+    log : callable
+        Receives one line per repetition.
+
+    Returns
+    -------
+    dict
+    """
+    from fuzzybct.config import load_scenario
+
+    sc = load_scenario(scenario)
+    noise = float(sc.noise_scale if noise_scale is None else noise_scale)
+
+    def step_cost(method, dt):
+        """Median seconds per step of one path over 500 steps (for the choice only)."""
+        vals = [_kernel_run(sc, paths=1, nsteps=500, dt=dt, method=method, noise_scale=noise,
+                            threads=1)[0] / 500 for _ in range(3)]
+        return _median(vals)
+
+    choice = accuracy_matched(scenario, noise, step_cost=step_cost)
+    dt, method = choice["dt"], choice["method"]
+    steps = int(round(HORIZON / dt))
+    N = sc.n_agents
+    p_run, s_run = _plan(paths, N, steps, profile)
+    stride = max(1, s_run // record_samples)
+    rec = stride * dt
+    loops, calls, rss, rss0 = [], [], [], []
+    for rep in range(profile.repeats):
+        # the same seed in every repeat: the repeats do the same work
+        with PeakRSS() as mem:
+            loop, call, ds = _kernel_run(sc, paths=p_run, nsteps=s_run, dt=dt, method=method,
+                                         noise_scale=noise, seed=profile.seed,
+                                         record_every=rec)
+        loops.append(loop)
+        calls.append(call)
+        rss.append(mem.peak_mb)
+        rss0.append(mem.rss_before_mb)
+        stop = np.fmin(ds.funnel_exit_time.values, ds.diverged_time.values)
+        n_exit = int(np.isfinite(ds.funnel_exit_time.values).sum())
+        n_div = int(np.isfinite(ds.diverged_time.values).sum())
+        del ds
+        log(f"  {name} repeat {rep + 1}/{profile.repeats}: {p_run} paths x {s_run} steps "
+            f"in {loop:.3g} s (call {call:.3g} s)"
+            + (f"; {n_exit} left the funnel, {n_div} diverged" if n_exit + n_div else ""))
+    # path-steps actually taken (a path stops at its funnel exit or divergence)
+    done = np.where(np.isfinite(stop), np.minimum(np.round(stop / dt), s_run), s_run)
+    done_total = float(max(done.sum(), 1.0))
+    factor = (paths * steps) / done_total
+    loop_m, call_m = _median(loops), _median(calls)
+    exact = (p_run, s_run) == (paths, steps)
+    wall = call_m if exact else (call_m - loop_m) + loop_m * factor
+    out = {"scenario": scenario, "paths": paths, "horizon": HORIZON, "method": method,
+           "dt": dt, "noise_scale": noise, "accuracy_choice": choice["source"],
+           "agents": N, "steps": steps, "wall_s": wall,
+           "agent_steps_per_s": N * done_total / loop_m,
+           "extrapolated": not exact, "seed": profile.seed,
+           "paths_left_funnel": n_exit, "paths_diverged": n_div,
+           "held_funnel_while_measured": n_exit + n_div == 0,
+           "repeats_loop_s": loops, "repeats_call_s": calls,
+           "record_every": HORIZON / record_samples}
+    if not exact:
+        out["wall_s_extrapolated_from"] = {
+            "paths": p_run, "steps": s_run, "horizon": s_run * dt, "loop_s": loop_m,
+            "call_s": call_m, "path_steps_done": done_total, "factor": factor,
+            "rule": "wall = (call - loop) + loop * (paths * steps) / (path-steps done in the "
+                    "measured run): the time-stepping loop scales linearly in path-steps, "
+                    "the packing and result assembly are kept as measured (the shortened "
+                    "run records as many samples as the full one); every path is assumed to "
+                    "run the whole 20 s (paths that leave the funnel earlier stop, so the "
+                    "real run is at most this long)"}
+    if memory:
+        out["peak_rss_mb"] = _median(rss)
+        out["peak_rss_repeats_mb"] = rss
+        out["rss_before_call_mb"] = _median(rss0)
+        out["peak_rss_increase_mb"] = _median(rss) - _median(rss0)
+        out["peak_rss_note"] = ("peak resident memory of the process during the simulate() "
+                                "call (VmHWM reset before it), the interpreter, numpy, "
+                                "xarray and the compiled kernel included"
+                                + ("" if p_run == paths else
+                                   f"; measured with {p_run} paths, not {paths}"))
+    return out
+
+
+def w2_peer(profile: BenchProfile, w2: dict, log: Callable[[str], None] = print) -> dict:
+    """The NumPy peer on W2 (1000 paths, 20 s) at explicit EM's stable ``dt = 1e-5``.
+
+    Extrapolated: median seconds per step of a measured run with the same 1000
+    paths (``profile.w2_peer_steps`` steps, increments drawn as in the kernel's
+    driver) times the 2e6 steps of 20 s.
+
+    Parameters
+    ----------
+    profile : BenchProfile
+    w2 : dict
+        The W2 result (for its paths).
+    log : callable
+
+    Returns
+    -------
+    dict
+    """
+    from fuzzybct.config import load_scenario
+
+    peer = load_peer()
+    sc = load_scenario("vehicles")
+    dt = 1e-5
+    P = w2["paths"] if profile.max_paths is None else min(w2["paths"], profile.max_paths)
+    nsteps = profile.w2_peer_steps
+    pp = peer.NumpyPeer(sc)
+    walls = []
+    for rep in range(profile.repeats):
+        r = peer.simulate_peer(pp, paths=P, seed=profile.seed, nsteps=nsteps, dt=dt,
+                               noise_scale=float(sc.noise_scale), record_every=nsteps)
+        walls.append(r.wall_s)
+        log(f"  W2_peer repeat {rep + 1}/{profile.repeats}: {P} paths x {nsteps} steps in "
+            f"{r.wall_s:.3g} s")
+    steps = int(round(HORIZON / dt))
+    per_step = _median(walls) / nsteps
+    est = per_step * steps * (w2["paths"] / P)
+    return {"wall_s_estimated": est, "extrapolated": True, "method": "euler-maruyama",
+            "dt": dt, "paths": w2["paths"], "horizon": HORIZON,
+            "wall_s_extrapolated_from": {
+                "paths": P, "steps": nsteps, "wall_s_median": _median(walls),
+                "repeats_s": walls,
+                "rule": f"median seconds per step of {P} paths x {nsteps} steps, times "
+                        f"{steps} steps" + ("" if P == w2["paths"] else
+                                            f" and {w2['paths']}/{P} paths")}}
+
+
+# ---------------------------------------------------------------------------
+# W4: the stiff cooperative case
+# ---------------------------------------------------------------------------
+
+
+def w4(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
+    """``vehicles-cooperative``, 256 paths, 20 s: does it hold, at what dt, at what cost.
+
+    Every candidate (method, dt) of the profile is probed with
+    ``w4_probe_paths`` paths over the horizon that ``w4_max_agent_steps``
+    allows (capped at 20 s); "held" means no path left the funnel or
+    diverged over the probe.  The cost of the full workload (256 paths x 20 s)
+    is extrapolated linearly from the probe.  The result names the cheapest
+    explicit-EM candidate that held; implicit EM is reported but not chosen,
+    since a convergence study against a fine explicit reference has not
+    validated it on this scenario (it can damp a real instability, DESIGN.md
+    section 3).
+
+    Parameters
+    ----------
+    profile : BenchProfile
+    log : callable
+
+    Returns
+    -------
+    dict
+    """
+    from fuzzybct.config import load_scenario
+
+    sc = load_scenario("vehicles-cooperative")
+    N = sc.n_agents
+    paths = 256
+    rows = []
+    for method, dt in profile.w4_candidates:
+        steps_full = int(round(HORIZON / dt))
+        p = min(profile.w4_probe_paths, paths)
+        budget = min(profile.w4_max_agent_steps, profile.max_agent_steps)
+        s = int(max(10, min(steps_full, budget // (p * N))))
+        loops = []
+        ds = None
+        for rep in range(profile.repeats):
+            loop, call, ds = _kernel_run(sc, paths=p, nsteps=s, dt=dt, method=method,
+                                         seed=profile.seed, record_every=s * dt)
+            loops.append(loop)
+        ex = ds.funnel_exit_time.values
+        dv = ds.diverged_time.values
+        held = bool(np.all(np.isnan(ex)) and np.all(np.isnan(dv)))
+        first_fail = np.nanmin(np.concatenate([ex, dv])) if not held else math.nan
+        loop_m = _median(loops)
+        # a path that stopped early did fewer steps: the rate is only meaningful if it held
+        rate = p * N * s / loop_m if held else None
+        est = (paths * N * steps_full / rate) if rate else None
+        row = {"method": method, "dt": dt, "probe_paths": p, "probe_steps": s,
+               "probe_horizon": s * dt, "held": held,
+               "first_stop_time": _finite(first_fail),
+               "paths_exited": int(np.isfinite(ex).sum()),
+               "paths_diverged": int(np.isfinite(dv).sum()),
+               "max_abs_u": _finite(np.nanmax(ds.max_abs_u.values)),
+               "probe_loop_s": loop_m, "probe_repeats_s": loops,
+               "agent_steps_per_s": rate, "wall_s_extrapolated": est,
+               "validated_against_explicit_reference": method == "euler-maruyama"}
+        rows.append(row)
+        log(f"  W4 {method} dt={dt:g}: {'held' if held else 'stopped'} over "
+            f"{s * dt:.3g} s ({p} paths)"
+            + (f", first stop at {first_fail:.3g} s" if not held else "")
+            + (f", 256 x 20 s would take {est:.3g} s" if est else ""))
+    ok = [r for r in rows if r["held"] and r["validated_against_explicit_reference"]]
+    best = min(ok, key=lambda r: r["wall_s_extrapolated"]) if ok else None
+    stable_implicit = [r for r in rows if r["held"] and r["method"] == "implicit-em"]
+    out = {"scenario": "vehicles-cooperative", "paths": paths, "horizon": HORIZON,
+           "noise_scale": float(sc.noise_scale), "candidates": rows,
+           "holds": best is not None,
+           "holds_meaning": "no path left the funnel or diverged over the probe horizon of "
+                            "the chosen candidate (explicit EM only)",
+           "method": best["method"] if best else None, "dt": best["dt"] if best else None,
+           "probe_horizon": best["probe_horizon"] if best else None,
+           "wall_s": best["wall_s_extrapolated"] if best else None,
+           "extrapolated": bool(best and (best["probe_paths"] != paths
+                                          or best["probe_steps"]
+                                          != int(round(HORIZON / best["dt"])))),
+           "implicit_em_stable_at": [r["dt"] for r in stable_implicit],
+           "note": "implicit-em 'holding' at large dt is stability, not accuracy: it is not "
+                   "chosen without a convergence study on this scenario (DESIGN.md section 3)"}
+    if best is not None and out["extrapolated"]:
+        out["wall_s_extrapolated_from"] = {
+            "paths": best["probe_paths"], "steps": best["probe_steps"],
+            "loop_s": best["probe_loop_s"],
+            "rule": "loop seconds x (256 x steps of 20 s) / (probe paths x probe steps)"}
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Scaling with the graph size
+# ---------------------------------------------------------------------------
+
+
+def scaling_scenario(graph, *, horizon: float, dt: float = 1e-5,
+                     record_every: float | None = None, template: str = "vehicles"):
+    """A scenario on `graph` with the controller, agents and leader of `template`.
+
+    The template's TOML is loaded, ``[graph]`` replaced by the graph's signed
+    edges (``edges = [[i, m, a_im], ...]``, 1-based) and leader weights, and
+    every follower starts at ``x_i(0) = [0.01 S_i, 0]`` (``S_i`` the gauge of
+    Lemma 2): with ``y_r(0) = 0`` this gives ``z_i1(0) = 0.01 S_i |b_i|``,
+    well inside ``sigma(0)``.  Noise is off.
+
+    Parameters
+    ----------
+    graph : SignedDigraph
+    horizon, dt : float
+    record_every : float, optional
+        Default: ``horizon / 2`` (three samples).
+    template : str
+
+    Returns
+    -------
+    Scenario
+    """
+    from fuzzybct.config import load_scenario, parse_scenario
+
+    base = load_scenario(template)
+    data = tomllib.loads(base.to_toml())
+    indptr, indices, weights = graph.csr()
+    edges = []
+    for i in range(graph.n):
+        for e in range(indptr[i], indptr[i + 1]):
+            edges.append([i + 1, int(indices[e]) + 1, float(weights[e])])
+    data["name"] = f"{template}-scaling-{graph.n}"
+    data["description"] = f"{template} agents on a generated signed digraph (benchmark)"
+    data["graph"] = {"leader": [float(v) for v in graph.leader], "edges": edges,
+                     "label": "generated for the scaling benchmark"}
+    gauge = np.asarray(graph.gauge, float)
+    data["agents"]["x0"] = [[0.01 * float(s), 0.0] for s in gauge]
+    data["simulation"] = {"horizon": float(horizon), "dt": float(dt), "noise_scale": 0.0,
+                          "record_every": float(record_every if record_every else horizon / 2),
+                          "method": "euler-maruyama"}
+    return parse_scenario(data, source="<scaling benchmark>")
+
+
+def _scaling_graph(kind: str, n: int, seed: int):
+    import scipy.sparse as sp
+
+    from fuzzybct.graph import SignedDigraph, random_balanced, ring_with_cuts
+
+    if kind == "ring":
+        return ring_with_cuts(n, cuts=(n // 4, (3 * n) // 4), leader_weight=1.0, leaders=(0,))
+    g = random_balanced(n, avg_degree=3.0, seed=seed, leader_fraction=0.05)
+    # rescale rows so that sum_m |a_im| <= 1 (signs and hence balance unchanged)
+    A = g.adjacency_sparse().astype(float)
+    rows = np.asarray(abs(A).sum(axis=1)).ravel()
+    scale = 1.0 / np.maximum(rows, 1.0)
+    A = sp.csr_array(sp.diags_array(scale) @ A)
+    b = np.sign(g.leader) * np.minimum(np.abs(g.leader), 1.0)
+    return SignedDigraph(A, b)
+
+
+def _with_horizon(sc, horizon: float):
+    """`sc` with another horizon and record interval, sharing its graph object (so that
+    graph properties such as hbar are computed once); the scenario is unchanged otherwise."""
+    import copy
+    import dataclasses
+
+    raw = copy.deepcopy(sc.raw)
+    raw["simulation"]["horizon"] = float(horizon)
+    raw["simulation"]["record_every"] = float(horizon / 2)
+    return dataclasses.replace(sc, horizon=float(horizon), record_every=float(horizon / 2),
+                               raw=raw)
+
+
+def _scenario_run(sc, threads=None):
+    """simulate() with the scenario's own settings (no re-parsing); (loop seconds, dataset)."""
+    from fuzzybct.simulate import simulate
+
+    ds = simulate(sc, paths=1, seed=0, threads=threads, progress=False)
+    return float(ds.attrs["wall_time_s"]), ds
+
+
+def scaling(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
+    """Time per step and peak memory against the number of followers.
+
+    For each graph kind (``ring``: directed ring with two antagonistic cuts,
+    leader at follower 1; ``random``: sparse random balanced digraph) and size
+    N: one path, one thread, noise 0, explicit EM at ``dt = 1e-5``, two
+    horizons (``profile.scaling_steps``) each recording three samples.  The
+    time per step is the median over the repeats of the long horizon's loop
+    seconds divided by its steps; the peak resident memory of the process is
+    taken during each horizon's call (VmHWM reset before it), so the two
+    values show that memory does not grow with the number of steps (beyond
+    the Brownian increments, drawn in chunks of at most 32 MB).
+
+    Parameters
+    ----------
+    profile : BenchProfile
+    log : callable
+
+    Returns
+    -------
+    dict
+        Per kind: rows (N, |E|, time per step, per agent-step, peak RSS for
+        both horizons, whether every path held the funnel) and the fitted
+        ``exponent`` of time per step against ``N + |E|``; ``exponent`` (the
+        larger of the two).
+    """
+    short, long_ = profile.scaling_steps
+    dt = 1e-5
+    out = {"dt": dt, "paths": 1, "threads": 1, "steps": [short, long_], "kinds": {}}
+    worst = -math.inf
+    for kind in ("ring", "random"):
+        rows = []
+        for n in profile.scaling_sizes:
+            g = _scaling_graph(kind, int(n), profile.seed)
+            E = int(g.num_edges)
+            sc_l = scaling_scenario(g, horizon=long_ * dt, dt=dt)
+            sc_s = _with_horizon(sc_l, short * dt)
+            _ = sc_l.graph.hbar  # shared by both; simulate() puts it in the attributes
+            peaks = {}
+            loops = []
+            loops_short = []
+            held = True
+            for label, sc, steps in (("short", sc_s, short), ("long", sc_l, long_)):
+                for rep in range(profile.repeats):
+                    with PeakRSS() as mem:
+                        loop, ds = _scenario_run(sc, threads=1)
+                    held &= bool(np.isnan(ds.funnel_exit_time.values[0])
+                                 and np.isnan(ds.diverged_time.values[0]))
+                    del ds
+                    peaks.setdefault(label, []).append(mem.peak_mb)
+                    (loops if label == "long" else loops_short).append(loop)
+            tps = _median(loops) / long_
+            marginal = (_median(loops) - _median(loops_short)) / (long_ - short)
+            row = {"N": int(n), "edges": E, "N_plus_E": int(n) + E, "time_per_step_s": tps,
+                   "marginal_time_per_step_s": marginal,
+                   "time_per_agent_step_s": tps / n, "repeats_loop_s": loops,
+                   "peak_rss_mb_short": _median(peaks["short"]),
+                   "peak_rss_mb_long": _median(peaks["long"]),
+                   "rss_reset": mem.reset, "held": held}
+            rows.append(row)
+            log(f"  scaling {kind} N={n}: {tps * 1e6:.3g} us/step, peak RSS "
+                f"{row['peak_rss_mb_short']:.0f} / {row['peak_rss_mb_long']:.0f} MB "
+                f"({short} / {long_} steps){'' if held else ', FUNNEL NOT HELD'}")
+        x = np.log([r["N_plus_E"] for r in rows])
+        y = np.log([r["time_per_step_s"] for r in rows])
+        p = float(np.polyfit(x, y, 1)[0]) if len(rows) >= 2 else math.nan
+        ym = np.array([r["marginal_time_per_step_s"] for r in rows])
+        pm = (float(np.polyfit(x, np.log(ym), 1)[0]) if len(rows) >= 2 and np.all(ym > 0)
+              else math.nan)
+        worst = max(worst, p)
+        out["kinds"][kind] = {"rows": rows, "exponent": p, "exponent_marginal": pm,
+                              "graph": ("ring_with_cuts(N, cuts=(N//4, 3N//4), leader_weight=1, "
+                                        "leaders=(0,))" if kind == "ring" else
+                                        "random_balanced(N, avg_degree=3, seed, "
+                                        "leader_fraction=0.05), rows scaled to "
+                                        "sum_m |a_im| <= 1, |b_i| <= 1")}
+    out["exponent"] = worst
+    out["exponent_fit"] = ("least squares of log(time per step of the long run) on "
+                           "log(N + |E|) over the sizes; 'exponent' is the larger of the two "
+                           "graph kinds.  'exponent_marginal' fits (t_long - t_short) / "
+                           "(steps_long - steps_short) instead, which removes the cost paid "
+                           "once per kernel call (allocating and zeroing the per-path "
+                           "buffers); in a long run that cost recurs once per chunk of "
+                           "about 32 MB of Brownian increments")
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Roofline
+# ---------------------------------------------------------------------------
+
+OPS = ("flop", "div", "sqrt", "exp", "log", "tan", "tanh", "cbrt", "sin", "cos", "normal")
+"""Operation kinds of :data:`WORK_TABLE`.  ``flop``: add, subtract, multiply,
+negate (an FMA counts 2); divisions, square roots and the calls of libm are
+counted apart because their throughput differs by 10-100x; ``normal``: one
+standard normal variate drawn by numpy's generator."""
+
+WORK_TABLE = (
+    # (where, per, counts, what)
+    ("ftpf_eval (t < T_s)", "path-step",
+     {"flop": 12, "div": 1, "log": 4, "exp": 2},
+     "sigma, dsigma of the improved FTPF; after T_s a comparison only"),
+    ("leader_eval (sine)", "path-step", {"flop": 6, "sin": 1, "cos": 1},
+     "y_r = A sin(w t + phi) + c, ydot_r"),
+    ("agent_rhs: neighbour loop", "edge", {"flop": 4},
+     "sum_m a_im y_m, sums of x_m1 and x_m2 for the fuzzy inputs"),
+    ("consensus_error + mu", "agent-step", {"flop": 4, "div": 1}, "eq. (11), z / sigma"),
+    ("error_transformation", "agent-step", {"flop": 4, "tan": 1}, "eqs. (12), (15)"),
+    ("xi, xi q", "agent-step", {"flop": 1, "div": 1}, "xi = xi sigma / sigma"),
+    ("fuzzy_norm_pair step 1 (n12, n11)", "agent-step",
+     {"flop": 2 * 3 + 2 * 35 + 1, "div": 4, "exp": 2, "cbrt": 1},
+     "two inputs, one basis each: inv2w2 s1, exp, powers g^1..4 and 1/g, 7 rules x 4, "
+     "se2/se^2; n11^(2/3) = cbrt(n11^2)"),
+    ("virtual_control_first", "agent-step", {"flop": 42, "div": 2, "cbrt": 1}, "eq. (22)"),
+    ("command_filter", "agent-step", {"flop": 1, "div": 1}, "R10"),
+    ("compensator_first", "agent-step", {"flop": 11}, "eq. (17)"),
+    ("fuzzy_norm_pair step 2 (both bases)", "agent-step",
+     {"flop": 1 + 3 + 2 * 35 + 1, "div": 4, "exp": 1, "cbrt": 1},
+     "xbar_2 = [x_1, x_2]: one exp shared by the two bases"),
+    ("zeta, zbar step 2", "agent-step", {"flop": 2}, "eq. (16)"),
+    ("intermediate_control", "agent-step", {"flop": 33, "div": 1, "tanh": 1},
+     "eq. (31) with kappa_2 (R6, R8)"),
+    ("compensator_last", "agent-step", {"flop": 6}, "R9"),
+    ("fault_tolerant_law", "agent-step", {"flop": 11, "div": 1, "sqrt": 1}, "eq. (33)"),
+    ("actuators", "actuator", {"flop": 5}, "u = sgn(l) alphabar, eq. (10), sum l omega"),
+    ("adaptive_laws", "agent-step", {"flop": 14}, "eq. (34), dsum"),
+    ("vehicle_dynamics + chain terms", "agent-step", {"flop": 6, "div": 2},
+     "eq. (43) in state form (R14)"),
+    ("running statistics (t < T_s)", "agent-step", {"flop": 2}, "IAE += |z| dt"),
+    ("Euler-Maruyama update", "agent-step", {"flop": 24},
+     "drift *= dt (8), s += incr (8), 2 noisy rows x (g dW, scale, add)"),
+    ("Brownian increments", "agent-step", {"normal": 1, "flop": 1},
+     "one N(0,1) draw and the sqrt(dt) scaling (numpy, outside the kernel)"),
+)
+"""Work of one time step of one order-2 follower, counted by reading
+:func:`fuzzybct.controller.make_agent_rhs` (agent_rhs and the functions it
+calls), ``network_rhs`` and ``run_chunk`` of :mod:`fuzzybct.simulate` and
+:func:`fuzzybct.integrators.em_update`.  ``per``: ``agent-step`` (once per
+follower and step), ``path-step`` (once per path and step, shared by the N
+followers), ``edge`` (once per neighbour), ``actuator``.  Comparisons,
+branches and integer index arithmetic are not counted; constant products the
+compiler folds are not counted.  The counts are for the code as it is and
+are an estimate to a few percent."""
+
+
+def work_per_agent_step(n_agents: int, edges: int, actuators: int) -> dict:
+    """Sum :data:`WORK_TABLE` for one follower-step of a network.
+
+    Parameters
+    ----------
+    n_agents : int
+        Followers (the path-step work is shared by them).
+    edges : int
+        Number of follower-follower edges (mean in-degree = edges / n_agents).
+    actuators : int
+        Actuators per follower.
+
+    Returns
+    -------
+    dict
+        Count per operation kind of :data:`OPS`.
+    """
+    tot = dict.fromkeys(OPS, 0.0)
+    mult = {"agent-step": 1.0, "path-step": 1.0 / n_agents, "edge": edges / n_agents,
+            "actuator": float(actuators)}
+    for _, per, counts, _ in WORK_TABLE:
+        for k, v in counts.items():
+            tot[k] += v * mult[per]
+    return tot
+
+
+def _make_fma_kernel(chains: int):
+    """A numba loop of `chains` independent FMA chains kept in registers."""
+    import numba
+
+    names = [f"x{c}" for c in range(chains)]
+    lines = ["def fma(n, a, b):"]
+    lines += [f"    {v} = 1.0 + {c} * 1e-3" for c, v in enumerate(names)]
+    lines.append("    for _ in range(n):")
+    lines += [f"        {v} = {v} * a + b" for v in names]
+    lines.append("    return " + " + ".join(names))
+    ns: dict = {}
+    exec("\n".join(lines), ns)  # noqa: S102 - generated from our own template
+    return numba.njit(fastmath=True)(ns["fma"])
+
+
+def _make_op_loops():
+    import math as _m
+
+    import numba
+
+    @numba.njit(fastmath=True)
+    def fma_array(x, a, b, reps):
+        for _ in range(reps):
+            for i in range(x.shape[0]):
+                x[i] = x[i] * a + b
+        return x[0]
+
+    def loop(fn):
+        @numba.njit
+        def run(x, reps):
+            acc = 0.0
+            for _ in range(reps):
+                for i in range(x.shape[0]):
+                    acc += fn(x[i])
+            return acc
+        return run
+
+    fns = {
+        "exp": numba.njit(lambda v: _m.exp(v)),
+        "log": numba.njit(lambda v: _m.log(v)),
+        "tan": numba.njit(lambda v: _m.tan(v)),
+        "tanh": numba.njit(lambda v: _m.tanh(v)),
+        "cbrt": numba.njit(lambda v: np.cbrt(v)),
+        "sin": numba.njit(lambda v: _m.sin(v)),
+        "cos": numba.njit(lambda v: _m.cos(v)),
+        "sqrt": numba.njit(lambda v: _m.sqrt(v)),
+        "div": numba.njit(lambda v: 1.0 / v),
+    }
+    return fma_array, {k: loop(f) for k, f in fns.items()}
+
+
+_OP_INPUT = {"exp": (-5.0, 5.0), "log": (0.1, 10.0), "tan": (-1.4, 1.4), "tanh": (-3.0, 3.0),
+             "cbrt": (1e-3, 1e3), "sin": (-3.0, 3.0), "cos": (-3.0, 3.0), "sqrt": (0.1, 100.0),
+             "div": (0.5, 2.0)}
+
+
+def machine_throughput(n: int = 2_000_000, repeats: int = 3) -> dict:
+    """Measure this machine's throughput per operation kind, one thread.
+
+    ``flop``: the better of two FMA loops compiled with fastmath (32
+    independent chains in registers; an L1-resident array updated in place),
+    counting 2 flops per FMA: the SIMD peak the compiler reaches.
+    ``flop_scalar``: the same 32 chains without fastmath (no FMA contraction,
+    mul + add).  ``exp``, ``log``, ``tan``, ``tanh``, ``cbrt``, ``sin``,
+    ``cos``, ``sqrt``, ``div``: calls per second of a loop over 4096
+    L1-resident arguments in a typical range, results summed.  ``normal``:
+    variates per second of ``Generator.standard_normal`` in bulk.
+
+    Parameters
+    ----------
+    n : int
+        Operations per timed loop (about).
+    repeats : int
+
+    Returns
+    -------
+    dict
+        Operations per second (medians) and the repeats.
+    """
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        fma_regs = _make_fma_kernel(32)
+        fma_plain = numba.njit(fastmath=False)(fma_regs.py_func)
+        fma_array, loops = _make_op_loops()
+        res = {}
+        reps_regs = max(1, n // 32)
+        a, b = 0.999999, 1e-7
+        fma_regs(2, a, b)
+        fma_plain(2, a, b)
+        x = np.ones(512)
+        fma_array(x, a, b, 1)
+
+        def timed(fn, *args):
+            vals = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn(*args)
+                vals.append(time.perf_counter() - t0)
+            return _median(vals), vals
+
+        t_r, _ = timed(fma_regs, reps_regs, a, b)
+        t_a, _ = timed(fma_array, x, a, b, max(1, n // 512))
+        t_p, _ = timed(fma_plain, reps_regs, a, b)
+        res["flop"] = max(2 * 32 * reps_regs / t_r, 2 * 512 * max(1, n // 512) / t_a)
+        res["flop_scalar"] = 2 * 32 * reps_regs / t_p
+        rng = np.random.default_rng(0)
+        m = 4096
+        for k, fn in loops.items():
+            lo, hi = _OP_INPUT[k]
+            arg = rng.uniform(lo, hi, m)
+            fn(arg[:8], 1)
+            reps = max(1, n // (4 * m))
+            t, _ = timed(fn, arg, reps)
+            res[k] = m * reps / t
+        g = np.random.Generator(np.random.PCG64(0))
+        t, _ = timed(lambda: g.standard_normal(n))
+        res["normal"] = n / t
+    finally:
+        numba.set_num_threads(before)
+    return res
+
+
+def roofline(kernel_agent_steps_per_s: float, *, n_agents: int = 4, edges: int = 0,
+             actuators: int = 2, machine: dict | None = None, n: int = 2_000_000,
+             repeats: int = 3) -> dict:
+    """Counted work, machine throughput and the fraction of the bound the kernel reaches.
+
+    Definitions (one thread):
+
+    * ``work``: operations per agent-step, :func:`work_per_agent_step`.
+    * ``bound_s_per_agent_step = flop / flop_peak + sum_k work_k / rate_k``
+      over the other kinds ``k`` (div, sqrt, libm calls, normal draws): the
+      time the counted work takes at the machine's measured throughput if
+      nothing else costs anything (a compute roofline; memory traffic is
+      small, one path's state fits in L1).
+    * ``fraction = bound_s_per_agent_step * kernel_agent_steps_per_s``: the
+      share of that bound the kernel reaches (1 = at the bound).
+    * ``fraction_flops_only = (flop / flop_peak) * kernel_agent_steps_per_s``:
+      the classical flop roofline; ``fraction_scalar`` uses the scalar
+      (non-SIMD) flop rate instead of the SIMD peak.
+
+    Parameters
+    ----------
+    kernel_agent_steps_per_s : float
+        Measured, one thread (``kernel_1thread``).
+    n_agents, edges, actuators : int
+        The measured network (``vehicles``: 4, 0, 2).
+    machine : dict, optional
+        From :func:`machine_throughput` (measured here if omitted).
+    n, repeats : int
+        Passed to :func:`machine_throughput` when `machine` is omitted.
+
+    Returns
+    -------
+    dict
+    """
+    work = work_per_agent_step(n_agents, edges, actuators)
+    mach = machine if machine is not None else machine_throughput(n, repeats)
+    other = {k: work[k] / mach[k] for k in OPS if k != "flop" and work[k]}
+    t_flop = work["flop"] / mach["flop"]
+    t_flop_scalar = work["flop"] / mach["flop_scalar"]
+    bound = t_flop + sum(other.values())
+    bound_scalar = t_flop_scalar + sum(other.values())
+    return {
+        "work_per_agent_step": work,
+        "work_table": [{"where": w, "per": p, "counts": c, "what": d}
+                       for w, p, c, d in WORK_TABLE],
+        "machine_ops_per_s": mach,
+        "bound_s_per_agent_step": bound,
+        "bound_seconds_by_kind": {"flop": t_flop, **other},
+        "kernel_agent_steps_per_s_1thread": kernel_agent_steps_per_s,
+        "kernel_s_per_agent_step": 1.0 / kernel_agent_steps_per_s,
+        "fraction": bound * kernel_agent_steps_per_s,
+        "fraction_scalar": bound_scalar * kernel_agent_steps_per_s,
+        "fraction_flops_only": t_flop * kernel_agent_steps_per_s,
+        "achieved_gflops": work["flop"] * kernel_agent_steps_per_s / 1e9,
+        "definition": ("fraction = (flop/flop_peak + sum_k n_k/rate_k) x measured agent-steps/s "
+                       "(one thread): the counted work's time at the machine's measured "
+                       "throughput over the kernel's time per agent-step; flop_peak from a "
+                       "vectorised FMA loop, rate_k from loops of each libm call, division, "
+                       "sqrt and numpy's normal draws"),
+        "scenario": f"vehicles: {n_agents} followers, {edges} edges, {actuators} actuators",
+    }
+
+
+# ---------------------------------------------------------------------------
+# The whole benchmark
+# ---------------------------------------------------------------------------
+
+REQUIRED_KEYS = (
+    "peer_numpy.agent_steps_per_s", "kernel_1thread.agent_steps_per_s",
+    "kernel_2threads.agent_steps_per_s", "W1.wall_s", "W2.wall_s", "W2.paths", "W2.method",
+    "W2.dt", "W2.peak_rss_mb", "W2_peer.wall_s_estimated", "W2.speedup_vs_peer",
+    "W3.wall_s", "W4.holds", "W4.candidates", "scaling.exponent", "roofline.fraction",
+    "roofline.work_per_agent_step", "roofline.machine_ops_per_s", "peer_agreement.max_rel_dev",
+)
+"""Dotted keys every result of :func:`run_bench` has (W4.wall_s/dt may be null if no
+candidate held)."""
+
+
+def _machine_info() -> dict:
+    import numba
+
+    info = {"cpu_count": os.cpu_count(), "numba_threads": numba.config.NUMBA_NUM_THREADS,
+            "platform": platform.platform(), "python": platform.python_version(),
+            "numpy": np.__version__, "numba": numba.__version__,
+            "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print) -> dict:
+    """Run every part of the benchmark and return the result as a JSON-ready dict.
+
+    Parameters
+    ----------
+    profile : BenchProfile
+        :data:`QUICK` (CI), :data:`FULL` (the workloads as defined) or a
+        variant (``dataclasses.replace(FULL, max_agent_steps=...)``).
+    log : callable
+        Receives one line per finished measurement.
+
+    Returns
+    -------
+    dict
+        Keys ``peer_agreement``, ``peer_numpy``, ``kernel_1thread``,
+        ``kernel_2threads``, ``W1``, ``W2``, ``W2_peer``, ``W3``, ``W4``,
+        ``scaling``, ``roofline``, ``machine``, ``profile``, ``goals``,
+        ``total_s``; see the module docstring.
+    """
+    if profile.repeats < 1:
+        raise ScenarioError("must be >= 1", field="repeats", value=profile.repeats)
+    from fuzzybct.simulate import simulate
+
+    t_start = time.perf_counter()
+    res: dict = {"fuzzybct_bench": 1, "profile": asdict(profile), "machine": _machine_info()}
+    log("compiling the kernel ...")
+    t0 = time.perf_counter()
+    simulate("vehicles", paths=1, horizon=1e-4, dt=1e-5, record_every=1e-4, progress=False)
+    res["compile_s"] = time.perf_counter() - t0
+    log(f"  compiled in {res['compile_s']:.1f} s")
+    sections = {}
+
+    def part(label, fn):
+        log(f"{label} ...")
+        t = time.perf_counter()
+        value = fn()
+        sections[label] = time.perf_counter() - t
+        return value
+
+    res["peer_agreement"] = part("peer_agreement", lambda: peer_agreement(
+        seeds=profile.agree_seeds, paths=profile.agree_paths, nsteps=profile.agree_steps))
+    log(f"  max relative deviation {res['peer_agreement']['max_rel_dev']:.3g} "
+        f"(inputs {res['peer_agreement']['max_rel_dev_u']:.3g}), tolerance {AGREEMENT_RTOL:g}")
+    res.update(part("throughput", lambda: throughput(profile, log)))
+    res["W1"] = part("W1", lambda: workload("W1", "vehicles", paths=1, noise_scale=None,
+                                            profile=profile, log=log))
+    res["W2"] = part("W2", lambda: workload("W2", "vehicles", paths=1000, noise_scale=None,
+                                            profile=profile, memory=True, log=log))
+    res["W2_peer"] = part("W2_peer", lambda: w2_peer(profile, res["W2"], log))
+    res["W2"]["speedup_vs_peer"] = res["W2_peer"]["wall_s_estimated"] / res["W2"]["wall_s"]
+    res["W3"] = part("W3", lambda: workload("W3", "numerical", paths=256, noise_scale=0.01,
+                                            profile=profile, log=log))
+    res["W4"] = part("W4", lambda: w4(profile, log))
+    res["scaling"] = part("scaling", lambda: scaling(profile, log))
+    res["roofline"] = part("roofline", lambda: roofline(
+        res["kernel_1thread"]["agent_steps_per_s"], n=profile.roofline_n,
+        repeats=1 if profile.name == "tiny" else max(3, profile.repeats)))
+    res["section_s"] = sections
+    res["goals"] = _goals(res)
+    res["total_s"] = time.perf_counter() - t_start
+    return res
+
+
+def _goals(res: dict) -> dict:
+    w2 = res["W2"]
+    return {
+        "W2_wall_s_le_60": {"target": 60.0, "value": w2["wall_s"], "met": w2["wall_s"] <= 60.0,
+                            "extrapolated": w2["extrapolated"]},
+        "speedup_vs_peer_ge_100": {"target": 100.0, "value": w2["speedup_vs_peer"],
+                                   "met": w2["speedup_vs_peer"] >= 100.0},
+        "roofline_fraction_ge_0.2": {"target": 0.2, "value": res["roofline"]["fraction"],
+                                     "met": res["roofline"]["fraction"] >= 0.2},
+        "scaling_exponent_le_1.1": {"target": 1.1, "value": res["scaling"]["exponent"],
+                                    "met": res["scaling"]["exponent"] <= 1.1},
+    }
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def write_bench_json(result: dict, path) -> Path:
+    """Write a :func:`run_bench` result as JSON (non-finite numbers as null), atomically.
+
+    Parameters
+    ----------
+    result : dict
+    path : str or Path
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be written.
+    """
+    from fuzzybct.io import _atomic_write
+
+    p = Path(path)
+    text = json.dumps(_jsonable(result), indent=2, sort_keys=False) + "\n"
+    _atomic_write(p, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    return p
+
+
+def get_key(result: dict, dotted: str):
+    """``result["a"]["b"]`` for ``"a.b"`` (KeyError if absent).
+
+    Parameters
+    ----------
+    result : dict
+    dotted : str
+        Keys joined by dots, e.g. ``"W2.wall_s"``.
+    """
+    cur = result
+    for part in dotted.split("."):
+        cur = cur[part]
+    return cur
+
+
+def bench_table(res: dict):
+    """A rich table of the headline numbers of a :func:`run_bench` result.
+
+    Parameters
+    ----------
+    res : dict
+        From :func:`run_bench` (or its JSON, loaded).
+
+    Returns
+    -------
+    rich.table.Table
+    """
+    from rich.table import Table
+
+    def f(v, unit="", digits=3):
+        if v is None:
+            return "n/a"
+        if isinstance(v, bool):
+            return "yes" if v else "no"
+        return f"{v:.{digits}g}{unit}"
+
+    def ex(d):
+        return " (extrapolated)" if d.get("extrapolated") else ""
+
+    t = Table(title=f"fuzzybct bench ({res['profile']['name']} profile, "
+                    f"{res['machine'].get('cpu_count')} cores)", show_header=True,
+              header_style="bold")
+    t.add_column("measurement")
+    t.add_column("value", justify="right")
+    t.add_column("conditions")
+    pa = res["peer_agreement"]
+    t.add_row("peer vs kernel, max rel. deviation", f(pa["max_rel_dev"]),
+              f"{pa['steps']} steps, tolerance {pa['rtol']:g}: "
+              + ("agree" if pa["agree"] else "DISAGREE"))
+    for key in ("peer_numpy", "kernel_1thread", "kernel_2threads"):
+        d = res[key]
+        t.add_row(f"{key} agent-steps/s", f(d["agent_steps_per_s"]),
+                  f"vehicles, EM dt=1e-5, {d['paths']} paths, {d['threads']} thread(s) "
+                  f"({f(d.get('cpu_cores_used'), digits=2)} cores busy), "
+                  f"median of {len(d['repeats'])}")
+    for key in ("W1", "W2", "W3"):
+        d = res[key]
+        t.add_row(f"{key} wall", f(d["wall_s"], " s") + ex(d),
+                  f"{d['scenario']}, {d['paths']} paths, 20 s, {d['method']} dt={d['dt']:g}, "
+                  f"noise {d['noise_scale']:g}")
+    t.add_row("W2 peak RSS", f(res["W2"]["peak_rss_mb"], " MB"), "process, during simulate()")
+    t.add_row("W2_peer wall (estimated)", f(res["W2_peer"]["wall_s_estimated"], " s"),
+              "NumPy peer, EM dt=1e-5, from a measured shorter run")
+    t.add_row("W2 speed-up vs peer", f(res["W2"]["speedup_vs_peer"], "x"), "side by side")
+    w = res["W4"]
+    t.add_row("W4 holds / dt / wall",
+              f"{f(w['holds'])} / {f(w['dt'])} / {f(w['wall_s'], ' s')}" + ex(w),
+              "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em stable at "
+              + (", ".join(f"{v:g}" for v in w["implicit_em_stable_at"]) or "none"))
+    sc = res["scaling"]
+    t.add_row("scaling exponent", f(sc["exponent"]),
+              "time/step ~ (N+|E|)^p, "
+              + ", ".join(f"{k}: {v['exponent']:.3g}" for k, v in sc["kinds"].items()))
+    ro = res["roofline"]
+    t.add_row("roofline fraction", f(ro["fraction"]),
+              f"{ro['work_per_agent_step']['flop']:.0f} flop + "
+              f"{sum(v for k, v in ro['work_per_agent_step'].items() if k != 'flop'):.0f} "
+              f"special ops / agent-step; flop-only {f(ro['fraction_flops_only'])}")
+    for name, g in res["goals"].items():
+        t.add_row(f"goal {name}", f(g["value"]), "met" if g["met"] else "NOT met")
+    return t

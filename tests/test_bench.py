@@ -1,0 +1,204 @@
+"""The benchmark (``fuzzybct.bench``, ``benchmarks/peer_numpy.py``): correctness only.
+
+No timing is asserted anywhere: the numbers are measured and reported by
+``fuzzybct bench``, never checked here.  What is checked: the NumPy peer
+reproduces the kernel's trajectories on the same Brownian increments (and a
+peer fed the wrong increments does not), the generated scaling scenarios are
+the graphs they claim to be, the memory probe sees an allocation, the
+accuracy-matched step is read from a convergence result, and a tiny benchmark
+run produces every required key with finite numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from fuzzybct import bench
+from fuzzybct.config import initial_consensus_error, load_scenario
+from fuzzybct.graph import ring_with_cuts
+from fuzzybct.simulate import simulate
+
+peer = bench.load_peer()
+
+# Relative tolerance of the peer-vs-kernel comparison and its reason: see
+# fuzzybct.bench.AGREEMENT_RTOL (same formulas in a different order, ~1e-16 per
+# evaluation, carried over the run by a stable loop; a real error gives >= 1e-6).
+RTOL = bench.AGREEMENT_RTOL
+DT = 1e-5
+STEPS = 1000
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled_kernel():
+    """Compile the kernel once (15-60 s, machine-dependent), as setup of the first test."""
+    simulate("vehicles", paths=1, horizon=1e-4, dt=DT, record_every=1e-4, progress=False)
+
+
+def _kernel(sc, seed, noise, paths=2):
+    return simulate(sc, paths=paths, seed=seed, dt=DT, horizon=STEPS * DT, record_every=DT,
+                    noise_scale=noise, progress=False)
+
+
+@pytest.mark.parametrize("name, noise, seeds", [("vehicles", 1.0, (3, 11, 2024)),
+                                                 ("numerical", 0.1, (5, 77))])
+def test_peer_reproduces_kernel_on_same_increments(name, noise, seeds):
+    sc = load_scenario(name)
+    for seed in seeds:
+        ds = _kernel(sc, seed, noise)
+        r = peer.simulate_peer(sc, paths=2, seed=seed, nsteps=STEPS, dt=DT, noise_scale=noise)
+        k = bench._kernel_state(ds)
+        assert k.shape == r.state.shape
+        assert np.all(np.isfinite(k)) and np.all(np.isnan(ds.funnel_exit_time.values))
+        assert bench._rel_dev(k, r.state, axes=(1,)) < RTOL, seed
+        assert bench._rel_dev(ds.u.values, r.u, axes=(1,)) < RTOL, seed
+        assert bench._rel_dev(ds.z.values, r.z, axes=(1,)) < RTOL, seed
+        # the noise really acts: the run differs from the noise-free one by far more than RTOL
+        r0 = peer.simulate_peer(sc, paths=2, seed=seed, nsteps=STEPS, dt=DT, noise_scale=0.0)
+        assert bench._rel_dev(k, r0.state, axes=(1,)) > 1e-4
+
+
+def test_peer_with_the_wrong_agents_increments_disagrees():
+    """Feeding agent i the increments of agent i+1 must break the agreement."""
+    sc = load_scenario("vehicles")
+    seed = 4
+    ds = _kernel(sc, seed, 1.0)
+    gens = peer.generators_for(seed, 2)
+    from fuzzybct.integrators import brownian_increments
+
+    dW = brownian_increments(gens, STEPS, sc.n_agents, DT)
+    good = peer.simulate_peer(sc, paths=2, seed=seed, nsteps=STEPS, dt=DT, noise_scale=1.0,
+                              dW=dW)
+    bad = peer.simulate_peer(sc, paths=2, seed=seed, nsteps=STEPS, dt=DT, noise_scale=1.0,
+                             dW=np.roll(dW, 1, axis=2))
+    k = bench._kernel_state(ds)
+    assert bench._rel_dev(k, good.state, axes=(1,)) < RTOL
+    assert bench._rel_dev(k, bad.state, axes=(1,)) > 1e-3
+
+
+def test_peer_agreement_report():
+    rep = bench.peer_agreement(cases=(("numerical", 0.01),), seeds=(1,), paths=1, nsteps=300)
+    assert rep["agree"] and rep["max_rel_dev"] < RTOL
+    assert rep["cases"][0]["same_stops"] and rep["rtol"] == RTOL
+
+
+def test_peer_refuses_what_it_does_not_implement():
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_controller import _chain3_scenario
+
+    with pytest.raises(ValueError, match="order 2"):
+        peer.NumpyPeer(_chain3_scenario())
+
+
+def test_scaling_scenario_is_the_generated_graph():
+    g = ring_with_cuts(12, cuts=(3, 9), leader_weight=1.0, leaders=(0,))
+    sc = bench.scaling_scenario(g, horizon=1e-3)
+    np.testing.assert_array_equal(sc.graph.adjacency, g.adjacency)
+    np.testing.assert_array_equal(sc.graph.leader, g.leader)
+    # x_i1(0) = 0.01 S_i and y_r(0) = 0 give z_i1(0) = 0.01 S_i |b_i|
+    z0 = initial_consensus_error(sc)
+    np.testing.assert_allclose(z0, 0.01 * g.gauge * np.abs(g.leader), atol=1e-15)
+    assert sc.noise_scale == 0.0 and sc.n_agents == 12
+    # the random kind is rescaled to sum_m |a_im| <= 1 and stays balanced
+    r = bench._scaling_graph("random", 200, seed=3)
+    assert r.is_structurally_balanced and r.has_leader_spanning_tree
+    assert np.abs(r.adjacency).sum(axis=1).max() <= 1.0 + 1e-12
+    assert r.num_edges > 200
+
+
+def test_scaling_scenario_holds_the_funnel_briefly():
+    g = bench._scaling_graph("random", 64, seed=0)
+    ds = simulate(bench.scaling_scenario(g, horizon=300 * DT), progress=False)
+    assert np.isnan(ds.funnel_exit_time.values[0]) and np.isnan(ds.diverged_time.values[0])
+
+
+def test_peak_rss_sees_an_allocation():
+    with bench.PeakRSS() as m:
+        a = np.ones(40_000_000)  # 320 MB, touched
+        a[::512] = 2.0
+    del a
+    if not m.reset:
+        pytest.skip("no resettable high-water mark on this system")
+    assert m.peak_mb - m.rss_before_mb > 250
+
+
+def test_accuracy_matched_reads_a_convergence_result(tmp_path):
+    summary = {"scenario": "vehicles", "noise_scale": 1.0,
+               "validated_dt": {"euler-maruyama": 2e-5, "implicit-em": 1e-3}}
+    ds = xr.Dataset(attrs={"summary": json.dumps(summary)})
+    ds.to_netcdf(tmp_path / "convergence_vehicles.nc")
+    got = bench.accuracy_matched("vehicles", 1.0, search_dirs=[tmp_path])
+    # implicit EM at 1e-3 costs 8/1e-3 = 8000 per second against 1/2e-5 = 50000
+    assert got["method"] == "implicit-em" and got["dt"] == 1e-3
+    assert "convergence_vehicles.nc" in got["source"]
+    # another noise level or scenario: the documented default
+    for args in (("vehicles", 0.5), ("numerical", 1.0)):
+        d = bench.accuracy_matched(*args, search_dirs=[tmp_path])
+        assert (d["method"], d["dt"]) == ("euler-maruyama", 1e-5)
+        assert d["source"].startswith("documented default")
+
+
+def test_work_table_totals():
+    w4 = bench.work_per_agent_step(4, 0, 2)
+    w8 = bench.work_per_agent_step(8, 8, 2)
+    # path-step work is shared by the followers, each edge costs the neighbour loop
+    shared = sum(c.get("flop", 0) for _, per, c, _ in bench.WORK_TABLE if per == "path-step")
+    edge = sum(c.get("flop", 0) for _, per, c, _ in bench.WORK_TABLE if per == "edge")
+    assert math.isclose(w8["flop"] - w4["flop"], shared * (1 / 8 - 1 / 4) + edge * 1.0)
+    assert w4["tan"] == 1 and w4["exp"] == 3 + 2 / 4 and w4["normal"] == 1
+
+
+def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
+    res = bench.run_bench(bench.TINY, log=lambda line: None)
+    path = bench.write_bench_json(res, tmp_path / "bench.json")
+    data = json.loads(path.read_text(encoding="utf-8"))
+    for key in bench.REQUIRED_KEYS:
+        v = bench.get_key(data, key)
+        if isinstance(v, bool) or isinstance(v, str):
+            continue
+        if isinstance(v, (int, float)):
+            assert math.isfinite(v), key
+        else:
+            assert v, key
+    for key in ("peer_numpy", "kernel_1thread", "kernel_2threads"):
+        assert data[key]["agent_steps_per_s"] > 0
+    for key in ("W1", "W2", "W3"):
+        d = data[key]
+        assert d["wall_s"] > 0 and d["horizon"] == 20.0
+        assert d["extrapolated"] == ("wall_s_extrapolated_from" in d)
+    assert data["W2"]["paths"] == 1000 and data["W2"]["peak_rss_mb"] > 0
+    assert data["W2_peer"]["extrapolated"] is True
+    assert math.isclose(data["W2"]["speedup_vs_peer"],
+                        data["W2_peer"]["wall_s_estimated"] / data["W2"]["wall_s"])
+    assert all(set(c) >= {"method", "dt", "held"} for c in data["W4"]["candidates"])
+    for kind in ("ring", "random"):
+        rows = data["scaling"]["kinds"][kind]["rows"]
+        assert [r["N"] for r in rows] == list(bench.TINY.scaling_sizes)
+        assert all(r["held"] for r in rows)
+    ro = data["roofline"]
+    assert set(ro["machine_ops_per_s"]) >= set(bench.OPS)
+    assert all(v > 0 for v in ro["machine_ops_per_s"].values())
+    assert 0 < ro["fraction"]
+    assert set(data["goals"]) == {"W2_wall_s_le_60", "speedup_vs_peer_ge_100",
+                                  "roofline_fraction_ge_0.2", "scaling_exponent_le_1.1"}
+
+
+def test_json_writes_non_finite_as_null(tmp_path):
+    p = bench.write_bench_json({"a": math.inf, "b": [np.float64(np.nan), np.int64(3)],
+                                "c": np.bool_(True)}, tmp_path / "x.json")
+    assert json.loads(p.read_text()) == {"a": None, "b": [None, 3], "c": True}
+
+
+def test_cli_refuses_too_few_repeats(capsys):
+    from fuzzybct.cli import main
+
+    rc = main(["bench", "--quick", "--repeats", "2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith("error: --repeats = 2: must be >= 3")
