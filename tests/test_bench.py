@@ -128,20 +128,41 @@ def test_peak_rss_sees_an_allocation():
     assert m.peak_mb - m.rss_before_mb > 250
 
 
+def _fake_study(folder, **summary):
+    folder.mkdir(parents=True)
+    xr.Dataset(attrs={"summary": json.dumps(summary)}).to_netcdf(folder / "convergence.nc")
+
+
 def test_accuracy_matched_reads_a_convergence_result(tmp_path):
-    summary = {"scenario": "vehicles", "noise_scale": 1.0,
-               "validated_dt": {"euler-maruyama": 2e-5, "implicit-em": 1e-3}}
-    ds = xr.Dataset(attrs={"summary": json.dumps(summary)})
-    ds.to_netcdf(tmp_path / "convergence_vehicles.nc")
+    _fake_study(tmp_path / "convergence" / "vehicles-noise-1", scenario="vehicles",
+                noise_scale=1.0, reference_converged=True, ref_dt=1e-6,
+                validated_dt={"euler-maruyama": 2e-5, "implicit-em": 1e-3})
     got = bench.accuracy_matched("vehicles", 1.0, search_dirs=[tmp_path])
     # implicit EM at 1e-3 costs 8/1e-3 = 8000 per second against 1/2e-5 = 50000
     assert got["method"] == "implicit-em" and got["dt"] == 1e-3
-    assert "convergence_vehicles.nc" in got["source"]
+    assert "convergence/vehicles-noise-1/convergence.nc" in got["source"]
+    # measured costs decide: make the implicit step 100x dearer than the explicit one
+    got = bench.accuracy_matched("vehicles", 1.0, search_dirs=[tmp_path],
+                                 step_cost=lambda m, dt: 1.0 if m == "euler-maruyama" else 100.0)
+    assert (got["method"], got["dt"]) == ("euler-maruyama", 2e-5)
     # another noise level or scenario: the documented default
     for args in (("vehicles", 0.5), ("numerical", 1.0)):
         d = bench.accuracy_matched(*args, search_dirs=[tmp_path])
         assert (d["method"], d["dt"]) == ("euler-maruyama", 1e-5)
         assert d["source"].startswith("documented default")
+
+
+def test_accuracy_matched_without_a_validated_dt_uses_the_reference_check(tmp_path):
+    _fake_study(tmp_path / "a", scenario="vehicles", noise_scale=0.0, reference_converged=True,
+                ref_dt=1e-6, validated_dt={"euler-maruyama": None, "implicit-em": None})
+    got = bench.accuracy_matched("vehicles", 0.0, search_dirs=[tmp_path])
+    assert (got["method"], got["dt"]) == ("euler-maruyama", 2e-6)
+    assert "no dt of its grid validated" in got["source"]
+    # a study whose reference did not converge says nothing
+    _fake_study(tmp_path / "b", scenario="numerical", noise_scale=0.0,
+                reference_converged=False, ref_dt=1e-6, validated_dt={"euler-maruyama": 1e-4})
+    d = bench.accuracy_matched("numerical", 0.0, search_dirs=[tmp_path])
+    assert (d["method"], d["dt"]) == ("euler-maruyama", 1e-5)
 
 
 def test_work_table_totals():

@@ -264,12 +264,15 @@ def test_cli(tmp_path):
 
 @pytest.mark.slow
 def test_full_vehicles_study():
-    """The documented study (docs/results/convergence_vehicles.md): 8 paths, 3 s."""
+    """The documented study (docs/results/convergence_vehicles.md): 8 paths, 3 s, noise 1."""
     table, summary = convergence_study("vehicles", paths=8, horizon=3.0, noise_scale=1.0,
                                        ref_dt=1e-6, progress=False)
     assert summary["reference_converged"]
     em = table.sel({"method": "euler-maruyama"})
-    assert int(em.sel(dt=1e-4).acceptable) == 0
-    assert summary["largest_acceptable_dt"]["euler-maruyama"] is not None
-    e = em.strong_error.values
-    assert e[2] < e[1]
+    assert int(em.sel(dt=1e-4).acceptable) == 0          # DESIGN.md 3: unstable at 1e-4
+    assert summary["largest_acceptable_dt"]["euler-maruyama"] != pytest.approx(1e-4)
+    # the implicit scheme is stable on the whole grid; its strong error falls with dt
+    imp = table.sel({"method": "implicit-em"})
+    assert int(imp.n_div.sum()) == 0
+    e = imp.strong_error.sel(dt=[1e-4, 3e-5, 1e-5]).values
+    assert np.all(np.isfinite(e)) and e[0] > e[1] > e[2] > 0

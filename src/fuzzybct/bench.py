@@ -463,12 +463,17 @@ def accuracy_matched(scenario: str, noise_scale: float, search_dirs=None,
     """The method and ``dt`` a workload is run at.
 
     Looks for a result of :func:`fuzzybct.studies.convergence_study`
-    (``*convergence*.nc`` under ``docs/results`` of the working directory and
-    of the repository, whose ``summary`` names this scenario and noise scale
-    and has a converged reference) and takes, among the methods with a
-    validated ``dt``, the one with the least cost per simulated second,
-    ``step_cost(method, dt) / dt``.  Without such a result it uses
-    :data:`DEFAULT_ACCURACY_DT`.
+    (``*convergence*.nc`` anywhere under ``docs/results`` of the working
+    directory and of the repository) whose ``summary`` names this scenario and
+    noise scale and has a converged reference, then
+
+    1. among the methods with a validated ``dt``, takes the one with the least
+       cost per simulated second, ``step_cost(method, dt) / dt``;
+    2. if the study validated no ``dt`` of its grid, takes explicit EM at
+       ``2 ref_dt``, the reference check that the study found to agree with
+       its reference (the largest step shown to match);
+
+    and without such a result uses :data:`DEFAULT_ACCURACY_DT`.
 
     Parameters
     ----------
@@ -491,11 +496,12 @@ def accuracy_matched(scenario: str, noise_scale: float, search_dirs=None,
     dirs = search_dirs if search_dirs is not None else [Path.cwd() / "docs" / "results",
                                                         _repo_root() / "docs" / "results"]
     seen = set()
+    fallback = None
     for d in dirs:
         d = Path(d)
         if not d.is_dir():
             continue
-        for f in sorted(d.glob("*convergence*.nc")):
+        for f in sorted(d.rglob("*convergence*.nc")):
             if f.resolve() in seen:
                 continue
             seen.add(f.resolve())
@@ -504,14 +510,26 @@ def accuracy_matched(scenario: str, noise_scale: float, search_dirs=None,
                 continue
             if not math.isclose(float(summ.get("noise_scale", -1)), noise_scale):
                 continue
-            valid = {m: v for m, v in (summ.get("validated_dt") or {}).items() if v}
-            if not valid:
+            if not summ.get("reference_converged"):
                 continue
-            costs = {k: float(step_cost(k, float(v))) for k, v in valid.items()}
-            m = min(valid, key=lambda k: costs[k] / float(valid[k]))
-            return {"method": m, "dt": float(valid[m]),
-                    "source": f"convergence study {f.name}: validated_dt {valid}, cost per "
-                              f"step {costs}, least cost per simulated second"}
+            name = f.relative_to(d).as_posix()
+            valid = {m: v for m, v in (summ.get("validated_dt") or {}).items() if v}
+            if valid:
+                costs = {k: float(step_cost(k, float(v))) for k, v in valid.items()}
+                m = min(valid, key=lambda k: costs[k] / float(valid[k]))
+                return {"method": m, "dt": float(valid[m]),
+                        "source": f"convergence study {name}: validated_dt {valid}, cost "
+                                  f"per step {costs}, least cost per simulated second"}
+            if fallback is None and summ.get("ref_dt"):
+                dt2 = 2.0 * float(summ["ref_dt"])
+                fallback = {"method": "euler-maruyama", "dt": dt2,
+                            "source": f"convergence study {name}: no dt of its grid "
+                                      f"validated (largest_acceptable_dt "
+                                      f"{summ.get('largest_acceptable_dt')}); explicit EM at "
+                                      f"2 ref_dt = {dt2:g}, the converged reference check, "
+                                      f"is the largest step shown to match the reference"}
+    if fallback is not None:
+        return fallback
     m, dt = DEFAULT_ACCURACY_DT.get(scenario, ("euler-maruyama", 1e-5))
     return {"method": m, "dt": dt,
             "source": "documented default (no convergence study result for this scenario "
@@ -775,7 +793,7 @@ def w4(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
            "extrapolated": bool(best and (best["probe_paths"] != paths
                                           or best["probe_steps"]
                                           != int(round(HORIZON / best["dt"])))),
-           "implicit_em_stable_at": [r["dt"] for r in stable_implicit],
+           "implicit_em_held_at": [r["dt"] for r in stable_implicit],
            "note": "implicit-em 'holding' at large dt is stability, not accuracy: it is not "
                    "chosen without a convergence study on this scenario (DESIGN.md section 3)"}
     if best is not None and out["extrapolated"]:
@@ -1448,8 +1466,9 @@ def bench_table(res: dict):
     w = res["W4"]
     t.add_row("W4 holds / dt / wall",
               f"{f(w['holds'])} / {f(w['dt'])} / {f(w['wall_s'], ' s')}" + ex(w),
-              "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em stable at "
-              + (", ".join(f"{v:g}" for v in w["implicit_em_stable_at"]) or "none"))
+              "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em held the "
+              "funnel at dt " + (", ".join(f"{v:g}" for v in w["implicit_em_held_at"])
+                                 or "none"))
     sc = res["scaling"]
     t.add_row("scaling exponent", f(sc["exponent"]),
               "time/step ~ (N+|E|)^p, "

@@ -133,7 +133,9 @@ def em_update(s, incr, diff, dW, noise_scale, rows, noff):
     s, incr : ndarray, shape (n_state,)
         State and drift increment of the step.
     diff : ndarray, shape (n_state, r_max)
-        Diffusion rows; only rows listed in `rows` carry noise.
+        Diffusion rows; only rows listed in `rows` carry noise.  Column ``rr``
+        of agent ``i``'s rows multiplies its own increment ``dW[noff[i] + rr]``
+        (so memory is linear in the number of agents).
     dW : ndarray, shape (n_noise,)
         This step's increments.
     noise_scale : float
@@ -151,7 +153,7 @@ def em_update(s, incr, diff, dW, noise_scale, rows, noff):
             a = rows[i, 0] + j
             acc = 0.0
             for rr in range(r):
-                acc += diff[a, r0 + rr] * dW[r0 + rr]
+                acc += diff[a, rr] * dW[r0 + rr]
             s[a] += noise_scale * acc
 
 

@@ -245,7 +245,7 @@ def _build_kernel(dynamics, leader_fn):
         for i in range(orders.shape[0]):
             st, zi, ei = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
                                    drift[boff[i]:boff[i + 1]],
-                                   diff[boff[i]:boff[i] + orders[i], noff[i]:noff[i + 1]],
+                                   diff[boff[i]:boff[i] + orders[i], :noff[i + 1] - noff[i]],
                                    u[aoff[i]:aoff[i + 1]], omega[aoff[i]:aoff[i + 1]],
                                    fbuf, gbuf)
             z[i] = zi
@@ -307,7 +307,7 @@ def _build_kernel(dynamics, leader_fn):
                 h = 1.4901161193847656e-08 * max(1.0, abs(old))
                 s[o + c] = old + h
                 st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
-                                     dpert[:L], diffp[o:o + n, noff[i]:noff[i + 1]],
+                                     dpert[:L], diffp[o:o + n, :noff[i + 1] - noff[i]],
                                      up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
                                      fbuf, gbuf)
                 if st == 1:  # the forward point left the funnel: difference backwards
@@ -315,7 +315,7 @@ def _build_kernel(dynamics, leader_fn):
                     s[o + c] = old + h
                     st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu,
                                          mu_clip, dpert[:L],
-                                         diffp[o:o + n, noff[i]:noff[i + 1]],
+                                         diffp[o:o + n, :noff[i + 1] - noff[i]],
                                          up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
                                          fbuf, gbuf)
                 s[o + c] = old
@@ -348,19 +348,22 @@ def _build_kernel(dynamics, leader_fn):
                 continue
             s = S[p]
             drift = np.zeros(ns)
-            diff = np.zeros((ns, max(R, 1)))
+            rmax = 1  # diffusion rows hold each agent's own noise columns only
+            for i in range(N):
+                rmax = max(rmax, noff[i + 1] - noff[i])
+            diff = np.zeros((ns, rmax))
             u = np.zeros(max(M, 1))
             omega = np.zeros(max(M, 1))
             z = np.zeros(N)
             es = np.zeros(N)
             fbuf = np.zeros(ns)
-            gbuf = np.zeros((ns, max(R, 1)))
+            gbuf = np.zeros((ns, rmax))
             lmax = 0
             for i in range(N):
                 lmax = max(lmax, boff[i + 1] - boff[i])
             jac = np.zeros((lmax, lmax))
             dpert = np.zeros(lmax)
-            diffp = np.zeros((ns, max(R, 1)))
+            diffp = np.zeros((ns, rmax))
             up = np.zeros(max(M, 1))
             omp = np.zeros(max(M, 1))
             incr = np.zeros(ns)
@@ -434,13 +437,16 @@ def _build_kernel(dynamics, leader_fn):
         R = C[3][-1]
         M = rho.shape[0]
         drift = np.zeros(ns)
-        diff = np.zeros((ns, max(R, 1)))
+        rmax = 1
+        for i in range(N):
+            rmax = max(rmax, C[3][i + 1] - C[3][i])
+        diff = np.zeros((ns, rmax))
         u = np.zeros(max(M, 1))
         omega = np.zeros(max(M, 1))
         z = np.zeros(N)
         es = np.zeros(N)
         fbuf = np.zeros(ns)
-        gbuf = np.zeros((ns, max(R, 1)))
+        gbuf = np.zeros((ns, rmax))
         st = network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z,
                          es, fbuf, gbuf)
         return st, drift, diff, u[:M], omega[:M], z, es
@@ -451,9 +457,12 @@ def _build_kernel(dynamics, leader_fn):
         N = C[0].shape[0]
         R = C[3][-1]
         M = rho.shape[0]
-        init_filters(s, C, rho, nu, pk, pp, lk, lp, np.zeros(ns), np.zeros((ns, max(R, 1))),
+        rmax = 1
+        for i in range(N):
+            rmax = max(rmax, C[3][i + 1] - C[3][i])
+        init_filters(s, C, rho, nu, pk, pp, lk, lp, np.zeros(ns), np.zeros((ns, rmax)),
                      np.zeros(max(M, 1)), np.zeros(max(M, 1)), np.zeros(N), np.zeros(N),
-                     np.zeros(ns), np.zeros((ns, max(R, 1))))
+                     np.zeros(ns), np.zeros((ns, rmax)))
 
     return {"run_chunk": run_chunk, "rhs_once": rhs_once, "init_state": init_state}
 
@@ -486,7 +495,12 @@ def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0
     st, drift, diff, u, om, z, es = kern["rhs_once"](
         np.ascontiguousarray(state, dtype=float), float(t), pk.C, pk.rho[seg], pk.nu[seg],
         pk.perf_kind, pk.perf_params, pk.leader_kind, pk.leader_params, float(mu_clip))
-    return {"status": int(st), "drift": drift, "diffusion": diff[:, :pk.n_noise], "u": u,
+    full = np.zeros((pk.n_state, pk.n_noise))  # each agent's rows, in global noise columns
+    for i in range(len(pk.orders)):
+        o, n = pk.block_off[i], pk.orders[i]
+        r0, r1 = pk.noise_off[i], pk.noise_off[i + 1]
+        full[o:o + n, r0:r1] = diff[o:o + n, :r1 - r0]
+    return {"status": int(st), "drift": drift, "diffusion": full, "u": u,
             "omega": om, "z": z, "e_star": es}
 
 

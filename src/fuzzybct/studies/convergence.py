@@ -78,7 +78,7 @@ import xarray as xr
 
 from fuzzybct.config import Scenario, load_scenario
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import METHODS, method_id
+from fuzzybct.integrators import method_id
 
 __all__ = ["ConvergenceResult", "convergence_study", "convergence_markdown",
            "convergence_rows", "convergence_figure", "write_convergence", "parse_float_list",
