@@ -159,42 +159,16 @@ def em_update(s, incr, diff, dW, noise_scale, rows, noff):
 
 @numba.njit(cache=True)
 def solve_in_place(A, b):
-    """Solve the small dense system ``A x = b`` (Gaussian elimination, partial pivoting).
+    """Solve the small dense system ``A x = b`` (LU with partial pivoting).
 
-    `A` and `b` are overwritten; the solution is left in `b`.  Returns False
-    when `A` is numerically singular (then `b` is unchanged in meaning).
+    `A` is overwritten by its factors and `b` by the solution.  Returns False
+    when `A` is numerically singular (then `b` is unchanged).
     """
-    n = b.shape[0]
-    for c in range(n):
-        piv = c
-        big = abs(A[c, c])
-        for r in range(c + 1, n):
-            if abs(A[r, c]) > big:
-                big = abs(A[r, c])
-                piv = r
-        if big == 0.0 or not np.isfinite(big):
-            return False
-        if piv != c:
-            for k in range(n):
-                tmp = A[c, k]
-                A[c, k] = A[piv, k]
-                A[piv, k] = tmp
-            tmp = b[c]
-            b[c] = b[piv]
-            b[piv] = tmp
-        inv = 1.0 / A[c, c]
-        for r in range(c + 1, n):
-            f = A[r, c] * inv
-            if f != 0.0:
-                for k in range(c + 1, n):
-                    A[r, k] -= f * A[c, k]
-                b[r] -= f * b[c]
-    for c in range(n - 1, -1, -1):
-        acc = b[c]
-        for k in range(c + 1, n):
-            acc -= A[c, k] * b[k]
-        b[c] = acc / A[c, c]
-    return True
+    piv = np.empty(b.shape[0], dtype=np.int64)
+    ok = lu_factor_in_place(A, piv)
+    if ok:
+        lu_solve_in_place(A, piv, b)
+    return ok
 
 
 @numba.njit(cache=True)
