@@ -4,7 +4,7 @@ For every built-in scenario and noise scale (default 0, 0.1 and 1) the script
 walks down the grid ``1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7`` and stops at
 the first ``dt`` at which no path diverges over the horizon ("stable"; a
 divergence is a state that is not finite or exceeds
-:data:`fuzzybct.simulate.DIVERGENCE_LIMIT`).  A path that leaves the funnel
+:data:`fuzzybct.simulation.DIVERGENCE_LIMIT`).  A path that leaves the funnel
 stops there (policy ``"stop"``) and counts as a funnel exit, not as a
 divergence.  At the stable ``dt`` it reports, per agent, the mean over paths of
 ``max_{t >= T_s} |z_i1|`` (eq. 11), the funnel-exit and divergence rates and
@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from fuzzybct.config import builtin_scenarios, load_scenario
-from fuzzybct.simulate import simulate
+from fuzzybct.simulation import simulate
 
 GRID = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7)
 

@@ -14,7 +14,7 @@ motion per follower (R12), built-in dynamics ``vehicle`` or ``numerical``
 (one model for all agents, per-agent parameters allowed), explicit
 Euler-Maruyama in the Ito sense, and the funnel-exit policy ``"stop"`` (a path
 stops at its first step with ``|z_i1| >= sigma``, as in
-:func:`fuzzybct.simulate.simulate`).
+:func:`fuzzybct.simulation.simulate`).
 
 The fuzzy bases use the textbook form of eq. (8): the weight of rule ``r`` is
 ``exp(-sum_j (x_j - c_r)^2 / (2 w^2))`` and the basis is the weight divided by
@@ -47,7 +47,7 @@ KAPPA = 27.0 / 256.0  # (R6) kappa_j = (27/256) c_j^4
 
 
 def generators_for(seed: int, paths: int) -> list:
-    """One ``numpy.random.Generator`` per path, as :func:`fuzzybct.simulate.simulate` makes them.
+    """One ``numpy.random.Generator`` per path, as :func:`fuzzybct.simulation.simulate` makes them.
 
     Parameters
     ----------
@@ -387,7 +387,7 @@ def simulate_peer(scenario, *, paths: int, seed: int, nsteps: int, dt: float,
     scenario : Scenario or str
     paths, seed : int
         Path ``p`` draws its increments from ``SeedSequence(seed).spawn(paths)[p]``
-        (as :func:`fuzzybct.simulate.simulate` does).
+        (as :func:`fuzzybct.simulation.simulate` does).
     nsteps : int
         Steps to take; ``t`` runs over ``0, dt, ..., nsteps dt``.
     dt : float

@@ -1,6 +1,6 @@
 """Tests of fuzzybct.analysis: the claims on hand-built results with known answers.
 
-The datasets are synthetic (the layout of ``simulate._to_dataset``), so every
+The datasets are synthetic (the layout of ``simulation._to_dataset``), so every
 expected number below follows from how the dataset was built, not from the
 code under test.
 """

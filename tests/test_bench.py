@@ -23,7 +23,7 @@ import xarray as xr
 from fuzzybct import bench
 from fuzzybct.config import initial_consensus_error, load_scenario
 from fuzzybct.graph import ring_with_cuts
-from fuzzybct.simulate import simulate
+from fuzzybct.simulation import simulate
 
 peer = bench.load_peer()
 

@@ -17,7 +17,7 @@ import pytest
 
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.controller import block_layout
-from fuzzybct.simulate import closed_loop_rhs, pack
+from fuzzybct.simulation import closed_loop_rhs, pack
 
 # Relative agreement required.  Both sides evaluate the same formulas in a
 # different order (the kernel factorises the Gaussian products, takes cbrt

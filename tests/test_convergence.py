@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from fuzzybct.cli import app
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
-from fuzzybct.simulate import simulate
+from fuzzybct.simulation import simulate
 from fuzzybct.studies.convergence import (convergence_figure, convergence_markdown,
                                           convergence_study, t_interval, wilson_interval,
                                           write_convergence)

@@ -48,7 +48,7 @@ def test_every_equation_of_the_controller_is_listed():
 
 PUBLIC_MODULES = ["fuzzybct.graph", "fuzzybct.performance", "fuzzybct.fuzzy", "fuzzybct.faults",
                   "fuzzybct.agents", "fuzzybct.controller", "fuzzybct.integrators",
-                  "fuzzybct.simulate", "fuzzybct.config", "fuzzybct.io", "fuzzybct.sweep"]
+                  "fuzzybct.simulation", "fuzzybct.config", "fuzzybct.io", "fuzzybct.sweep"]
 
 
 def _public_functions():

@@ -36,7 +36,7 @@ import xarray as xr
 
 import fuzzybct
 import fuzzybct.io as fio
-import fuzzybct.simulate as simmod
+import fuzzybct.simulation as simmod
 from fuzzybct.cli import main
 from fuzzybct.errors import ScenarioError
 from fuzzybct.io import load_result, save_dataset
@@ -84,7 +84,7 @@ def _run_cli(argv, capsys):
 # when the first chunk is done without guessing the compilation time.
 _ANNOUNCING_CLI = textwrap.dedent("""
     import sys
-    import fuzzybct.simulate as simmod
+    import fuzzybct.simulation as simmod
     real, count = simmod.brownian_increments, [0]
     def announcing(*args, **kw):
         count[0] += 1

@@ -1,6 +1,6 @@
 """Tests of fuzzybct.plotting: the figures show the result's data.
 
-The results are synthetic Datasets with the layout of ``simulate._to_dataset``
+The results are synthetic Datasets with the layout of ``simulation._to_dataset``
 (fast); one slow test plots a real simulation (``pytest -m slow``).
 """
 
@@ -327,7 +327,7 @@ def test_cli_plot_refuses_a_missing_file(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_plot_all_of_a_real_simulation(tmp_path):
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     res = simulate("vehicles", paths=3, horizon=0.3, dt=1e-5, noise_scale=0.1)
     files = plotting.plot_all(res, tmp_path)

@@ -24,7 +24,7 @@ import scipy.stats
 import tomli_w
 import xarray as xr
 
-import fuzzybct.simulate as simmod
+import fuzzybct.simulation as simmod
 from fuzzybct.cli import main
 from fuzzybct.config import builtin_scenarios, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
@@ -61,7 +61,7 @@ def _write_sweep(folder: Path, sweep: dict = SWEEP, name: str = "sweep.toml") ->
 
 
 class _Counter:
-    """Wraps fuzzybct.simulate.simulate: counts calls, can fail or interrupt one point."""
+    """Wraps fuzzybct.simulation.simulate: counts calls, can fail or interrupt one point."""
 
     def __init__(self, fail_at=None, interrupt_on_call=None):
         self.real = _SIMULATE

@@ -1,7 +1,7 @@
 """The paper's claims measured on simulation results (Section VI, Theorem 1).
 
 Every function here reads a result :class:`xarray.Dataset` (written by
-:func:`fuzzybct.simulate.simulate`, or read back with
+:func:`fuzzybct.simulation.simulate`, or read back with
 :func:`fuzzybct.io.load_result`) and returns numbers with a 95 % confidence
 interval over the Monte Carlo paths; :func:`claim_cells` turns them into the
 rows of the claims table of the reproduction report, one per claim of the

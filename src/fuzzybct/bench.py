@@ -6,7 +6,7 @@ What is measured
     Agent-steps per second (paths x followers x steps / seconds) on the same
     closed loop (``vehicles``, explicit Euler-Maruyama, ``dt = 1e-5``, the
     scenario's noise), 256 paths, for the NumPy peer of
-    ``benchmarks/peer_numpy.py`` and for :func:`fuzzybct.simulate.simulate`
+    ``benchmarks/peer_numpy.py`` and for :func:`fuzzybct.simulation.simulate`
     with one and two threads.  Seconds are those of the time-stepping loop,
     drawing the Brownian increments included, compilation and result
     assembly excluded.  Before timing, the peer and the kernel are run on the
@@ -17,7 +17,7 @@ What is measured
     ``vehicles`` with 1 path, ``W2`` with 1000 paths, ``W3`` ``numerical``
     with 256 paths at noise scale 0.01, ``W4`` ``vehicles-cooperative`` with
     256 paths (stiff: several step sizes are probed).  ``wall_s`` is the whole
-    :func:`~fuzzybct.simulate.simulate` call after compilation (time stepping
+    :func:`~fuzzybct.simulation.simulate` call after compilation (time stepping
     plus packing and result assembly).  A run longer than the profile's
     ``max_agent_steps`` is measured on a shorter horizon (and, in the quick
     profile, fewer paths) and extrapolated linearly in paths x steps; such
@@ -304,7 +304,7 @@ def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2
         one side only), and the per-case values.
     """
     from fuzzybct.config import load_scenario
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     peer = load_peer()
     per_case = []
@@ -367,7 +367,7 @@ def _rel_dev(a, b, axes) -> float:
 def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
                 noise_scale=None, seed=0, record_every=None):
     """One simulate() call; returns (loop seconds, call seconds, dataset)."""
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     rec = record_every if record_every is not None else nsteps * dt
     c0 = _cpu_s()
@@ -884,7 +884,7 @@ def _with_horizon(sc, horizon: float):
 
 def _scenario_run(sc, threads=None):
     """simulate() with the scenario's own settings (no re-parsing); (loop seconds, dataset)."""
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     ds = simulate(sc, paths=1, seed=0, threads=threads, progress=False)
     return float(ds.attrs["wall_time_s"]), ds
@@ -1026,7 +1026,7 @@ WORK_TABLE = (
 )
 """Work of one time step of one order-2 follower, counted by reading
 :func:`fuzzybct.controller.make_agent_rhs` (agent_rhs and the functions it
-calls), ``network_rhs`` and ``run_chunk`` of :mod:`fuzzybct.simulate` and
+calls), ``network_rhs`` and ``run_chunk`` of :mod:`fuzzybct.simulation` and
 :func:`fuzzybct.integrators.em_update`.  ``per``: ``agent-step`` (once per
 follower and step), ``path-step`` (once per path and step, shared by the N
 followers), ``edge`` (once per neighbour), ``actuator``.  Comparisons,
@@ -1303,7 +1303,7 @@ def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print)
     """
     if profile.repeats < 1:
         raise ScenarioError("must be >= 1", field="repeats", value=profile.repeats)
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     t_start = time.perf_counter()
     res: dict = {"fuzzybct_bench": 1, "profile": asdict(profile), "machine": _machine_info()}

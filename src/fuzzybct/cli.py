@@ -107,7 +107,7 @@ def run(
 ):
     """Simulate a scenario and write the result as netCDF (and optionally .mat)."""
     from fuzzybct.io import check_output_path, save_dataset, save_mat
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     try:
         if threads is not None:

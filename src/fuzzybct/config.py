@@ -164,7 +164,7 @@ class FaultsCfg(_Base):
 
 
 class SimulationCfg(_Base):
-    """``[simulation]``: defaults for :func:`fuzzybct.simulate`."""
+    """``[simulation]``: defaults for :func:`fuzzybct.simulation`."""
 
     horizon: Num = 20.0
     dt: Num = 1e-5
@@ -295,7 +295,7 @@ class ControllerParams:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A validated scenario: everything :func:`fuzzybct.simulate` needs.
+    """A validated scenario: everything :func:`fuzzybct.simulation` needs.
 
     Build it with :func:`load_scenario`; change it with :meth:`replace`.
 

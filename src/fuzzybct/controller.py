@@ -470,7 +470,7 @@ def make_agent_rhs(dynamics_dispatch):
 
     Notes
     -----
-    ``C`` is the tuple of packed constants built by ``fuzzybct.simulate``.
+    ``C`` is the tuple of packed constants built by ``fuzzybct.simulation``.
     """
 
     @numba.njit(cache=False, error_model="numpy", inline="always")

@@ -4,7 +4,7 @@ Contract for adding a scheme
 ----------------------------
 1. Give it a name in :data:`METHODS`; :func:`method_id` maps the name to the
    integer the compiled kernel switches on.
-2. Implement its step inside the kernel of :mod:`fuzzybct.simulate`: it reads
+2. Implement its step inside the kernel of :mod:`fuzzybct.simulation`: it reads
    the network's drift and diffusion from ``network_rhs`` and the Brownian
    increments ``dW`` of the step, and writes the new state in place.
 3. State its strong and weak order and which calculus it converges to in the

@@ -1,6 +1,6 @@
 """Figures of the paper's Section VI (Figs. 2-16) drawn from a result Dataset.
 
-Every function takes a result of :func:`fuzzybct.simulate.simulate` (or one
+Every function takes a result of :func:`fuzzybct.simulation.simulate` (or one
 read back with :func:`fuzzybct.io.load_result`) and returns a
 :class:`matplotlib.figure.Figure`. No pyplot is used: figures are built with
 ``Figure`` directly (Agg/PDF canvases), so nothing touches global state and the

@@ -319,7 +319,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     """
     from fuzzybct.io import save_dataset
     from fuzzybct.plotting import plot_all
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     say = log or (lambda line: None)
     plan = plan or default_plan(paths)

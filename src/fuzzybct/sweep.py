@@ -19,7 +19,7 @@ A sweep file (TOML) names a base scenario and a grid of dotted scenario keys::
 Every grid point is the base scenario's TOML with the dotted keys replaced,
 validated by :func:`fuzzybct.config.parse_scenario` before anything runs (a
 refused value is reported with the sweep file, the grid key and the value),
-simulated with :func:`fuzzybct.simulate.simulate` and reduced by
+simulated with :func:`fuzzybct.simulation.simulate` and reduced by
 :func:`summarize` to Monte Carlo summaries.  The summaries are gathered into
 one :class:`xarray.Dataset` with one dimension per grid key (and ``agent``)
 and written as netCDF (atomically, :func:`fuzzybct.io.save_dataset`).
@@ -41,7 +41,7 @@ seed, i.e. common random numbers across the grid), ``horizon``, ``dt``,
 step, so a coarse sampling only saves memory), ``noise_scale``, ``method``
 (these five replace the base's ``[simulation]`` values; a key given here may
 not also be a grid key), ``on_funnel_exit`` ("stop"), ``ftpf`` ("improved")
-and ``brownian_substeps`` (1), as in :func:`fuzzybct.simulate.simulate`.
+and ``brownian_substeps`` (1), as in :func:`fuzzybct.simulation.simulate`.
 
 The points run in parallel with Dask's local process scheduler (``workers``
 processes, started with "spawn"; each compiles the kernel once, about 20 s,
@@ -548,7 +548,7 @@ def _expected(err) -> str:
 
 
 def summarize(ds: xr.Dataset) -> xr.Dataset:
-    """Monte Carlo summaries of a result of :func:`fuzzybct.simulate.simulate`.
+    """Monte Carlo summaries of a result of :func:`fuzzybct.simulation.simulate`.
 
     Parameters
     ----------
@@ -679,7 +679,7 @@ def _point_file(folder: Path, point: SweepPoint) -> Path:
 
 def _run_point(task: dict) -> dict:
     """Simulate one grid point, save its summary, return its status (runs in a worker)."""
-    from fuzzybct import simulate as simmod
+    from fuzzybct import simulation as simmod
     from fuzzybct.io import save_dataset
 
     t0 = _time.perf_counter()

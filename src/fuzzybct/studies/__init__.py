@@ -1,4 +1,4 @@
-"""Studies built on :func:`fuzzybct.simulate.simulate`.
+"""Studies built on :func:`fuzzybct.simulation.simulate`.
 
 Each study lives in its own submodule (``fuzzybct.studies.convergence``,
 ``fuzzybct.studies.noise``, ``fuzzybct.studies.topologies``); the convergence

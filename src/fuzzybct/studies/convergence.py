@@ -34,7 +34,7 @@ Statistics (per method and dt, over the ``paths`` sample paths)
 ``p_exit``, ``p_div``
     Share of paths that left the funnel (``|z_i1| >= sigma``, the path stops)
     and share that diverged (state not finite or above
-    :data:`fuzzybct.simulate.DIVERGENCE_LIMIT`), each with a 95 % Wilson score
+    :data:`fuzzybct.simulation.DIVERGENCE_LIMIT`), each with a 95 % Wilson score
     interval.  A path does at most one of the two.
 ``strong_error``
     ``E max_{t_k} max_i |y_i(t_k) - y_i^ref(t_k)|`` over the recorded samples
@@ -199,7 +199,7 @@ class _quiet:
 
 def _run(sc, *, method, dt, substeps, paths, seed, noise_scale, horizon, record_every,
          progress, threads, on_funnel_exit) -> dict:
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=horizon, noise_scale=noise_scale,
                   method=method, record_every=record_every, brownian_substeps=substeps,
@@ -385,7 +385,7 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
         Relative floor of the reference band of ``zmax`` (module docstring);
         ``0`` uses the bare Monte Carlo interval.
     on_funnel_exit : {"stop", "saturate"}
-        Passed to :func:`~fuzzybct.simulate.simulate`.
+        Passed to :func:`~fuzzybct.simulation.simulate`.
     threads : int, optional
         Kernel threads.
     progress : bool, optional

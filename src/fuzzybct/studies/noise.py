@@ -11,7 +11,7 @@ factor ``s`` (``noise_scale``; ``s = 1`` is the printed noise), simulates
     with a Wilson 95 % interval;
 ``p_div``
     share of paths whose state diverged (non-finite or above
-    :data:`fuzzybct.simulate.DIVERGENCE_LIMIT`), kept apart from ``p_exit``:
+    :data:`fuzzybct.simulation.DIVERGENCE_LIMIT`), kept apart from ``p_exit``:
     explicit Euler-Maruyama's stability limit shrinks as the noise grows
     (DESIGN.md section 3), so a divergence may be a numerical instability of
     the integrator rather than a property of the loop; such rows are flagged;
@@ -125,7 +125,7 @@ def noise_row(ds: xr.Dataset) -> NoiseRow:
     Parameters
     ----------
     ds : xarray.Dataset
-        A result of :func:`fuzzybct.simulate.simulate`.
+        A result of :func:`fuzzybct.simulation.simulate`.
 
     Returns
     -------
@@ -203,7 +203,7 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
         For bad options.
     """
     from fuzzybct.config import Scenario, load_scenario
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if not scales:

@@ -347,7 +347,7 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
         both steps, later than `stiff_time`, or at dt while the shorter retry
         survived: undecided).
     """
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     t0 = time.perf_counter()
     sc = candidate_scenario(base, cand)
@@ -409,7 +409,7 @@ _WORKER: dict = {}
 
 def _worker_init(base_name: str) -> None:     # pragma: no cover - runs in a subprocess
     from fuzzybct.config import load_scenario
-    from fuzzybct.simulate import simulate
+    from fuzzybct.simulation import simulate
 
     sc = load_scenario(base_name)
     _WORKER["base"] = sc

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fuzzybct.simulate as simmod
+import fuzzybct.simulation as simmod
 from fuzzybct.config import load_scenario, parse_scenario
-from fuzzybct.simulate import on_manifold, simulate
+from fuzzybct.simulation import on_manifold, simulate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_controller import _chain3_scenario, _mixed_scenario  # noqa: E402
