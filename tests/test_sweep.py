@@ -158,16 +158,17 @@ def _fake_result(z, exit_t, div_t):
 
 
 def test_summarize_mean_and_student_t_interval():
-    # agent 1: 1, 3, 5 (n = 3, mean 3, s = 2); agent 2: 2, 6 and a path that never
-    # reached T_s (n = 2, mean 4, s = sqrt 8); agent 3: one path only
+    # path 2 left the funnel: under the one rule of fuzzybct.stats it is counted, not
+    # averaged.  agent 1: 1, 5 (n = 2, mean 3, s = sqrt 8); agent 2: 2, 6 (n = 2, mean 4,
+    # s = sqrt 8); agent 3: one path only
     s = summarize(_fake_result([[1, 2, 7], [3, np.nan, np.nan], [5, 6, np.nan]],
                                [np.nan, 0.2, np.nan], [np.nan, np.nan, np.nan]))
-    t2, t1 = 4.302652729911275, 12.706204736174698  # t_{0.975} with 2 and 1 dof (tables)
+    t1 = 12.706204736174698  # t_{0.975} with 1 dof (tables)
     np.testing.assert_allclose(s.max_abs_z_after_settling_mean, [3, 4, 7])
     np.testing.assert_allclose(s.max_abs_z_after_settling_ci95_high[:2],
-                               [3 + t2 * 2 / np.sqrt(3), 4 + t1 * np.sqrt(8) / np.sqrt(2)])
+                               [3 + t1 * np.sqrt(8) / np.sqrt(2), 4 + t1 * np.sqrt(8) / np.sqrt(2)])
     assert np.isnan(s.max_abs_z_after_settling_ci95_low[2])  # no interval from one path
-    assert s.paths_past_settling.values.tolist() == [3, 2, 1]
+    assert s.paths_past_settling.values.tolist() == [2, 2, 1]
     np.testing.assert_allclose(s.max_abs_z_after_settling_worst, [5, 6, 7])
     np.testing.assert_allclose(s.max_abs_u, [50, 60, 70])
     assert float(s.funnel_exit_probability) == pytest.approx(1 / 3)

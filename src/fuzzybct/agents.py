@@ -175,6 +175,8 @@ class AgentModel:
         ``r``, the dimension of the agent's Brownian motion.
     x0 : tuple of float
         Initial state, length `order`.
+    field_prefix : str
+        Prefix of the field names in error messages (``"agents"``).
 
     Raises
     ------

@@ -48,7 +48,7 @@ import numpy as np
 import xarray as xr
 from scipy import stats
 
-from fuzzybct.errors import ScenarioError
+from fuzzybct.stats import CONFIDENCE, Estimate, fmt, mean_ci, path_status, wilson_interval
 
 __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci",
            "wilson_interval", "path_status", "paper_fault_windows", "max_z_after_settling",
@@ -58,7 +58,6 @@ __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci
            "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
            "TRANSIENT_MEASURED", "SIGNALS"]
 
-CONFIDENCE = 0.95
 PAPER_V1 = (1, 3, 4)
 """The paper's V1 (1-based): agents that follow y_r (Section VI, Lemma 2)."""
 PAPER_V2 = (2,)
@@ -212,114 +211,6 @@ and the bound."""
 # numbers with intervals
 # ---------------------------------------------------------------------------
 
-def fmt(x) -> str:
-    """Format a number for the report: 3 significant digits, ``n/a`` for NaN.
-
-    Parameters
-    ----------
-    x : float
-
-    Returns
-    -------
-    str
-    """
-    x = float(x)
-    if math.isnan(x):
-        return "n/a"
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    return f"{x:.3g}"
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """A mean over paths with a 95 % confidence interval.
-
-    Attributes
-    ----------
-    value : float
-        The mean (NaN when no path contributed).
-    lo, hi : float
-        The interval (NaN with fewer than two paths).
-    n : int
-        Number of paths used.
-    """
-
-    value: float
-    lo: float
-    hi: float
-    n: int
-
-    def text(self) -> str:
-        """``"value [lo, hi]"``, ``"value (1 path)"`` or ``"n/a"``."""
-        if self.n == 0 or not math.isfinite(self.value):
-            return fmt(self.value) if self.n else "n/a"
-        if self.n == 1 or not (math.isfinite(self.lo) and math.isfinite(self.hi)):
-            return f"{fmt(self.value)} (1 path)" if self.n == 1 else fmt(self.value)
-        return f"{fmt(self.value)} [{fmt(self.lo)}, {fmt(self.hi)}]"
-
-
-def mean_ci(values, confidence: float = CONFIDENCE) -> Estimate:
-    """Mean and Student-t confidence interval of the finite entries of `values`.
-
-    Parameters
-    ----------
-    values : array_like
-        One value per path; NaN entries are left out.
-    confidence : float
-        Two-sided level (default 0.95).
-
-    Returns
-    -------
-    Estimate
-        ``mean +- t_{n-1} s / sqrt(n)``; the interval is NaN for ``n < 2``.
-    """
-    v = np.asarray(values, dtype=float).ravel()
-    v = v[~np.isnan(v)]
-    n = int(v.size)
-    if n == 0:
-        return Estimate(float("nan"), float("nan"), float("nan"), 0)
-    m = float(v.mean())
-    if n == 1 or not np.isfinite(v).all():
-        return Estimate(m, float("nan"), float("nan"), n)
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * v.std(ddof=1) / math.sqrt(n))
-    return Estimate(m, m - half, m + half, n)
-
-
-def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
-    """Wilson score interval of a binomial proportion ``k / n``.
-
-    Parameters
-    ----------
-    k : int
-        Successes (here: paths that left the funnel).
-    n : int
-        Trials (paths), ``n >= 1``.
-    confidence : float
-        Two-sided level.
-
-    Returns
-    -------
-    p, lo, hi : float
-        ``k / n`` and the interval ``(c -+ h)`` with
-        ``c = (p + z^2 / 2n) / (1 + z^2 / n)`` and
-        ``h = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n)``.
-
-    Raises
-    ------
-    ScenarioError
-        If ``n < 1`` or ``k`` is not in ``0..n``.
-    """
-    if n < 1 or not 0 <= k <= n:
-        raise ScenarioError("needs n >= 1 and 0 <= k <= n", field="k/n", value=(k, n))
-    z = float(stats.norm.ppf(0.5 + confidence / 2))
-    p = k / n
-    den = 1.0 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return p, max(0.0, c - h), min(1.0, c + h)
-
-
 # ---------------------------------------------------------------------------
 # reading a result
 # ---------------------------------------------------------------------------
@@ -346,29 +237,6 @@ def _ptai(da: xr.DataArray) -> np.ndarray:
     order = [d for d in ("path", "time", "agent") if d in da.dims]
     rest = [d for d in da.dims if d not in order]
     return np.asarray(da.transpose(*order, *rest).values, dtype=float)
-
-
-def path_status(ds: xr.Dataset) -> dict:
-    """Which paths left the funnel, diverged or ran to the end.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        A result (``funnel_exit_time``, ``diverged_time``: NaN = never).
-
-    Returns
-    -------
-    dict
-        ``n`` (paths), boolean arrays ``exited``, ``diverged``, ``stopped``
-        (either) and ``alive`` (neither), and the counts ``n_exited``,
-        ``n_diverged``, ``n_stopped``.
-    """
-    n = int(ds.sizes["path"])
-    ex = np.isfinite(ds.funnel_exit_time.values) if "funnel_exit_time" in ds else np.zeros(n, bool)
-    dv = np.isfinite(ds.diverged_time.values) if "diverged_time" in ds else np.zeros(n, bool)
-    st = ex | dv
-    return {"n": n, "exited": ex, "diverged": dv, "stopped": st, "alive": ~st,
-            "n_exited": int(ex.sum()), "n_diverged": int(dv.sum()), "n_stopped": int(st.sum())}
 
 
 def paper_fault_windows(horizon: float, period: float = FAULT_PERIOD) -> list[tuple[float, float]]:
@@ -908,6 +776,8 @@ class Cell:
         ``holds``, ``fails (...)``, ``undecided (...)`` or ``n/a (...)``.
     value : float
         The main number (NaN if none), for machine use.
+    extra : dict
+        Further numbers for the report (interval ends, counts); not compared.
     """
 
     claim: str

@@ -145,6 +145,7 @@ def run(
 def plot(
     result: Path = typer.Argument(..., help="Result file (.nc) written by `fuzzybct run`."),
     out: Path = typer.Option(Path("figures"), help="Output folder (created if missing)."),
+    overwrite: bool = typer.Option(False, help="Replace existing figure files."),
 ):
     """Draw the paper's figures (cf. Figs. 2-16) of a result as PNG (300 dpi) and PDF."""
     from fuzzybct.io import load_result
@@ -152,7 +153,7 @@ def plot(
 
     try:
         ds = load_result(result)
-        files = plot_all(ds, out)
+        files = plot_all(ds, out, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)
     for f in files:

@@ -299,22 +299,32 @@ class Scenario:
 
     Build it with :func:`load_scenario`; change it with :meth:`replace`.
 
-    Attributes
+    Parameters
     ----------
     name, description : str
+        The scenario's name and one-line description.
     graph : SignedDigraph
+        Signed weights ``a_im`` and ``b_i`` (eq. (11)).
     leader : LeaderSignal
+        The leader's output ``y_r``.
     performance : PerformanceFunction
         The funnel used by the controller.
     comparison : PerformanceFunction or None
         The comparison FTPF (R2), used for ``ftpf="classic"``.
     agents : tuple of AgentModel
+        One per follower (eq. (9)).
     controller : tuple of ControllerParams
+        One per follower (eqs. (16)-(34)).
     drift_basis, diffusion_basis : GaussianBasis
-        Fuzzy bases of eq. (8) (R5).
+        Fuzzy bases of eq. (8).
     faults : FaultSchedule
-    horizon, dt, noise_scale, record_every : float
+        Actuator fault windows (eq. (10)).
+    horizon, dt, record_every : float
+        Simulated time, time step and sampling interval [s].
+    noise_scale : float
+        Multiplies every diffusion term (1 = the scenario's noise).
     method : str
+        Integration scheme (:data:`fuzzybct.METHODS`).
     raw : dict
         The scenario as a TOML-ready dict (with every override applied).
     source : str

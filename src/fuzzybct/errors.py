@@ -57,7 +57,17 @@ class ScenarioError(ValueError):
         return " ".join(text.split())  # always one line
 
     def with_source(self, source: str) -> "ScenarioError":
-        """Return a copy of this error that names `source` (a file)."""
+        """Return a copy of this error that names `source` (a file).
+
+        Parameters
+        ----------
+        source : str
+            The file (or other origin) to name.
+
+        Returns
+        -------
+        ScenarioError
+        """
         kw = {"field": self.field, "source": source}
         if self.has_value:
             kw["value"] = self.value

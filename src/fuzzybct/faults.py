@@ -277,7 +277,17 @@ class Fault:
         return TLOE if self.rho == 0.0 else PLOE
 
     def active(self, t: float) -> bool:
-        """Whether the window ``[start, end)`` contains time ``t``."""
+        """Whether the window ``[start, end)`` contains time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+
+        Returns
+        -------
+        bool
+        """
         return self.start <= t < self.end
 
 

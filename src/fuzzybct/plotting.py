@@ -637,10 +637,22 @@ def plot_actuators(ds: xr.Dataset, agent: int, axes=None, *, folder=None,
 # ---------------------------------------------------------------------------
 
 @_styled
-def save_figure(fig: Figure, folder, stem: str) -> list[Path]:
+def save_figure(fig: Figure, folder, stem: str, *, overwrite: bool = True) -> list[Path]:
     """Write `fig` as ``<folder>/<stem>.png`` (300 dpi) and ``<stem>.pdf`` (vector).
 
     The folder is created if missing.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    folder : str or Path
+        Output folder.
+    stem : str
+        File name without suffix (no folders).
+    overwrite : bool
+        Replace existing files (default); ``False`` refuses an existing
+        ``<stem>.png`` or ``<stem>.pdf`` (the rule of ``fuzzybct run``).
 
     Returns
     -------
@@ -657,10 +669,12 @@ def save_figure(fig: Figure, folder, stem: str) -> list[Path]:
         raise ScenarioError("must be a plain file name without folders", field="stem",
                             value=stem)
     folder = Path(folder)
+    png = folder / f"{stem}.png"
+    pdf = folder / f"{stem}.pdf"
+    if not overwrite:
+        _refuse_existing([png, pdf])
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        png = folder / f"{stem}.png"
-        pdf = folder / f"{stem}.pdf"
         fig.savefig(png, dpi=300)
         fig.savefig(pdf, metadata={"Creator": "fuzzybct", "CreationDate": None})
     except OSError as exc:
@@ -669,17 +683,39 @@ def save_figure(fig: Figure, folder, stem: str) -> list[Path]:
     return [png, pdf]
 
 
-def plot_all(ds: xr.Dataset, folder) -> list[Path]:
+def _refuse_existing(files) -> None:
+    for f in files:
+        if Path(f).exists():
+            raise ScenarioError("exists (use --overwrite to replace it)", field="--out",
+                                value=str(f))
+
+
+def plot_all(ds: xr.Dataset, folder, *, overwrite: bool = True) -> list[Path]:
     """Write every figure of a result into `folder` (PNG + PDF each).
 
     Files: ``outputs``, ``errors`` (or ``errors_comparison`` for the comparison
     FTPF), ``actuators_agent<i>`` for every follower i.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulate`.
+    folder : str or Path
+        Output folder (created if missing).
+    overwrite : bool
+        Replace existing figure files (default); ``False`` refuses an existing
+        file before anything is drawn (``fuzzybct plot`` without
+        ``--overwrite``).
 
     Returns
     -------
     list of Path
         The files written, in that order.
     """
+    if not overwrite:
+        stems = ["outputs", "errors_comparison" if _is_comparison(ds) else "errors"]
+        stems += [f"actuators_agent{int(a)}" for a in ds.agent.values]
+        _refuse_existing([Path(folder) / f"{s}.{ext}" for s in stems for ext in ("png", "pdf")])
     written: list[Path] = []
     fig = plot_outputs(ds)
     written += save_figure(fig, folder, "outputs")

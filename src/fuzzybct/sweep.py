@@ -71,6 +71,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from fuzzybct import __version__
 from fuzzybct.config import ScenarioCfg, builtin_scenarios, parse_scenario
+from fuzzybct import stats as _stats
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep", "parse_sweep", "run_sweep", "summarize",
@@ -548,92 +549,20 @@ def _expected(err) -> str:
 
 
 def summarize(ds: xr.Dataset) -> xr.Dataset:
-    """Monte Carlo summaries of a result of :func:`fuzzybct.simulation.simulate`.
+    """Monte Carlo summaries of one point: :func:`fuzzybct.stats.summarize`.
 
     Parameters
     ----------
     ds : xarray.Dataset
-        With ``max_abs_z_after_settling`` and ``max_abs_u`` per (path, agent)
-        and ``funnel_exit_time``, ``diverged_time`` per path.
+        A result of :func:`fuzzybct.simulation.simulate`.
 
     Returns
     -------
     xarray.Dataset
-        Per agent: ``max_abs_z_after_settling_mean`` (mean over the paths
-        that reached ``T_s`` of ``max_{t >= T_s} |z_i1|``, the quantity bounded
-        by ``sigma_inf`` in Theorem 1) with a 95 % Student-t interval
-        ``..._ci95_low`` / ``..._ci95_high`` (NaN for fewer than two paths),
-        ``max_abs_z_after_settling_worst`` (max over paths),
-        ``paths_past_settling`` (the number of paths averaged) and
-        ``max_abs_u`` (max over paths and actuators of ``|u_ih|``, eq. (33)).
-        Scalars: ``funnel_exit_probability`` and ``divergence_probability``
-        (fractions of paths) with 95 % Wilson intervals, and ``wall_time_s``
-        (the simulation's wall time, compilation excluded).
+        See :func:`fuzzybct.stats.summarize` (the same rule for stopped paths
+        as the report's claims table).
     """
-    z = np.asarray(ds["max_abs_z_after_settling"].values, dtype=float)  # (path, agent)
-    P, N = z.shape
-    finite = np.isfinite(z)
-    n = finite.sum(axis=0)
-    zs = np.where(finite, z, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(n > 0, zs.sum(axis=0) / np.maximum(n, 1), np.nan)
-        dev = np.where(finite, z - mean, 0.0)
-        sd = np.sqrt((dev ** 2).sum(axis=0) / np.maximum(n - 1, 1))
-        half = np.where(n >= 2, _t975(n) * sd / np.sqrt(np.maximum(n, 1)), np.nan)
-        worst = np.where(n > 0, np.max(np.where(finite, z, -np.inf), axis=0), np.nan)
-    umax = np.asarray(ds["max_abs_u"].values, dtype=float)
-    with np.errstate(invalid="ignore"):
-        umax = np.where(np.isfinite(umax).any(axis=0), np.nanmax(
-            np.where(np.isfinite(umax), umax, -np.inf), axis=0), np.nan)
-    n_exit = int(np.isfinite(ds["funnel_exit_time"].values).sum())
-    n_div = int(np.isfinite(ds["diverged_time"].values).sum())
-    pe, pe_lo, pe_hi = _wilson(n_exit, P)
-    pd, pd_lo, pd_hi = _wilson(n_div, P)
-    a = ("agent",)
-    out = xr.Dataset(
-        {
-            "max_abs_z_after_settling_mean": (a, mean, {
-                "long_name": "mean over paths of max_{t >= T_s} |z_i1| (Theorem 1)"}),
-            "max_abs_z_after_settling_ci95_low": (a, mean - half, {
-                "long_name": "lower end of the 95 % Student-t interval of the mean"}),
-            "max_abs_z_after_settling_ci95_high": (a, mean + half, {
-                "long_name": "upper end of the 95 % Student-t interval of the mean"}),
-            "max_abs_z_after_settling_worst": (a, worst, {
-                "long_name": "max over paths of max_{t >= T_s} |z_i1|"}),
-            "paths_past_settling": (a, n.astype(np.int64), {
-                "long_name": "paths that reached T_s (the mean's sample size)"}),
-            "max_abs_u": (a, umax, {"long_name": "max over paths and steps of |u_ih| (eq. 33)"}),
-            "funnel_exit_probability": ((), pe, {
-                "long_name": "fraction of paths with |z_i1| >= sigma at some step"}),
-            "funnel_exit_probability_ci95_low": ((), pe_lo, {"long_name": "95 % Wilson, low"}),
-            "funnel_exit_probability_ci95_high": ((), pe_hi, {"long_name": "95 % Wilson, high"}),
-            "divergence_probability": ((), pd, {
-                "long_name": "fraction of paths whose state became non-finite or > 1e12"}),
-            "divergence_probability_ci95_low": ((), pd_lo, {"long_name": "95 % Wilson, low"}),
-            "divergence_probability_ci95_high": ((), pd_hi, {"long_name": "95 % Wilson, high"}),
-            "wall_time_s": ((), float(ds.attrs.get("wall_time_s", np.nan)), {
-                "long_name": "wall time of the simulation (compilation excluded)",
-                "units": "s"}),
-        },
-        coords={"agent": np.arange(1, N + 1)},
-    )
-    return out
-
-
-def _t975(n):
-    """0.975 quantile of Student's t with ``n - 1`` degrees of freedom (n >= 2)."""
-    from scipy.stats import t
-
-    return t.ppf(0.975, np.maximum(np.asarray(n) - 1, 1))
-
-
-def _wilson(k: int, n: int) -> tuple[float, float, float]:
-    """Proportion ``k / n`` and its 95 % Wilson score interval."""
-    p = k / n
-    z2 = Z95 ** 2
-    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = Z95 / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return p, max(0.0, centre - half), min(1.0, centre + half)
+    return _stats.summarize(ds)
 
 
 def _failed_summary(n_agents: int) -> xr.Dataset:
