@@ -213,13 +213,13 @@ def test_to_toml_round_trips_after_replace():
 
 def test_replace_dt_and_ftpf():
     sc = load_scenario("numerical")
-    new = sc.replace(dt=3e-6, ftpf="classic")
-    assert new.dt == 3e-6 and sc.dt == 1e-5          # the original is unchanged
+    new = sc.replace(dt=2e-6, ftpf="classic")
+    assert new.dt == 2e-6 and sc.dt == 1e-5          # the original is unchanged
     assert isinstance(new.performance, ClassicFTPF)   # the comparison FTPF drives the loop
     assert new.performance == sc.comparison
     assert isinstance(new.comparison, ImprovedFTPF)   # ... and the paper's one is kept
     assert new.comparison == sc.performance
-    assert new.raw["simulation"]["dt"] == 3e-6
+    assert new.raw["simulation"]["dt"] == 2e-6
     assert new.raw["performance"]["kind"] == "classic"
     # everything else is the same
     assert (new.horizon, new.noise_scale, new.method) == (sc.horizon, sc.noise_scale, sc.method)

@@ -161,8 +161,8 @@ def test_funnel_exit_saturate_policy_counts_events():
 
 def test_divergence_stops_the_path_and_keeps_the_rest():
     """Explicit EM at dt = 3e-5 diverges on `numerical` near t = 0.79 s (DESIGN.md)."""
-    ds = simulate("numerical", paths=2, horizon=1.0, dt=3e-5, noise_scale=0.0,
-                  progress=False)
+    ds = simulate("numerical", paths=2, horizon=0.99, dt=3e-5, record_every=3e-3,
+                  noise_scale=0.0, progress=False)  # whole numbers of steps of 3e-5
     td = ds.diverged_time.values
     assert np.all(np.isfinite(td)) and np.all((td > 0.5) & (td < 1.0))
     early = ds.time < 0.5

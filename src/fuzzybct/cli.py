@@ -89,6 +89,20 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
 
 
 @app.command()
+def schema(
+    json_out: bool = typer.Option(False, "--json", help="Print the JSON schema (for editors) "
+                                                        "instead of the text."),
+):
+    """Print every field of a scenario file: type, default, unit, range, meaning."""
+    import json
+
+    from fuzzybct.config import schema_json, schema_text
+
+    text = json.dumps(schema_json(), indent=2) if json_out else schema_text()
+    console.print(text, markup=False, highlight=False, soft_wrap=True, end="")
+
+
+@app.command()
 def run(
     scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
     paths: int = typer.Option(1, help="Number of Monte Carlo paths."),

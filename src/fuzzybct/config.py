@@ -21,10 +21,12 @@ Python API numbers from 0.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import difflib
 import math
+import sys
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -49,6 +51,9 @@ __all__ = [
     "load_scenario",
     "builtin_scenarios",
     "parse_scenario",
+    "schema_rows",
+    "schema_text",
+    "schema_json",
 ]
 
 Num = Union[int, float]
@@ -61,49 +66,99 @@ class _Base(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
 
 
-class GraphCfg(_Base):
-    """``[graph]``: signed weights ``b_i`` and ``a_im`` (R3)."""
+def _f(default: Any = ..., *, d: str, units: str = "1", range: str | None = None,
+       alias: str | None = None):
+    """A schema field with its description, unit and allowed range (``fuzzybct schema``)."""
+    extra = {"units": units}
+    if range:
+        extra["range"] = range
+    kw = {"alias": alias} if alias else {}
+    return Field(default, description=d, json_schema_extra=extra, **kw)
 
-    leader: list[Num]
-    adjacency: list[list[Num]] | None = None
-    edges: list[list[Num]] | None = None
-    label: str = ""
+
+_S = "s"  # seconds
+
+
+class GraphCfg(_Base):
+    """``[graph]``: the signed digraph and the leader's links (Section II-A, eq. (11))."""
+
+    leader: list[Num] = _f(d="b_i: weight of the link from the leader to follower i, one per "
+                             "follower (0: no link; the sign sets the follower's group, "
+                             "Lemma 2). Its length is the number of followers N.",
+                           range="any real; at least one b_i != 0 (Assumption 1)")
+    adjacency: list[list[Num]] | None = _f(
+        None, d="A = [a_im], N x N: a_im != 0 when follower i receives from follower m "
+                "(> 0 cooperative, < 0 antagonistic); give this or edges",
+        range="a_ii = 0 (no self-loops); structurally balanced (Assumption 1)")
+    edges: list[list[Num]] | None = _f(
+        None, d="the same graph as a list of [i, m, a_im]: follower i receives from "
+                "follower m with weight a_im (1-based agents); give this or adjacency",
+        range="1 <= i, m <= N, i != m, a_im != 0")
+    label: str = _f("", d="a label shown in figures and reports (e.g. how a missing figure "
+                          "of the paper was reconstructed)", units="text")
 
 
 class LeaderCfg(_Base):
-    """``[leader_signal]``: the leader's output ``y_r(t)``."""
+    """``[leader_signal]``: the leader's output ``y_r(t)`` (bounded, with a bounded derivative)."""
 
-    kind: Literal["sine", "constant", "function"] = "sine"
-    amplitude: Num = 1.0
-    frequency: Num = 1.0
-    phase: Num = 0.0
-    offset: Num = 0.0
-    value: Num = 0.0
-    function: str | None = None
+    kind: Literal["sine", "constant", "function"] = _f(
+        "sine", d="sine: y_r = amplitude sin(frequency t + phase) + offset; constant: "
+                  "y_r = value; function: a numba function of your own", units="choice")
+    amplitude: Num = _f(1.0, d="amplitude of the sine", units="output unit")
+    frequency: Num = _f(1.0, d="angular frequency of the sine", units="rad/s")
+    phase: Num = _f(0.0, d="phase of the sine", units="rad")
+    offset: Num = _f(0.0, d="offset of the sine", units="output unit")
+    value: Num = _f(0.0, d="the constant y_r for kind = constant", units="output unit")
+    function: str | None = _f(None, d="'module:function' of a numba-compilable "
+                                      "f(t) -> (y_r, dy_r/dt) for kind = function",
+                              units="text")
 
 
 class PerformanceCfg(_Base):
-    """``[performance]``: the prescribed performance function (Lemma 4, R1, R2)."""
+    """``[performance]``: the prescribed performance function sigma(t) (Lemma 4)."""
 
-    kind: Literal["improved", "classic", "polynomial", "exponential"] = "improved"
-    sigma0: Num
-    sigma_inf: Num
-    rate: Num | None = None
-    settling_time: Num | None = None
-    power: Num | None = None
-    decay: Num | None = None
-    allow_rate_below_one: bool = False
+    kind: Literal["improved", "classic", "polynomial", "exponential"] = _f(
+        "improved", d="improved: the paper's FTPF (Lemma 4); classic: the comparison FTPF "
+                      "of refs [25]-[28] in its inferred form (docs/errata.md, item 2); "
+                      "polynomial: (sigma0 - sigma_inf)(1 - t/T_s)^power + sigma_inf; "
+                      "exponential: (sigma0 - sigma_inf) exp(-decay t) + sigma_inf",
+        units="choice")
+    sigma0: Num = _f(d="sigma(0), the funnel's initial width; every |z_i1(0)| must be "
+                       "below it", units="output unit", range="> sigma_inf")
+    sigma_inf: Num = _f(d="sigma_inf, the width after the settling time (the precision "
+                          "bound of Theorem 1)", units="output unit", range="> 0")
+    rate: Num | None = _f(None, d="varsigma of Lemma 4 (kind = improved)",
+                          range=">= 1 (or > 0 with allow_rate_below_one)")
+    settling_time: Num | None = _f(None, d="T_s, the prescribed settling time (improved, "
+                                           "classic, polynomial)", units=_S, range="> 0")
+    power: Num | None = _f(None, d="the power of kind = polynomial", range="> 1")
+    decay: Num | None = _f(None, d="the decay rate l of kind = exponential", units="1/s",
+                           range="> 0")
+    allow_rate_below_one: bool = _f(False, d="accept varsigma < 1 (outside Lemma 4)",
+                                    units="boolean")
 
 
 class AgentsCfg(_Base):
-    """``[agents]``: models, orders, gains and initial states (eq. (9))."""
+    """``[agents]``: models, orders, gains and initial states of the followers (eq. (9))."""
 
-    model: str | list[str] = "numerical"
-    order: int | list[int] | None = None
-    input_gains: list[Num] | list[list[Num]] | None = None
-    params: list[Num] | list[list[Num]] | None = None
-    noise_dim: int | list[int] | None = None
-    x0: list[Num] | list[list[Num]]
+    model: str | list[str] = _f(
+        "numerical", d="built-in model (numerical, vehicle, chain) or 'module:function' "
+                       "of your own numba dynamics(x, p, f, g); one for all or one per "
+                       "follower", units="text")
+    order: int | list[int] | None = _f(None, d="n_i, the number of states (default: the "
+                                               "model's order)", units="count",
+                                       range=">= 2")
+    input_gains: list[Num] | list[list[Num]] | None = _f(
+        None, d="l_ih, one per actuator h (their count is M_i); only their signs are "
+                "known to the controller (Assumption 3)", range="!= 0")
+    params: list[Num] | list[list[Num]] | None = _f(
+        None, d="the model's parameter vector p (default: the model's)")
+    noise_dim: int | list[int] | None = _f(None, d="r, the dimension of each follower's own "
+                                                   "Brownian motion", units="count",
+                                           range=">= 1")
+    x0: list[Num] | list[list[Num]] = _f(d="initial state [x_i1(0), ..., x_in(0)]: one "
+                                           "vector for all or one per follower",
+                                         units="state units")
 
 
 _PerStep = Union[Num, list[Num], list[list[Num]]]
@@ -113,32 +168,47 @@ _PerAgent = Union[Num, list[Num]]
 class ControllerCfg(_Base):
     """``[controller]``: design parameters under the paper's names (eqs. (16)-(34))."""
 
-    k: _PerStep
-    eps: list[Num] | list[list[Num]] = [0.5, 0.1, 0.5, 0.1]
-    tau: _PerStep
-    lambda_: _PerStep = Field(0.01, alias="lambda")
-    delta: _PerAgent
-    delta_bar: _PerAgent
-    Gamma: _PerAgent
-    Gamma_bar: _PerAgent
-    Psi: _PerAgent
-    Psi_bar: _PerAgent
-    eps_tanh: _PerAgent
-    eps_u: _PerAgent
-    theta_hat0: _PerAgent = 1.0
-    vartheta_hat0: _PerAgent = 1.0
-    phi_hat0: _PerAgent = 1.0
-    centers_drift: list[Num] = list(CENTERS_DRIFT)
-    centers_diffusion: list[Num] = list(CENTERS_DIFFUSION)
-    width: Num = 1.0
+    k: _PerStep = _f(d="k_ij, the backstepping gains of eqs. (16)-(33), per agent and step",
+                     range="> 0")
+    eps: list[Num] | list[list[Num]] = _f(
+        [0.5, 0.1, 0.5, 0.1], d="[varepsilon_ij1 .. varepsilon_ij4], the Young's-inequality "
+                                "weights of eqs. (19)-(20)", range="> 0, four values")
+    tau: _PerStep = _f(d="tau_ij, time constants of the command filters behind steps "
+                         "1 .. n-1 (n-1 per agent); order 3 or more needs a fast filter "
+                         "behind step 2 (docs/errata.md, item 10)", units=_S, range="> 0")
+    lambda_: _PerStep = _f(0.01, alias="lambda", d="lambda_ij of the compensators "
+                                                   "(17), (23)", range="> 0")
+    delta: _PerAgent = _f(d="delta_i of the adaptive law (34) for Thetahat", range="> 0")
+    delta_bar: _PerAgent = _f(d="deltabar_i of (34) (leakage of Thetahat)", range="> 0")
+    Gamma: _PerAgent = _f(d="Gamma_i of (34) for varthetahat", range="> 0")
+    Gamma_bar: _PerAgent = _f(d="Gammabar_i of (34) (leakage of varthetahat)", range="> 0")
+    Psi: _PerAgent = _f(d="Psi_i of (34) for phihat", range="> 0")
+    Psi_bar: _PerAgent = _f(d="Psibar_i of (34) (leakage of phihat)", range="> 0")
+    eps_tanh: _PerAgent = _f(d="epsilon_i of the tanh term of eq. (31)", range="> 0")
+    eps_u: _PerAgent = _f(d="varepsilon_in5 of the control law (33)", range="> 0")
+    theta_hat0: _PerAgent = _f(1.0, d="Thetahat_i(0)")
+    vartheta_hat0: _PerAgent = _f(1.0, d="varthetahat_i(0)")
+    phi_hat0: _PerAgent = _f(1.0, d="phihat_i(0)")
+    centers_drift: list[Num] = _f(list(CENTERS_DRIFT), d="centres of the Gaussian "
+                                                         "membership functions of the drift "
+                                                         "approximators (eq. (8))",
+                                  range="at least one")
+    centers_diffusion: list[Num] = _f(list(CENTERS_DIFFUSION), d="centres of the diffusion "
+                                                                 "approximators (eq. (8))",
+                                      range="at least one")
+    width: Num = _f(1.0, d="width of every Gaussian membership function (eq. (8))",
+                    range="> 0")
 
 
 class PeriodicCfg(_Base):
-    """``[faults.periodic]``: the schedule of eq. (42) (R11)."""
+    """``[faults.periodic]``: the schedule of eq. (42) on every agent."""
 
-    period: Num = 5.0
-    nu: Num = 1.0
-    rho: Num = 0.5
+    period: Num = _f(5.0, d="on [period (2j-1), 2 period j), j = 1, 2, ...: actuator 1 "
+                            "in TLOE, actuator 2 in PLOE (eq. (42))", units=_S, range="> 0")
+    nu: Num = _f(1.0, d="nu: the output of the actuator in TLOE (omega = nu)",
+                 units="input unit")
+    rho: Num = _f(0.5, d="rho: the effectiveness of the actuator in PLOE (omega = rho u)",
+                  range="0 < rho <= 1")
 
 
 class WindowCfg(_Base):
@@ -147,45 +217,168 @@ class WindowCfg(_Base):
     Without ``end`` the fault is permanent.
     """
 
-    agent: int
-    actuator: int
-    start: Num
-    end: Num | None = None  # absent: permanent (FaultSchedule.from_records)
-    kind: Literal["TLOE", "PLOE"]
-    rho: Num | None = None
-    nu: Num | None = None
+    agent: int = _f(d="the follower (1-based)", units="index", range="1 .. N")
+    actuator: int = _f(d="the actuator h of that follower (1-based)", units="index",
+                       range="1 .. M_i")
+    start: Num = _f(d="start of the window", units=_S, range=">= 0")
+    end: Num | None = _f(None, d="end of the window (absent: permanent)", units=_S,
+                         range="> start")
+    kind: Literal["TLOE", "PLOE"] = _f(d="TLOE: total loss, omega = nu; PLOE: partial "
+                                         "loss, omega = rho u (eq. (10)); at most M_i - 1 "
+                                         "actuators of a follower in TLOE at once "
+                                         "(Assumption 2)", units="choice")
+    rho: Num | None = _f(None, d="effectiveness for PLOE", range="0 < rho <= 1")
+    nu: Num | None = _f(None, d="stuck output for TLOE", units="input unit")
 
 
 class FaultsCfg(_Base):
     """``[faults]``: either ``periodic`` (eq. (42)), explicit ``windows``, or none."""
 
-    periodic: PeriodicCfg | None = None
-    windows: list[WindowCfg] = []
+    periodic: PeriodicCfg | None = _f(None, d="the periodic schedule of eq. (42)",
+                                      units="table")
+    windows: list[WindowCfg] = _f([], d="explicit fault windows (eq. (10))", units="tables")
 
 
 class SimulationCfg(_Base):
-    """``[simulation]``: defaults for :func:`fuzzybct.simulation`."""
+    """``[simulation]``: defaults for :func:`fuzzybct.simulate`."""
 
-    horizon: Num = 20.0
-    dt: Num = 1e-5
-    noise_scale: Num = 1.0
-    record_every: Num = 1e-3
-    method: str = "euler-maruyama"
+    horizon: Num = _f(20.0, d="simulated time; round(horizon / dt) steps, which must be a "
+                              "whole number", units=_S, range="> 0, a whole multiple of dt")
+    dt: Num = _f(1e-5, d="time step of the integrator (explicit EM needs 1e-5 or less on the "
+                         "paper's examples: docs/results/)", units=_S,
+                 range="0 < dt <= horizon")
+    noise_scale: Num = _f(1.0, d="multiplies every diffusion term (1: the scenario's noise, "
+                                 "0: deterministic)", range=">= 0")
+    record_every: Num = _f(1e-3, d="sampling interval of the stored time series (running "
+                                   "statistics use every step)", units=_S,
+                           range="a whole multiple of dt")
+    method: str = _f("euler-maruyama", d="integration scheme: one of fuzzybct.METHODS",
+                     units="choice")
 
 
 class ScenarioCfg(_Base):
     """The whole scenario file."""
 
-    name: str
-    description: str = ""
-    graph: GraphCfg
-    leader_signal: LeaderCfg = LeaderCfg()
-    performance: PerformanceCfg
-    comparison_performance: PerformanceCfg | None = None
-    agents: AgentsCfg
-    controller: ControllerCfg
-    faults: FaultsCfg = FaultsCfg()
-    simulation: SimulationCfg = SimulationCfg()
+    name: str = _f(d="the scenario's name (used in file names and titles)", units="text")
+    description: str = _f("", d="one line on what the scenario is", units="text")
+    graph: GraphCfg = _f(d="the signed digraph", units="table")
+    leader_signal: LeaderCfg = _f(LeaderCfg(), d="the leader's output y_r", units="table")
+    performance: PerformanceCfg = _f(d="the controller's funnel sigma(t)", units="table")
+    comparison_performance: PerformanceCfg | None = _f(
+        None, d="a second funnel for comparison runs (ftpf = classic)", units="table")
+    agents: AgentsCfg = _f(d="the followers", units="table")
+    controller: ControllerCfg = _f(d="the design parameters", units="table")
+    faults: FaultsCfg = _f(FaultsCfg(), d="actuator faults", units="table")
+    simulation: SimulationCfg = _f(SimulationCfg(), d="simulation defaults", units="table")
+
+
+def _plural(text: str) -> str:
+    if text.startswith("list of "):
+        return "lists of " + text[len("list of "):]
+    return {"number": "numbers", "integer": "integers", "string": "strings",
+            "table": "tables"}.get(text, text)
+
+
+def _type_text(annotation) -> str:
+    """A field's type in words ("number or list of numbers")."""
+    simple = {int: "integer", float: "number", str: "string", bool: "boolean"}
+    if annotation in simple:
+        return simple[annotation]
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return "table"
+    origin = get_origin(annotation)
+    args = get_args(annotation)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is list:
+        inner = _type_text(args[0])
+        return "array of tables" if inner == "table" else f"list of {_plural(inner)}"
+    if args:  # a union; None means optional (said by "optional")
+        members = [a for a in args if a is not type(None)]
+        if int in members and float in members:
+            members = [float if a is int else a for a in members if a is not float]
+        return " or ".join(dict.fromkeys(_type_text(a) for a in members))
+    return str(annotation)
+
+
+def schema_rows() -> list[dict]:
+    """Every field of the scenario schema, in file order.
+
+    Returns
+    -------
+    list of dict
+        One per field: ``key`` (dotted, as in a file: ``"graph.edges"``),
+        ``type`` (in words), ``required``, ``default``, ``units``, ``range``
+        and ``description``.
+    """
+    rows: list[dict] = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, fld in model.model_fields.items():
+            key = prefix + (fld.alias or name)
+            extra = fld.json_schema_extra or {}
+            sub = _inner_model(fld.annotation)
+            default = None if fld.is_required() else fld.default
+            if isinstance(default, BaseModel):
+                default = None
+            typ = _type_text(fld.annotation)
+            if key == "simulation.method":
+                from fuzzybct.integrators import METHODS
+
+                typ = "one of " + ", ".join(repr(m) for m in METHODS)
+            rows.append({"key": key, "type": typ,
+                         "required": fld.is_required(), "default": default,
+                         "units": extra.get("units", ""), "range": extra.get("range", ""),
+                         "description": fld.description or ""})
+            if sub is not None:
+                walk(sub, key + ("[]." if get_origin(fld.annotation) is list else "."))
+
+    walk(ScenarioCfg, "")
+    return rows
+
+
+def schema_text() -> str:
+    """The scenario schema as text: one entry per field (``fuzzybct schema``).
+
+    Returns
+    -------
+    str
+        Field, type, default or "required", unit, range and description.
+    """
+    lines = ["Scenario file schema (TOML). Per-agent fields take one value for all "
+             "followers or a list of N; per-step fields also a list of lists (per agent, "
+             "per step). Agents and actuators are numbered from 1.", ""]
+    for r in schema_rows():
+        if r["type"] == "table" or r["type"].endswith("tables"):
+            lines.append(f"[{r['key']}]  {r['description']}"
+                         + ("  (required)" if r["required"] else ""))
+            continue
+        head = f"  {r['key']} : {r['type']}"
+        head += ", required" if r["required"] else (
+            f", default {r['default']!r}" if r["default"] is not None else ", optional")
+        lines.append(head)
+        info = r["description"]
+        tail = []
+        if r["units"] and r["units"] not in ("choice", "text", "boolean"):
+            tail.append(f"unit: {r['units']}")
+        if r["range"]:
+            tail.append(f"range: {r['range']}")
+        if tail:
+            info += " [" + "; ".join(tail) + "]"
+        lines.append("      " + info)
+    return "\n".join(lines) + "\n"
+
+
+def schema_json() -> dict:
+    """The JSON schema of a scenario file (for editors that validate TOML).
+
+    Returns
+    -------
+    dict
+        Draft 2020-12 JSON schema; each property carries ``description``,
+        ``units`` and, where there is one, ``range``.
+    """
+    return ScenarioCfg.model_json_schema(by_alias=True)
 
 
 # ---------------------------------------------------------------------------
@@ -481,11 +674,26 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     ScenarioError
     """
     try:
-        return _parse(data, source)
+        with _beside(source):
+            return _parse(data, source)
     except ScenarioError as err:
         if err.source is None:
             raise err.with_source(source) from None
         raise
+
+
+@contextlib.contextmanager
+def _beside(source: str):
+    """Let ``"module:function"`` name a module next to the scenario file (then PYTHONPATH)."""
+    folder = Path(source).parent if source.endswith(".toml") else None
+    added = folder is not None and folder.is_dir() and str(folder.resolve()) not in sys.path
+    if added:
+        sys.path.append(str(folder.resolve()))
+    try:
+        yield
+    finally:
+        if added:
+            sys.path.remove(str(folder.resolve()))
 
 
 def _parse(data: dict, source: str) -> Scenario:
@@ -566,6 +774,7 @@ def _parse(data: dict, source: str) -> Scenario:
     if sim.record_every <= 0:
         raise ScenarioError("must be > 0", field="simulation.record_every",
                             value=sim.record_every)
+    check_time_grid(horizon, dt, float(sim.record_every))
     try:
         method_id(sim.method)
     except ScenarioError as err:
@@ -644,6 +853,103 @@ def _check_initial_funnel(sc: Scenario) -> None:
                 f"agent {i + 1} starts outside the funnel: |z_{i + 1},1(0)| = {abs(z):.6g} "
                 f">= sigma(0) = {s0:.6g} (eq. (12) needs |z_i1(0)| < sigma(0))",
                 field="agents.x0", value=list(sc.agents[i].x0))
+
+
+GRID_RTOL = 1e-9
+"""Relative tolerance of the time-grid rule (:func:`check_time_grid`)."""
+
+
+def _multiple(value: float, step: float) -> int | None:
+    """``value / step`` when it is a whole number within :data:`GRID_RTOL`, else None."""
+    k = round(value / step)
+    return k if k >= 1 and abs(k * step - value) <= GRID_RTOL * value else None
+
+
+def _nearest(value: float, step: float) -> str:
+    k = max(1, math.floor(value / step))
+    vals = sorted({_g(k * step), _g((k + 1) * step)})
+    return " or ".join(vals)
+
+
+def _g(x: float) -> str:
+    """Shortest text that reads back as the same float."""
+    return repr(float(f"{x:.12g}"))
+
+
+def check_time_grid(horizon: float, dt: float, record_every: float) -> int:
+    """The time-grid rule: refuse a grid that the run could not follow exactly.
+
+    The run takes ``n = round(horizon / dt)`` steps of ``dt`` and records every
+    ``m = round(record_every / dt)``-th state, at the times ``t_k = k m dt``
+    (built from integers).  Rather than change either value silently:
+
+    * ``n dt`` must equal ``horizon`` within a relative 1e-9, else refused
+      with the nearest valid horizons and step sizes;
+    * ``m dt`` must equal ``record_every`` within a relative 1e-9 (a whole
+      multiple of dt, at least dt), else refused with the nearest valid
+      values.  A ``record_every`` beyond the horizon records ``t = 0`` only
+      (and ``attrs["record_every"]`` says so).
+
+    Parameters
+    ----------
+    horizon : float
+        Simulated time [s], > 0.
+    dt : float
+        Time step [s], ``0 < dt <= horizon``.
+    record_every : float
+        Sampling interval [s], > 0.
+
+    Returns
+    -------
+    int
+        The number of steps ``n``.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``simulation.horizon`` or ``simulation.record_every``.
+    """
+    n = _multiple(horizon, dt)
+    if n is None:
+        k = max(1, math.floor(horizon / dt))
+        dts = sorted({_g(horizon / k), _g(horizon / (k + 1))})
+        raise ScenarioError(
+            f"horizon / dt = {horizon / dt:.10g} is not a whole number of steps "
+            f"(dt = {_g(dt)}); nearest valid: horizon = {_nearest(horizon, dt)}, or dt = "
+            f"{' or '.join(dts)}", field="simulation.horizon", value=horizon)
+    if _multiple(record_every, dt) is None:
+        raise ScenarioError(
+            f"must be a whole multiple of dt = {_g(dt)} (record_every / dt = "
+            f"{record_every / dt:.10g}); nearest valid: {_nearest(record_every, dt)}",
+            field="simulation.record_every", value=record_every)
+    return n
+
+
+def record_times(n_samples: int, stride: int, dt: float) -> np.ndarray:
+    """The recorded times ``t_k = k stride dt`` built from integers.
+
+    When ``1 / dt`` is a whole number ``q`` (``dt = 1e-5``: ``q = 100000``),
+    ``t_k = (k stride) / q``, the float nearest to the exact time, so that
+    ``ds.sel(time=1.0)`` finds the sample at 1 s; else ``(k stride) dt``.
+
+    Parameters
+    ----------
+    n_samples : int
+        Number of samples (``k = 0 .. n_samples - 1``).
+    stride : int
+        Steps between samples.
+    dt : float
+        Time step [s].
+
+    Returns
+    -------
+    ndarray of float, shape (n_samples,)
+    """
+    steps = np.arange(n_samples, dtype=np.int64) * int(stride)
+    q = round(1.0 / dt)
+    if q >= 1 and abs(q * dt - 1.0) <= GRID_RTOL:
+        return steps / float(q)
+    return steps * float(dt)
 
 
 def initial_consensus_error(sc: Scenario) -> np.ndarray:

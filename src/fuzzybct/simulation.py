@@ -28,7 +28,7 @@ import xarray as xr
 
 from fuzzybct import __version__
 from fuzzybct.agents import BUILTIN_MODELS
-from fuzzybct.config import Scenario, load_scenario
+from fuzzybct.config import Scenario, load_scenario, record_times
 from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
 from fuzzybct.errors import ScenarioError
 from fuzzybct.integrators import (METHODS, brownian_increments, em_update,
@@ -687,7 +687,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         if threads is not None:
             numba.set_num_threads(n_threads_before)
     wall = _time.perf_counter() - t_start
-    times = np.arange(n_rec) * rec_stride * dt
+    times = record_times(n_rec, rec_stride, dt)  # k * stride * dt from integers
     return _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
                        div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
                        on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
@@ -822,7 +822,7 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
             "scenario": sc.name, "scenario_toml": sc.to_toml(), "reconstruction": sc.reconstruction,
             "seed": int(seed), "paths": int(paths), "method": METHODS[mid], "dt": float(sc.dt),
             "horizon": float(sc.horizon), "noise_scale": float(sc.noise_scale),
-            "record_every": float(times[1] - times[0]) if len(times) > 1 else float(sc.dt),
+            "record_every": float(sc.record_every),
             "on_funnel_exit": on_funnel_exit, "mu_clip": float(mu_clip),
             "brownian_substeps": int(brownian_substeps), "jacobian_every": int(jacobian_every),
             "performance": sc.performance.label, "settling_time": float(
