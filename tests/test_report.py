@@ -200,7 +200,7 @@ def test_default_plan_and_estimate():
     assert lines[-1].startswith("estimated total")
 
 
-def test_render_html_subset(tmp_path):
+def test_render_html_with_markdown_it(tmp_path):
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(1, 1))
@@ -214,8 +214,22 @@ def test_render_html_subset(tmp_path):
     assert "&lt;b&gt;" in out                                  # raw HTML is escaped
     assert "<td>x | y</td>" in out
     assert "<li>item</li>" in out
-    assert out.count("data:image/png;base64,") == 1
+    assert '<img src="f.png" alt="cap"' in out                 # linked, not embedded
+    assert "base64" not in out
     assert "missing figure: nope.png" in out
+
+
+def test_report_html_stays_small_with_many_large_figures(tmp_path):
+    """report.html was 16 MB with its 300-dpi PNGs embedded; linked it stays small."""
+    rng = np.random.default_rng(0)
+    (tmp_path / "figures").mkdir()
+    lines = ["# Figures", ""]
+    for k in range(20):   # 20 incompressible 1 MB "figures"
+        (tmp_path / "figures" / f"f{k}.png").write_bytes(rng.bytes(1_000_000))
+        lines += [f"![figure {k}](figures/f{k}.png)", ""]
+    out = report.render_html("\n".join(lines), tmp_path)
+    assert len(out.encode()) < 2_000_000
+    assert out.count("<img ") == 20
 
 
 def test_split_row_keeps_escaped_pipes():

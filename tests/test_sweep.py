@@ -40,7 +40,7 @@ SWEEP = {
     "grid": {"controller.k": [3, 8], "performance.sigma_inf": [0.7, 0.9]},
     "run": {"paths": 2, "horizon": 0.05, "dt": 1e-5, "seed": 3, "record_every": 0.01},
 }
-K_NAME, S_NAME = "controller.k", "performance.sigma_inf"
+K_NAME, S_NAME = "controller_k", "performance_sigma_inf"  # dims of "controller.k", ...
 _SIMULATE = simmod.simulate  # the real one, before any test patches it
 FLOAT_VARS = ("max_abs_z_after_settling_mean", "max_abs_z_after_settling_ci95_low",
               "max_abs_z_after_settling_ci95_high", "max_abs_z_after_settling_worst",
@@ -109,7 +109,8 @@ def test_gathered_dataset_has_one_dimension_per_grid_key(swept):
     assert (ds.status.values == "ok").all() and (ds.error.values == "").all()
     assert sorted(swept["calls"]) == [(3, 0.7), (3, 0.9), (8, 0.7), (8, 0.9)]
     assert ds.attrs["partial"] == 0 and ds.attrs["failed_points"] == 0
-    assert json.loads(ds.attrs["grid_keys"]) == [K_NAME, S_NAME]
+    assert json.loads(ds.attrs["grid_keys"]) == ["controller.k", "performance.sigma_inf"]
+    assert ds[K_NAME].attrs["key"] == "controller.k"
     assert ds.attrs["paths"] == 2 and ds.attrs["seed"] == 3 and ds.attrs["dt"] == 1e-5
     # the written file holds the same
     xr.testing.assert_identical(load_result(swept["folder"] / "out.nc"), ds)
@@ -277,7 +278,7 @@ def test_a_changed_run_setting_is_not_resumed_from_stale_points(swept, tmp_path,
 
 def test_an_invalid_grid_value_is_refused_before_anything_runs(tmp_path, monkeypatch):
     sweep = copy.deepcopy(SWEEP)
-    sweep["grid"][K_NAME] = [3, -1]
+    sweep["grid"]["controller.k"] = [3, -1]
     path = _write_sweep(tmp_path, sweep)
     counter = _Counter()
     monkeypatch.setattr(simmod, "simulate", counter)
@@ -298,7 +299,7 @@ def test_the_base_scenario_file_is_found_next_to_the_sweep_file(tmp_path, monkey
     sw = load_sweep(path)
     assert sw.base_source == str(tmp_path / "base.toml")
     assert sw.shape == (2, 2) and len(sw.points) == 4
-    assert sw.points[1].assignment == {K_NAME: 3, S_NAME: 0.9}  # the last key varies fastest
+    assert sw.points[1].assignment == {"controller.k": 3, "performance.sigma_inf": 0.9}  # the last key varies fastest
     assert sw.points[1].scenario["performance"]["sigma_inf"] == 0.9
     assert sw.points[1].scenario["simulation"]["horizon"] == 0.05
 
@@ -407,7 +408,7 @@ def test_points_fail_and_are_recorded_in_worker_processes(tmp_path):
 def test_cli_sweep_in_two_worker_processes_gives_the_same_numbers(swept, tmp_path, capsys):
     """The default path for real (each worker compiles the kernel: about a minute)."""
     sweep = copy.deepcopy(SWEEP)
-    sweep["grid"] = {K_NAME: [3, 8], S_NAME: [0.7]}
+    sweep["grid"] = {"controller.k": [3, 8], "performance.sigma_inf": [0.7]}
     path = _write_sweep(tmp_path, sweep)
     rc = main(["sweep", str(path), "--out", str(tmp_path / "w.nc"), "--workers", "2"])
     out, err = capsys.readouterr()

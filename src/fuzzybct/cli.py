@@ -18,10 +18,11 @@ from rich.table import Table
 
 from fuzzybct.errors import ScenarioError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# rich_markup_mode=None: help texts are printed as written ("[s]" is a unit, not markup)
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="Fuzzy adaptive fault-tolerant bipartite consensus tracking "
                        "(stochastic multi-agent systems, signed digraphs, FTPF).")
-study_app = typer.Typer(no_args_is_help=True,
+study_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
                         help="Studies: convergence of the integrators, noise level, topologies.")
 app.add_typer(study_app, name="study")
 console = Console()
@@ -65,10 +66,11 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
     console.print(f"N = {N} followers")
     z0 = initial_consensus_error(sc)
     s0 = float(sc.performance(0.0))
-    t = Table(show_header=True, header_style="bold")
-    for col in ("agent", "order n_i", "actuators M", "sgn(l_ih)", "S_i", "|z_i1(0)|",
-                "sigma(0)", "inside"):
-        t.add_column(col, justify="right")
+    # short headers that fold rather than being cut, so the table fits 60 columns
+    t = Table(show_header=True, header_style="bold", caption="n_i: order, M_i: actuators, "
+              "S_i: group (Lemma 2), inside: |z_i1(0)| < sigma(0)", caption_justify="left")
+    for col in ("agent", "n_i", "M_i", "sgn l_ih", "S_i", "|z_i1(0)|", "sigma(0)", "inside"):
+        t.add_column(col, justify="right", overflow="fold")
     for i, a in enumerate(sc.agents):
         signs = " ".join("+" if s > 0 else "-" for s in a.input_signs)
         t.add_row(str(i + 1), str(a.order), str(a.n_actuators), signs, f"{int(g.gauge[i]):+d}",
@@ -107,19 +109,36 @@ def run(
     scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
     paths: int = typer.Option(1, help="Number of Monte Carlo paths."),
     seed: int = typer.Option(0, help="Root seed (numpy SeedSequence)."),
-    dt: Optional[float] = typer.Option(None, help="Time step [s]."),
-    horizon: Optional[float] = typer.Option(None, help="Simulated time [s]."),
-    noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term."),
-    ftpf: str = typer.Option("improved", help="improved (the paper's) or classic (R2)."),
-    method: Optional[str] = typer.Option(None, help="Integration scheme."),
-    record_every: Optional[float] = typer.Option(None, help="Sampling interval [s]."),
-    on_funnel_exit: str = typer.Option("stop", help="stop or saturate."),
+    dt: Optional[float] = typer.Option(None, help="Time step [s] (default: the scenario's); "
+                                                  "must divide the horizon."),
+    horizon: Optional[float] = typer.Option(None, help="Simulated time [s] (default: the "
+                                                       "scenario's)."),
+    noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term "
+                                                           "[1]: 1 = the scenario's noise, "
+                                                           "0 = none."),
+    ftpf: str = typer.Option("improved", help="Funnel: improved (the paper's FTPF, Lemma 4) "
+                                              "or classic (the comparison FTPF, "
+                                              "docs/errata.md item 2)."),
+    method: Optional[str] = typer.Option(None, help="Integration scheme: euler-maruyama "
+                                                    "(explicit) or implicit-em (drift-"
+                                                    "implicit) (default: the scenario's)."),
+    record_every: Optional[float] = typer.Option(None, help="Sampling interval [s], a whole "
+                                                            "multiple of dt."),
+    on_funnel_exit: str = typer.Option("stop", help="stop (a path ends when |z_i1| >= "
+                                                    "sigma) or saturate (|z / sigma| is "
+                                                    "clipped and the path goes on)."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("result.nc"), help="netCDF output file."),
     mat: Optional[Path] = typer.Option(None, help="Also write a MATLAB .mat file."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
+    strict: bool = typer.Option(False, help="Exit with status 3 when every path left the "
+                                            "funnel or diverged."),
 ):
-    """Simulate a scenario and write the result as netCDF (and optionally .mat)."""
+    """Simulate a scenario and write the result as netCDF (and optionally .mat).
+
+    Exit status: 0, 2 for bad input, 3 with --strict when no path ran to the horizon,
+    130 when interrupted (the finished part is written).
+    """
     from fuzzybct.io import check_output_path, save_dataset, save_mat
     from fuzzybct.simulation import simulate
 
@@ -141,18 +160,58 @@ def run(
             save_mat(ds, mat, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)
-    n_exit = int(np.isfinite(ds.funnel_exit_time.values).sum())
-    n_div = int(np.isfinite(ds.diverged_time.values).sum())
-    state = "PARTIAL (interrupted)" if ds.attrs["partial"] else "complete"
-    console.print(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g}, "
-                  f"method = {ds.attrs['method']}, wall {ds.attrs['wall_time_s']:.1f} s")
-    console.print(f"funnel exits: {n_exit}/{paths}, diverged: {n_div}/{paths}")
-    zmax = ds.max_abs_z_after_settling.mean("path").values
-    console.print("mean over paths of max_{t >= T_s} |z_i1|: "
-                  + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(zmax)))
-    console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""))
+    from fuzzybct.stats import summarize
+
+    summary = summarize(ds)
+    st = _run_summary(ds, summary, paths)
+    console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""),
+                  markup=False, highlight=False)
     if ds.attrs["partial"]:
         raise typer.Exit(130)
+    if st["n_stopped"] == st["n"]:
+        err_console.print(_all_stopped_hint(ds, st), markup=False, highlight=False,
+                          soft_wrap=True)
+        if strict:
+            raise typer.Exit(3)
+
+
+def _run_summary(ds, summary, paths) -> dict:
+    """Print what a run gave, in words and units; return the path status."""
+    from fuzzybct.stats import RULE, path_status
+
+    st = path_status(ds)
+    say = lambda text: console.print(text, markup=False, highlight=False,  # noqa: E731
+                                     soft_wrap=True)
+    state = "PARTIAL (interrupted)" if ds.attrs["partial"] else "complete"
+    say(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g} s, method = "
+        f"{ds.attrs['method']}, horizon {ds.attrs['horizon']:g} s, wall "
+        f"{ds.attrs['wall_time_s']:.1f} s")
+    say(f"left the funnel: {st['n_exited']}/{st['n']}, diverged: {st['n_diverged']}/{st['n']}")
+    var = summary.max_abs_z_after_settling_mean
+    n = summary.paths_past_settling.values
+    say(f"mean of max_(t >= T_s) |z_i1| over the {int(n.max()) if n.size else 0} path(s) "
+        f"that ran to the horizon (sigma_inf = {ds.attrs['sigma_inf']:g}): "
+        + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(var.values)))
+    if "note" in var.attrs:
+        say(f"  {var.attrs['note']}")
+    elif st["n_stopped"]:
+        say(f"  ({RULE})")
+    return st
+
+
+def _all_stopped_hint(ds, st) -> str:
+    """The warning printed when no path ran to the horizon: likely causes, what to try."""
+    dt, method = float(ds.attrs["dt"]), str(ds.attrs["method"])
+    what = (f"{st['n_exited']} left the funnel, {st['n_diverged']} diverged"
+            if st["n_exited"] and st["n_diverged"] else
+            "every path left the funnel" if st["n_exited"] else "every path diverged")
+    other = "implicit-em" if method != "implicit-em" else "euler-maruyama"
+    return (f"warning: no path ran to the horizon ({what}). Likely causes: a time step too "
+            f"large for this stiff loop (dt = {dt:g} s, method = {method}), gains or "
+            "filter constants that make the loop unstable, or noise that pushes z out of "
+            f"the funnel. Try: a smaller --dt (e.g. {dt / 10:g}), --method {other}, "
+            "`fuzzybct study convergence` to tell a numerical divergence from a real one, "
+            "or --noise-scale 0 to see the deterministic loop (docs/errata.md, items 10-12).")
 
 
 @app.command()
@@ -376,7 +435,8 @@ def sweep(
                   soft_wrap=True)
     if failed:
         for idx in zip(*np.nonzero(ds["status"].values == "failed")):
-            where = ", ".join(f"{k} = {ds[k].values[i]}" for k, i in zip(ds["status"].dims, idx))
+            where = ", ".join(f"{ds[k].attrs.get('key', k)} = {ds[k].values[i]}"
+                              for k, i in zip(ds["status"].dims, idx))
             console.print(f"failed: {where}: {ds['error'].values[idx]}", markup=False,
                           highlight=False, soft_wrap=True)
         raise typer.Exit(1)

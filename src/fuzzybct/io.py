@@ -258,6 +258,8 @@ def save_mat(ds: xr.Dataset, path, *, overwrite: bool = False) -> Path:
     """
     from scipy.io import savemat
 
+    from fuzzybct._metadata import mat_metadata
+
     path = check_output_path(path, overwrite=overwrite, field="--mat")
     out = {}
     for name, var in {**ds.coords, **ds.data_vars}.items():
@@ -265,6 +267,7 @@ def save_mat(ds: xr.Dataset, path, *, overwrite: bool = False) -> Path:
         out[f"dims_{name}"] = np.array(var.dims, dtype=object)
     out["attrs"] = {k: (v if not isinstance(v, (bool, np.bool_)) else int(v))
                     for k, v in ds.attrs.items()}
+    out.update(mat_metadata(ds))  # structs units, long_names, descriptions
 
     def writer(tmp):
         with open(tmp, "wb") as fh:

@@ -20,12 +20,11 @@ Layout of the output folder::
     noise/noise_scale<s>.nc   the noise study's runs, noise.md|csv|png|pdf
     topologies_<ex>.md        the topology study, when run with --topologies
     claims.csv                every cell of the claims tables (machine-readable)
-    report.md, report.html    the report (HTML: figures embedded as base64)
+    report.md, report.html    the report (HTML: figures linked, page under 2 MB)
 """
 
 from __future__ import annotations
 
-import base64
 import csv
 import html
 import os
@@ -831,7 +830,7 @@ def build_report(out) -> dict[str, Path]:
 
 
 # ---------------------------------------------------------------------------
-# a small markdown -> HTML renderer (the subset the report uses)
+# HTML (markdown-it-py)
 # ---------------------------------------------------------------------------
 
 _CSS = """body{font-family:sans-serif;max-width:1400px;margin:2em auto;padding:0 1em;
@@ -841,103 +840,44 @@ img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}code{background:#f3f3f3;
 padding:0 2px}"""
 
 
-def _inline(text: str) -> str:
-    """Inline markdown: escaped pipes, `code`, **bold**, *italic*; everything else escaped."""
-    text = text.replace("\\|", "|")
-    parts = re.split(r"(`[^`]*`)", text)
-    out = []
-    for part in parts:
-        if part.startswith("`") and part.endswith("`") and len(part) >= 2:
-            out.append(f"<code>{html.escape(part[1:-1])}</code>")
-            continue
-        s = html.escape(part)
-        s = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", s)
-        s = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", s)
-        out.append(s)
-    return "".join(out)
-
-
-def _image(alt: str, src: str, base: Path) -> str:
-    p = (base / src)
-    if p.is_file():
-        data = base64.b64encode(p.read_bytes()).decode("ascii")
-        mime = "image/png" if p.suffix.lower() == ".png" else "image/" + p.suffix.lower()[1:]
-        return (f'<figure><img alt="{html.escape(alt)}" src="data:{mime};base64,{data}">'
-                f"<figcaption>{html.escape(alt)}</figcaption></figure>")
-    return f"<p><em>missing figure: {html.escape(src)}</em></p>"
-
-
 def render_html(md: str, base, *, title: str = "report") -> str:
-    """Render the markdown subset of the report as one self-contained HTML page.
+    """Render the report's markdown as an HTML page with markdown-it-py (CommonMark + tables).
 
-    Supported: ATX headings (``#`` .. ``######``), paragraphs, pipe tables
-    (with escaped pipes ``\\|`` inside cells), ``- `` lists, images on a line
-    of their own (``![alt](file)``, embedded as base64 data URIs), inline
-    code, bold and italic.  Everything else is HTML-escaped text.
+    Figures are *linked* (``<img src="figures/...png">``, relative to `base`,
+    where ``report.html`` is written), not embedded, so that the page stays
+    small (under 2 MB whatever the number of figures); a figure whose file is
+    missing is shown as the text "missing figure: <path>".  Raw HTML in the
+    markdown is escaped.
 
     Parameters
     ----------
     md : str
+        The markdown text.
     base : path
-        Folder that image paths are relative to.
+        Folder that image paths are relative to (the folder of ``report.html``).
     title : str
         The page title.
 
     Returns
     -------
     str
+        The HTML page.
     """
+    from markdown_it import MarkdownIt
+
     base = Path(base)
-    lines = md.splitlines()
-    body: list[str] = []
-    para: list[str] = []
-    i = 0
+    mdi = MarkdownIt("commonmark", {"html": False}).enable("table")
+    default_image = mdi.renderer.rules["image"]
 
-    def flush():
-        if para:
-            body.append("<p>" + _inline(" ".join(para)) + "</p>")
-            para.clear()
+    def image(self, tokens, idx, options, env):
+        tok = tokens[idx]
+        src = tok.attrGet("src") or ""
+        if "://" not in src and not (base / src).is_file():
+            return f"<em>missing figure: {html.escape(src)}</em>"
+        tok.attrSet("loading", "lazy")
+        return default_image(tokens, idx, options, env)
 
-    while i < len(lines):
-        line = lines[i]
-        s = line.strip()
-        m = re.match(r"^(#{1,6})\s+(.*)$", s)
-        img = re.match(r"^!\[([^\]]*)\]\(([^)]+)\)$", s)
-        if not s:
-            flush()
-        elif m:
-            flush()
-            k = len(m.group(1))
-            body.append(f"<h{k}>{_inline(m.group(2))}</h{k}>")
-        elif img:
-            flush()
-            body.append(_image(img.group(1), img.group(2), base))
-        elif s.startswith("|") and i + 1 < len(lines) and re.match(
-                r"^\|(\s*:?-+:?\s*\|)+\s*$", lines[i + 1].strip()):
-            flush()
-            head = split_row(s)
-            rows = []
-            i += 2
-            while i < len(lines) and lines[i].strip().startswith("|"):
-                rows.append(split_row(lines[i]))
-                i += 1
-            body.append("<table><thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head)
-                        + "</tr></thead><tbody>" + "".join(
-                            "<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>"
-                            for r in rows) + "</tbody></table>")
-            continue
-        elif s.startswith("- "):
-            flush()
-            items = []
-            while i < len(lines) and lines[i].strip().startswith("- "):
-                items.append(f"<li>{_inline(lines[i].strip()[2:])}</li>")
-                i += 1
-            body.append("<ul>" + "".join(items) + "</ul>")
-            continue
-        else:
-            para.append(s)
-        i += 1
-    flush()
+    mdi.add_render_rule("image", image)
     return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\">"
             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(body) + "\n</body></html>\n")
+            + mdi.render(md) + "</body></html>\n")

@@ -27,6 +27,7 @@ import numpy as np
 import xarray as xr
 
 from fuzzybct import __version__
+from fuzzybct._metadata import annotate
 from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario, record_times
 from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
@@ -832,7 +833,7 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
             "Conventions": "CF-1.10",
         },
     )
-    return ds
+    return annotate(ds)  # units, long names, equations (fuzzybct._metadata)
 
 
 def on_manifold(scenario: Scenario, passes: int | None = None) -> Scenario:

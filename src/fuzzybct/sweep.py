@@ -680,8 +680,9 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
     Returns
     -------
     xarray.Dataset
-        Dimensions: one per grid key (named by the key, coordinates the grid
-        values) and ``agent``; the variables of :func:`summarize`, plus
+        Dimensions: one per grid key (named by :func:`dim_name` of the key,
+        ``controller_k`` for ``controller.k``, with the key in the coordinate's
+        ``key`` attribute; coordinates the grid values) and ``agent``; the variables of :func:`summarize`, plus
         ``status`` ("ok" or "failed"), ``error`` (the exception's text for a
         failed point, "" otherwise) and ``point_digest`` (the per-point file's
         name).  Attributes record the sweep file, the base scenario and the
@@ -822,6 +823,22 @@ class _Reporter:
             self.bar = None
 
 
+def dim_name(key: str) -> str:
+    """The dataset dimension of a dotted grid key: ``"controller.k"`` -> ``"controller_k"``.
+
+    Parameters
+    ----------
+    key : str
+        A dotted scenario key of the grid.
+
+    Returns
+    -------
+    str
+        A Python identifier (the key is kept in the coordinate's ``key`` attribute).
+    """
+    return "".join(c if c.isalnum() or c == "_" else "_" for c in key).strip("_")
+
+
 def _gather(sw: Sweep, folder: Path) -> xr.Dataset:
     """One Dataset from the per-point files of every point of `sw`."""
     from fuzzybct.io import load_result
@@ -854,14 +871,14 @@ def _gather(sw: Sweep, folder: Path) -> xr.Dataset:
                 data[name][p.index + (slice(0, var.sizes["agent"]),)] = var.values
             else:
                 data[name][p.index] = var.values
-    dims = tuple(sw.keys)
+    dims = tuple(dim_name(k) for k in sw.keys)  # identifiers: ds.controller_k works
     variables = {name: (dims + (("agent",) if arr.ndim > len(dims) else ()), arr, attrs[name])
                  for name, arr in data.items()}
     variables["status"] = (dims, status, {"long_name": "ok, failed (see error) or missing"})
     variables["error"] = (dims, error, {"long_name": "the exception of a failed point"})
     variables["point_digest"] = (dims, digest, {
         "long_name": "name of the per-point file in the points folder"})
-    coords = {k: (k, c, {"long_name": f"grid values of {k}"})
+    coords = {dim_name(k): (dim_name(k), c, {"long_name": f"grid values of {k}", "key": k})
               for k, c in zip(sw.keys, sw.coords)}
     coords["agent"] = np.arange(1, n_agents + 1)
     n_failed = int((status == "failed").sum())

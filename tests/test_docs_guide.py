@@ -1,0 +1,140 @@
+"""Every code block of README.md and docs/guide.md is executed (in a scratch folder).
+
+Blocks run in document order and share one Python namespace per document, so that a
+later block can read the file an earlier one wrote.  A block preceded by
+``<!-- test: slow -->`` runs only with ``pytest -m slow``; ``<!-- test: setup -->``
+(package installation) is checked with ``bash -n`` and against pyproject.toml, not run;
+``<!-- test: matlab -->`` is checked against the ``.mat`` file an earlier block wrote.
+A ``bash`` block may hold ``fuzzybct ...`` and ``python examples/<script>.py ...``
+lines only: anything else fails the test, so that no block goes untested.
+"""
+
+from __future__ import annotations
+
+import re
+import runpy
+import shlex
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+import scipy.io
+from markdown_it import MarkdownIt
+from typer.testing import CliRunner
+
+from fuzzybct.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = {"readme": ROOT / "README.md", "guide": ROOT / "docs" / "guide.md"}
+
+
+def _blocks(path: Path):
+    tokens = MarkdownIt("commonmark").parse(path.read_text(encoding="utf-8"))
+    out = []
+    for i, tok in enumerate(tokens):
+        if tok.type != "fence":
+            continue
+        tag = ""
+        if i > 0 and tokens[i - 1].type == "html_block":
+            m = re.search(r"<!--\s*test:\s*(\w+)", tokens[i - 1].content)
+            tag = m.group(1) if m else ""
+        out.append({"lang": tok.info.strip(), "code": tok.content, "tag": tag,
+                    "line": tok.map[0] + 1})
+    return out
+
+
+def _check_setup(block):
+    subprocess.run(["bash", "-n"], input=block["code"], text=True, check=True)
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    for extra in re.findall(r'\.\[(\w+)\]', block["code"]):
+        assert extra in extras, extra
+
+
+def _check_matlab(block, folder: Path):
+    mats = list(folder.glob("*.mat"))
+    assert mats, "the MATLAB block needs a .mat file written by an earlier block"
+    mat = scipy.io.loadmat(mats[0], simplify_cells=True)
+    for chain in re.findall(r"\br((?:\.\w+)+)", block["code"]):
+        obj = mat
+        for part in chain.strip(".").split("."):
+            assert part in obj, f"r{chain}: no {part!r} in {mats[0].name}"
+            obj = obj[part]
+
+
+def _run_bash(block, monkeypatch):
+    for raw in block["code"].splitlines():
+        line = raw.split(" #")[0].strip()
+        if not line:
+            continue
+        args = shlex.split(line)
+        if args[0] == "fuzzybct":
+            res = CliRunner().invoke(app, args[1:])
+            assert res.exit_code == 0, f"{line}\n{res.output}"
+        elif args[0] == "python" and len(args) > 1 and args[1].startswith("examples/"):
+            monkeypatch.setattr(sys, "argv", args[1:])
+            runpy.run_path(args[1], run_name="__main__")
+        else:
+            raise AssertionError(f"no way to test this line: {line!r}")
+
+
+def _run_document(name, tmp_path, monkeypatch, *, slow: bool):
+    shutil.copytree(ROOT / "examples", tmp_path / "examples",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path / "examples"))
+    ns: dict = {"__name__": f"{name}_blocks"}
+    ran = 0
+    for block in _blocks(DOCS[name]):
+        where = f"{DOCS[name].name}:{block['line']}"
+        if block["tag"] == "setup":
+            _check_setup(block)
+        elif block["tag"] == "matlab" or block["lang"] == "matlab":
+            _check_matlab(block, tmp_path)
+        elif block["tag"] == "slow" and not slow:
+            continue
+        elif block["lang"] == "python":
+            exec(compile(block["code"], where, "exec"), ns)  # noqa: S102
+        elif block["lang"] in ("bash", "sh", "console"):
+            _run_bash(block, monkeypatch)
+        else:
+            raise AssertionError(f"{where}: a {block['lang'] or 'plain'} block is not tested")
+        ran += 1
+    return ran
+
+
+@pytest.mark.parametrize("name", sorted(DOCS))
+def test_code_blocks_run(name, tmp_path, monkeypatch):
+    assert _run_document(name, tmp_path, monkeypatch, slow=False) >= 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(DOCS))
+def test_code_blocks_run_including_the_slow_ones(name, tmp_path, monkeypatch):
+    _run_document(name, tmp_path, monkeypatch, slow=True)
+
+
+def test_the_guide_covers_every_task():
+    text = DOCS["guide"].read_text()
+    for heading in ("Install", "Reproduce the paper", "Read a result", "your own scenario",
+                    "third-order", "networkx", "Faults", "method and dt",
+                    "Monte Carlo, sweeps, a cluster", "claims table"):
+        assert re.search(rf"^## \d+\. .*{re.escape(heading)}", text, re.M | re.I), heading
+
+
+def test_readme_is_short_and_starts_with_the_set_up():
+    text = DOCS["readme"].read_text()
+    assert len(text.splitlines()) <= 80
+    first = _blocks(DOCS["readme"])[:2]
+    assert [b["tag"] for b in first] == ["setup", "setup"]
+    assert "docs/guide.md" in text
+    for img in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
+        assert (ROOT / img).is_file(), img
+
+
+@pytest.mark.parametrize("script", ["own_agent.py", "ring50.py", "fault_severity.py"])
+def test_each_example_is_run_by_the_guide(script):
+    assert f"python examples/{script} --quick" in DOCS["guide"].read_text()
