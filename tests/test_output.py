@@ -111,3 +111,22 @@ def test_plot_refuses_existing_figures_without_overwrite(written, tmp_path):
     res = CliRunner().invoke(app, ["plot", str(nc), "--out", str(tmp_path / "fig")])
     assert res.exit_code == 2 and "--overwrite" in res.output
     assert (tmp_path / "fig" / "outputs.png").read_bytes() == b"keep me"
+
+
+def test_a_legend_with_many_agents_fits_the_figure():
+    """A legend of 8 entries (6 agents, funnel, leader) used to be clipped at the sides."""
+    from matplotlib.figure import Figure
+
+    from fuzzybct import plotting
+
+    fig = Figure(figsize=(plotting.COLUMN_WIDTH, 2.5), layout="constrained")
+    ax = fig.add_subplot()
+    handles = [ax.plot([0, 1], [0, k], label=f"agent {k} ($S_{{{k}}} = +1$)")[0]
+               for k in range(1, 7)]
+    handles += [ax.plot([0, 1], [1, 1], label="funnel $\\pm\\sigma(t)$")[0],
+                ax.plot([0, 1], [2, 2], label="leader $y_r$")[0]]
+    plotting._finish(fig, "title", handles, [h.get_label() for h in handles],
+                     ncols=len(handles), own=True)
+    fig.canvas.draw()
+    box = fig.legends[0].get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width + 0.5   # half a pixel of rounding

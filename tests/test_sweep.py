@@ -167,7 +167,7 @@ def test_summarize_mean_and_student_t_interval():
     t1 = 12.706204736174698  # t_{0.975} with 1 dof (tables)
     np.testing.assert_allclose(s.max_abs_z_after_settling_mean, [3, 4, 7])
     np.testing.assert_allclose(s.max_abs_z_after_settling_ci95_high[:2],
-                               [3 + t1 * np.sqrt(8) / np.sqrt(2), 4 + t1 * np.sqrt(8) / np.sqrt(2)])
+                               [3 + t1 * 2, 4 + t1 * 2])  # s / sqrt(n) = sqrt(8 / 2)
     assert np.isnan(s.max_abs_z_after_settling_ci95_low[2])  # no interval from one path
     assert s.paths_past_settling.values.tolist() == [2, 2, 1]
     np.testing.assert_allclose(s.max_abs_z_after_settling_worst, [5, 6, 7])
@@ -299,7 +299,8 @@ def test_the_base_scenario_file_is_found_next_to_the_sweep_file(tmp_path, monkey
     sw = load_sweep(path)
     assert sw.base_source == str(tmp_path / "base.toml")
     assert sw.shape == (2, 2) and len(sw.points) == 4
-    assert sw.points[1].assignment == {"controller.k": 3, "performance.sigma_inf": 0.9}  # the last key varies fastest
+    # the last key varies fastest
+    assert sw.points[1].assignment == {"controller.k": 3, "performance.sigma_inf": 0.9}
     assert sw.points[1].scenario["performance"]["sigma_inf"] == 0.9
     assert sw.points[1].scenario["simulation"]["horizon"] == 0.05
 

@@ -329,7 +329,11 @@ def _finish(fig: Figure, title: str, handles, labels, *, ncols: int, own: bool, 
     """Title + legend: outside below the axes when the figure is ours."""
     if own:
         fig.suptitle(title, fontsize=FONT_SIZE - 1, linespacing=1.25)
-        fig.legend(handles, labels, loc="outside lower center", ncols=ncols,
+        # at most as many columns as fit the figure's width (6 agents: two rows)
+        width_in = fig.get_figwidth()
+        longest = max((len(str(lb)) for lb in labels), default=1)
+        fit = max(1, int(width_in * 72 / ((longest * 0.55 + 4) * (FONT_SIZE - 1))))
+        fig.legend(handles, labels, loc="outside lower center", ncols=min(ncols, fit),
                    frameon=False, columnspacing=1.2)
     elif ax is not None:
         head = []

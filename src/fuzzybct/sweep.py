@@ -682,7 +682,8 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
     xarray.Dataset
         Dimensions: one per grid key (named by :func:`dim_name` of the key,
         ``controller_k`` for ``controller.k``, with the key in the coordinate's
-        ``key`` attribute; coordinates the grid values) and ``agent``; the variables of :func:`summarize`, plus
+        ``key`` attribute; coordinates the grid values) and ``agent``; the
+        variables of :func:`summarize`, plus
         ``status`` ("ok" or "failed"), ``error`` (the exception's text for a
         failed point, "" otherwise) and ``point_digest`` (the per-point file's
         name).  Attributes record the sweep file, the base scenario and the
