@@ -14,6 +14,7 @@ working directory, so that file names in messages are the short relative ones.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -22,6 +23,7 @@ from pathlib import Path
 import pytest
 
 import fuzzybct
+import fuzzybct.simulation as simmod
 from fuzzybct.cli import main
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
@@ -91,8 +93,13 @@ def test_catalogue_covers_the_hardening_list():
 @pytest.mark.parametrize("case", CASES, ids=[c["name"] for c in CASES])
 def test_bad_input(case, capsys, monkeypatch, tmp_path):
     monkeypatch.chdir(BAD)
+    # every case is refused before the kernel is compiled (seconds, not minutes)
+    monkeypatch.setattr(simmod, "get_kernel", _no_kernel, raising=False)
     for name in case.get("setup_files", []):
         Path(_subst(name, tmp_path)).touch()
+    copies = [(BAD / a, Path(_subst(b, tmp_path))) for a, b in case.get("setup_copies", [])]
+    for src, dst in copies:
+        shutil.copyfile(src, dst)
     if "file" in case:
         argv = ["check", case["file"]]
     else:
@@ -111,6 +118,12 @@ def test_bad_input(case, capsys, monkeypatch, tmp_path):
         assert "\n" not in str(info.value)
     # nothing was simulated or written
     assert not list(tmp_path.glob("out*"))
+    for src, dst in copies:
+        assert dst.read_bytes() == src.read_bytes(), f"{dst.name} was changed"
+
+
+def _no_kernel(*args, **kw):
+    raise AssertionError("the kernel was compiled for an input that should be refused first")
 
 
 def test_scenario_error_is_exported():

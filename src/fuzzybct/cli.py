@@ -2,12 +2,20 @@
 
 Every refusal of bad input prints one line (``error: <file>: <field> = <value>:
 <rule>``) on stderr and exits with status 2; ``--debug`` shows the traceback
-instead.
+instead.  Usage errors of the command line itself (``--paths abc``, an unknown
+option) are one line too (``error: --paths: 'abc' is not an integer``), status 2.
+
+Exit status of ``run``: 0 done; 2 refused (bad input, an output that is held by
+another process, not enough memory, too many steps); 130 interrupted by SIGINT
+(Ctrl-C), 143 by SIGTERM, 129 by SIGHUP (128 + the signal's number): the part
+simulated so far is written with ``attrs["partial"] = 1``.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -42,6 +50,12 @@ def _fail(err: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _warn(lines) -> None:
+    for line in lines:
+        err_console.print(f"warning: {line}", markup=False, highlight=False, emoji=False,
+                          soft_wrap=True)
+
+
 def _fmt_set(idx) -> str:
     return "{" + ", ".join(str(i + 1) for i in idx) + "}"
 
@@ -49,12 +63,17 @@ def _fmt_set(idx) -> str:
 @app.command()
 def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file.")):
     """Load and validate a scenario; print the graph facts and Assumptions 1-3."""
+    from fuzzybct._preflight import check_scenario
     from fuzzybct.config import initial_consensus_error, load_scenario
 
     try:
         sc = load_scenario(scenario)
+        notes = check_scenario(sc)  # the same checks as `run` (hbar, user functions)
+        z0 = initial_consensus_error(sc)
+        bound = sc.graph.bound(sc.performance.sigma_inf)
     except ScenarioError as err:
         _fail(err)
+    _warn(notes)
     g = sc.graph
     N = sc.n_agents
     console.print(f"[bold]scenario[/bold] {sc.name}  ({sc.source})")
@@ -63,7 +82,6 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
     if sc.reconstruction:
         console.print(f"  topology: {sc.reconstruction}")
     console.print(f"N = {N} followers")
-    z0 = initial_consensus_error(sc)
     s0 = float(sc.performance(0.0))
     t = Table(show_header=True, header_style="bold")
     for col in ("agent", "order n_i", "actuators M", "sgn(l_ih)", "S_i", "|z_i1(0)|",
@@ -77,7 +95,6 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
     v1, v2 = g.partition
     console.print(f"partition (Lemma 2): V1 = {_fmt_set(v1)}, V2 = {_fmt_set(v2)}")
     console.print(f"hbar(L + B) = {g.hbar:.6g}")
-    bound = g.bound(sc.performance.sigma_inf)
     console.print(f"bound sigma_inf * sqrt(N) / hbar (eq. 41) = {bound:.6g}")
     console.print(f"performance: {sc.performance.label}")
     console.print("Assumption 1 (leader-rooted spanning tree, structural balance): holds")
@@ -92,7 +109,7 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
 def run(
     scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
     paths: int = typer.Option(1, help="Number of Monte Carlo paths."),
-    seed: int = typer.Option(0, help="Root seed (numpy SeedSequence)."),
+    seed: int = typer.Option(0, help="Root seed (numpy SeedSequence), 0 .. 2**63 - 1."),
     dt: Optional[float] = typer.Option(None, help="Time step [s]."),
     horizon: Optional[float] = typer.Option(None, help="Simulated time [s]."),
     noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term."),
@@ -101,13 +118,24 @@ def run(
     record_every: Optional[float] = typer.Option(None, help="Sampling interval [s]."),
     on_funnel_exit: str = typer.Option("stop", help="stop or saturate."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
-    out: Path = typer.Option(Path("result.nc"), help="netCDF output file."),
+    out: Path = typer.Option(Path("result.nc"), help="netCDF output file (.nc)."),
     mat: Optional[Path] = typer.Option(None, help="Also write a MATLAB .mat file."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
+    max_steps: Optional[float] = typer.Option(
+        None, help="Most agent-steps per path (N x horizon / dt) before the run is refused "
+                   "[default: 1e9]."),
 ):
-    """Simulate a scenario and write the result as netCDF (and optionally .mat)."""
-    from fuzzybct.io import check_output_path, save_dataset, save_mat
-    from fuzzybct.simulation import simulate
+    """Simulate a scenario and write the result as netCDF (and optionally .mat).
+
+    Everything that can be checked is checked before compiling (outputs, seed,
+    step count, memory, graph, user functions); the output name is reserved
+    (OUT.lock) for the whole run, so that a second run writing it is refused at
+    once.  SIGINT, SIGTERM and SIGHUP end the run early: the part simulated so
+    far is written (attrs partial = 1), exit status 128 + the signal number.
+    """
+    from fuzzybct import _preflight
+    from fuzzybct.config import load_scenario
+    from fuzzybct.io import check_outputs, output_lock, save_dataset, save_mat
 
     try:
         if threads is not None:
@@ -116,29 +144,207 @@ def run(
             if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
                 raise ScenarioError(f"must lie in 1..{numba.config.NUMBA_NUM_THREADS}",
                                     field="--threads", value=threads)
-        check_output_path(out, overwrite=overwrite)
-        if mat is not None:
-            check_output_path(mat, overwrite=overwrite, field="--mat")
-        ds = simulate(scenario, paths=paths, seed=seed, dt=dt, horizon=horizon,
-                      noise_scale=noise_scale, method=method, record_every=record_every,
-                      on_funnel_exit=on_funnel_exit, threads=threads, ftpf=ftpf)
-        save_dataset(ds, out, overwrite=overwrite)
-        if mat is not None:
-            save_mat(ds, mat, overwrite=overwrite)
+        if on_funnel_exit not in ("stop", "saturate"):
+            raise ScenarioError("must be 'stop' or 'saturate'", field="on_funnel_exit",
+                                value=on_funnel_exit)
+        inputs = [scenario] if Path(scenario).is_file() else []
+        check_outputs(out, mat=mat, inputs=inputs, overwrite=overwrite)
+        sc = load_scenario(scenario).replace(dt=dt, horizon=horizon, noise_scale=noise_scale,
+                                             method=method, record_every=record_every,
+                                             ftpf=ftpf)
+        if max_steps is not None and not max_steps > 0:
+            raise ScenarioError("must be > 0 (agent-steps per path)", field="--max-steps",
+                                value=max_steps)
+        plan = _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps)
     except ScenarioError as err:
         _fail(err)
-    n_exit = int(np.isfinite(ds.funnel_exit_time.values).sum())
-    n_div = int(np.isfinite(ds.diverged_time.values).sum())
-    state = "PARTIAL (interrupted)" if ds.attrs["partial"] else "complete"
+    _warn(plan.warnings)
+    import fuzzybct.simulation as simmod  # after the checks: its imports take a second
+
+    outputs = [out] + ([mat] if mat is not None else [])
+    lock = output_lock(*outputs, field=["--out", "--mat"][:len(outputs)])
+    try:
+        lock.__enter__()
+    except ScenarioError as err:
+        _fail(err)
+    sig = _Signals()
+    try:
+        with sig:
+            try:
+                with warnings.catch_warnings():  # printed above already
+                    warnings.simplefilter("ignore", _preflight.PreflightWarning)
+                    ds = simmod.simulate(sc, paths=paths, seed=seed,
+                                         on_funnel_exit=on_funnel_exit, threads=threads,
+                                         max_steps=max_steps)
+                sig.disarm()  # a signal from now on is held until the files are written
+                save_dataset(ds, out, overwrite=overwrite)
+                if mat is not None:
+                    save_mat(ds, mat, overwrite=overwrite)
+            except ScenarioError as err:
+                _fail(err)
+            except MemoryError:
+                _fail(ScenarioError(f"ran out of memory (the estimate was "
+                                    f"{_preflight._size(plan.memory_bytes)}); reduce --paths, "
+                                    "shorten --horizon or raise --record-every",
+                                    field="memory"))
+            except KeyboardInterrupt:
+                err_console.print(f"error: interrupted by {sig.name} before the result was "
+                                  f"written; nothing was written under {out}", markup=False,
+                                  highlight=False, emoji=False, soft_wrap=True)
+                raise typer.Exit(sig.exit_code) from None
+    finally:
+        lock.release()
+    partial = bool(ds.attrs["partial"])
+    state = f"PARTIAL (interrupted by {sig.name})" if partial else "complete"
     console.print(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g}, "
-                  f"method = {ds.attrs['method']}, wall {ds.attrs['wall_time_s']:.1f} s")
-    console.print(f"funnel exits: {n_exit}/{paths}, diverged: {n_div}/{paths}")
+                  f"method = {ds.attrs['method']}, wall {ds.attrs['wall_time_s']:.1f} s",
+                  markup=False, highlight=False)
+    for line in outcome_lines(ds, sc):
+        console.print(line, markup=False, highlight=False, soft_wrap=True)
     zmax = ds.max_abs_z_after_settling.mean("path").values
     console.print("mean over paths of max_{t >= T_s} |z_i1|: "
-                  + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(zmax)))
-    console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""))
-    if ds.attrs["partial"]:
-        raise typer.Exit(130)
+                  + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(zmax)),
+                  markup=False, highlight=False)
+    console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""), markup=False,
+                  highlight=False)
+    if partial or sig.signum is not None:
+        if not partial:
+            err_console.print(f"{sig.name} arrived after the run; the complete result is "
+                              "written", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(sig.exit_code)
+
+
+def outcome_lines(ds, sc=None) -> list[str]:
+    """How the paths of a result ended, one line each (for ``run``'s summary).
+
+    With a per-path ``status`` variable (codes of :mod:`fuzzybct._kernel.status`,
+    with ``stop_time`` and, where there is one, ``stop_agent``, 0-based, -1 for
+    none) every code that occurs is counted; a non-finite leader signal or
+    dynamics is named with the first time and the function (from `sc`, the
+    scenario, or the result's ``scenario_toml``).  Without it, the funnel exits
+    and divergences are counted from ``funnel_exit_time`` and ``diverged_time``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulation.simulate`.
+    sc : Scenario, optional
+
+    Returns
+    -------
+    list of str
+    """
+    P = int(ds.sizes["path"])
+    if "status" not in ds:
+        n_exit = int(np.isfinite(ds.funnel_exit_time.values).sum())
+        n_div = int(np.isfinite(ds.diverged_time.values).sum())
+        return [f"funnel exits: {n_exit}/{P}, diverged: {n_div}/{P}"]
+    from fuzzybct._kernel import status as st
+
+    codes = np.asarray(ds["status"].values).astype(np.int64).ravel()
+    stop = (np.asarray(ds["stop_time"].values, dtype=float).ravel() if "stop_time" in ds
+            else np.full(P, np.nan))
+    agent = (np.asarray(ds["stop_agent"].values).astype(np.int64).ravel()
+             if "stop_agent" in ds else np.full(P, -1))
+    counts = ", ".join(f"{_status_name(c)}: {int((codes == c).sum())}/{P}"
+                       for c in sorted(set(codes.tolist())))
+    lines = [f"paths by status: {counts}"]
+    for code in (st.NONFINITE_LEADER, st.NONFINITE_DYNAMICS):
+        hit = np.nonzero(codes == code)[0]
+        if not hit.size:
+            continue
+        times = stop[hit]
+        k = int(hit[np.nanargmin(times)]) if np.isfinite(times).any() else int(hit[0])
+        when = f"t = {stop[k]:g} s" if np.isfinite(stop[k]) else "an unknown time"
+        who = _function_name(ds, sc, code, int(agent[k]))
+        lines.append(f"{_status_name(code)}: {hit.size}/{P} path(s), first at {when} "
+                     f"(path {k}): {who} returned a non-finite value")
+    return lines
+
+
+def _status_name(code: int) -> str:
+    from fuzzybct._kernel.status import NAMES
+
+    return NAMES[code] if 0 <= code < len(NAMES) else f"status {code}"
+
+
+def _function_name(ds, sc, code: int, agent: int) -> str:
+    """The user-visible name of the function behind a non-finite status."""
+    from fuzzybct._kernel import status as st
+
+    if sc is None and "scenario_toml" in ds.attrs:
+        import tomllib
+
+        from fuzzybct.config import parse_scenario
+
+        try:
+            sc = parse_scenario(tomllib.loads(ds.attrs["scenario_toml"]), source="result")
+        except (ScenarioError, tomllib.TOMLDecodeError):
+            sc = None
+    if code == st.NONFINITE_LEADER:
+        if sc is None:
+            return "the leader signal"
+        ls = sc.leader
+        return (f"the leader function {ls.function!r}" if ls.kind == "function"
+                else f"the {ls.kind} leader signal")
+    if sc is None or not 0 <= agent < sc.n_agents:
+        return "the dynamics" + (f" of agent {agent + 1}" if agent >= 0 else "")
+    return f"the dynamics {sc.agents[agent].name!r} of agent {agent + 1}"
+
+
+class _Signals:
+    """SIGTERM and SIGHUP handled like SIGINT while a run is under way.
+
+    While armed, the first of them raises ``KeyboardInterrupt`` (which the
+    simulation driver turns into a partial result); once disarmed (the run is
+    over, the files are being written) a signal is only recorded, the write is
+    held until complete (:mod:`fuzzybct.io`), and the exit status still says
+    which signal came.  A signal that is ignored (``nohup``) stays ignored.
+    """
+
+    _NAMES = {"SIGINT": "SIGINT (Ctrl-C)", "SIGTERM": "SIGTERM", "SIGHUP": "SIGHUP"}
+
+    def __init__(self):
+        self.signum = None
+        self.armed = True
+        self._previous = {}
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in ("SIGTERM", "SIGHUP"):
+                sig = getattr(signal, name, None)
+                if sig is None or signal.getsignal(sig) is signal.SIG_IGN:
+                    continue
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()
+        return False
+
+    def _handle(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+        if self.armed:
+            raise KeyboardInterrupt
+
+    def disarm(self) -> None:
+        """From now on a signal is recorded, not raised."""
+        self.armed = False
+
+    @property
+    def name(self) -> str:
+        if self.signum is None:
+            return self._NAMES["SIGINT"]
+        return self._NAMES.get(signal.Signals(self.signum).name, signal.Signals(self.signum).name)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum if self.signum is not None else signal.SIGINT)
 
 
 @app.command()
@@ -413,12 +619,86 @@ def bench(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``fuzzybct`` console script."""
+    """Entry point of the ``fuzzybct`` console script.
+
+    Usage errors of the command line (a value of the wrong type, an unknown
+    option, a missing argument) are one line on stderr, ``error: --paths: 'abc'
+    is not an integer``, and exit status 2, like every other refusal.
+    """
+    click = _click()
+    args = list(sys.argv[1:] if argv is None else argv)
     try:
-        app(args=argv, standalone_mode=True)
+        rv = app(args=args, standalone_mode=False, prog_name="fuzzybct")
+    except click.exceptions.NoArgsIsHelpError as exc:
+        text = exc.ctx.get_help()  # a bare command: its help, as before (typer's rich
+        if text:                   # help prints itself and returns "")
+            click.echo(text)
+        return exc.exit_code
+    except click.exceptions.UsageError as exc:
+        if _STATE["debug"] or "--debug" in args:
+            raise
+        err_console.print(f"error: {_usage_message(exc, args)}", markup=False,
+                          highlight=False, emoji=False, soft_wrap=True)
+        return exc.exit_code
+    except click.exceptions.ClickException as exc:
+        err_console.print(f"error: {' '.join(exc.format_message().split())}", markup=False,
+                          highlight=False, emoji=False, soft_wrap=True)
+        return exc.exit_code
+    except typer.Abort:
+        err_console.print("error: aborted", markup=False, highlight=False)
+        return 130
     except SystemExit as exc:
         return int(exc.code or 0)
-    return 0
+    return int(rv) if isinstance(rv, int) else 0
+
+
+def _click():
+    """The click that typer runs on (typer >= 0.24 carries its own copy as ``typer._click``)."""
+    try:
+        import typer._click as vendored
+
+        return vendored
+    except ImportError:  # pragma: no cover - typer on the click package
+        import click
+
+        return click
+
+
+def _usage_message(exc, args) -> str:
+    """One line for a click usage error, naming the option and the offending value."""
+    click = _click()
+
+    param = getattr(exc, "param", None)
+    if param is not None:
+        opts = list(getattr(param, "opts", None) or [])
+        is_arg = getattr(param, "param_type_name", "") == "argument"
+        name = str(getattr(param, "name", "") or "value").upper() if is_arg or not opts \
+            else max(opts, key=len)
+        if isinstance(exc, click.exceptions.MissingParameter):
+            return f"missing {'argument' if is_arg else 'option'} {name} (see --help)"
+        if isinstance(exc, click.exceptions.BadParameter):
+            msg = " ".join(str(exc.message).split()).rstrip(".")
+            low = msg.lower()
+            rule = ("is not an integer" if "integer" in low else
+                    "is not a number" if ("float" in low or "number" in low) else
+                    "is not a boolean" if "bool" in low else None)
+            value = _given_value(opts, args)
+            if value is not None and rule:
+                return f"{name}: {value!r} {rule}"
+            return f"{name}: {msg}"
+    text = " ".join(exc.format_message().split()).rstrip(".")
+    return text[0].lower() + text[1:] if text[:1].isupper() and text[1:2].islower() else text
+
+
+def _given_value(opts, args):
+    """The value given on the command line for an option (``--paths abc``, ``--paths=abc``)."""
+    for k, a in enumerate(args):
+        for o in opts:
+            if a == o and k + 1 < len(args):
+                return args[k + 1]
+            if a.startswith(o + "="):
+                return a[len(o) + 1:]
+    return None
 
 
 if __name__ == "__main__":  # pragma: no cover

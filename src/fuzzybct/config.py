@@ -446,7 +446,11 @@ def _read(name_or_path) -> tuple[str, str]:
         raise ScenarioError(f"no such file or built-in scenario{hint}; built-in: "
                             f"{', '.join(builtin_scenarios())}", source=name)
     try:
-        return path.read_text(encoding="utf-8"), str(path)
+        raw = path.read_bytes()
+        if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+            raise ScenarioError("the file is UTF-16 (it starts with a UTF-16 byte-order mark); "
+                                "save it as UTF-8", source=str(path))
+        return raw.decode("utf-8-sig"), str(path)  # a UTF-8 byte-order mark is accepted
     except FileNotFoundError:
         raise ScenarioError("file not found", source=str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -15,7 +15,17 @@ Notes
   interpreter at exit).  The memory cost is the size of the compressed file.
 * A first Ctrl-C (SIGINT) that arrives while a file is being written is held
   back until the file is in place, then delivered; a second one interrupts at
-  once (the temporary file is removed, the previous file stays).
+  once (the temporary file is removed, the previous file stays).  SIGTERM and
+  SIGHUP are held back in the same way where the program has a handler for
+  them (``fuzzybct run`` has one); with the default action they end the
+  process at once, which leaves the previous file intact (below).
+* :func:`check_outputs` refuses, before any work, an output that is one of the
+  inputs, ``--out`` equal to ``--mat``, a wrong extension, an existing file
+  (without ``--overwrite``) and an unwritable folder.  :func:`output_lock`
+  reserves an output name for one process (an exclusive ``flock`` on
+  ``<name>.lock``), so that a second writer of the same name is refused at once
+  rather than after its run; the lock goes with the process, even when it is
+  killed, and the ``.lock`` file is removed when the lock is released.
 * A writer killed outright (SIGKILL, power loss) may leave its temporary
   ``.<name>.*.part`` file behind, never a file under the final name.  Such
   debris is not removed automatically, since it may belong to another process
@@ -35,12 +45,17 @@ import tempfile
 import threading
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import xarray as xr
 
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["check_output_path", "save_dataset", "save_mat", "load_result"]
+if TYPE_CHECKING:  # xarray is imported where it is used: the checks before a run stay fast
+    import xarray as xr
+
+__all__ = ["check_output_path", "check_outputs", "output_lock", "save_dataset", "save_mat",
+           "load_result"]
 
 
 def check_output_path(path, *, overwrite: bool = False, field: str = "--out") -> Path:
@@ -73,6 +88,155 @@ def check_output_path(path, *, overwrite: bool = False, field: str = "--out") ->
     if not os.access(folder, os.W_OK | os.X_OK):
         raise ScenarioError("the folder is not writable", field=field, value=str(path))
     return path
+
+
+_SUFFIXES = {"--out": (".nc", ".nc4"), "--mat": (".mat",)}
+
+
+def check_outputs(out, *, mat=None, inputs=(), overwrite: bool = False) -> list[Path]:
+    """Every check of the output files of ``fuzzybct run`` that can be made before any work.
+
+    Parameters
+    ----------
+    out : str or Path
+        The netCDF file (``--out``): must end in ``.nc`` (or ``.nc4``).
+    mat : str or Path, optional
+        The MATLAB file (``--mat``): must end in ``.mat`` and differ from `out`.
+    inputs : iterable of str or Path
+        Files the command reads (the scenario): no output may be one of them,
+        whatever the overwrite flag (a hard link or a symbolic link counts).
+    overwrite : bool
+
+    Returns
+    -------
+    list of Path
+        The outputs.
+
+    Raises
+    ------
+    ScenarioError
+    """
+    outs = [("--out", Path(out))] + ([("--mat", Path(mat))] if mat is not None else [])
+    for name, path in outs:  # the worst first: an output that would destroy an input
+        for src in inputs:
+            if _same_file(path, Path(src)):
+                raise ScenarioError(f"is the input file {str(src)!r}: writing it would "
+                                    "destroy the input", field=name, value=str(path))
+    if mat is not None and _same_file(Path(out), Path(mat)):
+        raise ScenarioError("is the same file as --out", field="--mat", value=str(mat))
+    for name, path in outs:
+        if path.suffix.lower() not in _SUFFIXES[name] and not path.is_dir():
+            raise ScenarioError(f"the file name must end in {' or '.join(_SUFFIXES[name])}",
+                                field=name, value=str(path))
+    return [check_output_path(path, overwrite=overwrite, field=name) for name, path in outs]
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+class output_lock:
+    """Reserve output names for this process: an exclusive lock on ``<name>.lock``.
+
+    A second process asking for a name that is held is refused at once
+    (:class:`~fuzzybct.errors.ScenarioError` naming the holder's process id).
+    The lock is a ``flock`` on the ``.lock`` file, so that it is released by
+    the system when its holder dies (even by SIGKILL); a ``.lock`` file left
+    behind by a killed holder is taken over.  The file is removed on release.
+
+    Parameters
+    ----------
+    *paths : str or Path
+        Output files.
+    field : str or sequence of str
+        Named in the error message (one per path).
+
+    Examples
+    --------
+    >>> with output_lock("result.nc"):  # doctest: +SKIP
+    ...     save_dataset(ds, "result.nc")
+    """
+
+    def __init__(self, *paths, field="--out"):
+        self.paths = [Path(p) for p in paths]
+        self.fields = [field] * len(paths) if isinstance(field, str) else list(field)
+        self._held = []
+
+    def __enter__(self):
+        try:
+            for path, name in zip(self.paths, self.fields):
+                self._held.append(_acquire(path, name))
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
+
+    def release(self) -> None:
+        """Remove the ``.lock`` files and release the locks (idempotent)."""
+        while self._held:
+            lockpath, fd = self._held.pop()
+            _unlink(lockpath)  # while still held: no one can have locked this file
+            os.close(fd)
+
+
+def lock_path(path) -> Path:
+    """The lock file of an output: ``<name>.lock`` beside it."""
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+def _acquire(path: Path, field: str):
+    import fcntl
+
+    lockpath = lock_path(path)
+    for _ in range(100):
+        try:
+            fd = os.open(lockpath, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise ScenarioError(f"cannot create the lock file {str(lockpath)!r} "
+                                f"({_reason(exc)})", field=field, value=str(path)) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = _read_pid(fd)
+            os.close(fd)
+            if exc.errno not in (_errno.EWOULDBLOCK, _errno.EAGAIN, _errno.EACCES):
+                raise ScenarioError(f"cannot lock {str(lockpath)!r} ({_reason(exc)})",
+                                    field=field, value=str(path)) from None
+            who = f"process {holder}" if holder else "another process"
+            raise ScenarioError(f"is being written by {who} (it holds {lockpath.name}); "
+                                "wait for it to finish or choose another name", field=field,
+                                value=str(path)) from None
+        # the holder before us may have removed the file between our open and our
+        # lock: then we hold a lock on a file no one else will see; start again
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(lockpath))
+        except OSError:
+            same = False
+        if same:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            return lockpath, fd
+        os.close(fd)
+    raise ScenarioError(f"cannot lock {str(lockpath)!r} (it keeps being replaced)",
+                        field=field, value=str(path))  # pragma: no cover
+
+
+def _read_pid(fd) -> int | None:
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        return int(os.read(fd, 32).decode().strip() or 0) or None
+    except (OSError, ValueError):
+        return None
 
 
 def _atomic_write(path: Path, writer) -> None:
@@ -144,39 +308,54 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
+_DEFERRED = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
+                  if hasattr(signal, n))
+
+
 @contextlib.contextmanager
 def _sigint_deferred():
-    """Hold back a first SIGINT until the block is done, then deliver it.
+    """Hold back a first SIGINT (or SIGTERM, SIGHUP) until the block is done, then deliver it.
 
-    Only in the main thread (signal handlers cannot be set elsewhere); a second
-    SIGINT during the block is delivered at once.
+    Only signals with a Python handler are held (SIGINT's is Python's own,
+    which raises ``KeyboardInterrupt``); with the default action a signal ends
+    the process at once.  Only in the main thread (signal handlers cannot be
+    set elsewhere); a second signal during the block is delivered at once.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    try:
-        previous = signal.getsignal(signal.SIGINT)
-    except (ValueError, OSError):  # pragma: no cover - no signals here
-        yield
-        return
-    if previous in (signal.SIG_IGN, None):
+    previous = {}
+    for sig in _DEFERRED:
+        try:
+            handler = signal.getsignal(sig)
+        except (ValueError, OSError):  # pragma: no cover - no signals here
+            continue
+        if callable(handler):
+            previous[sig] = handler
+    if not previous:
         yield
         return
     pending = []
 
+    def restore():
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
     def hold(signum, frame):
         if pending:
-            signal.signal(signal.SIGINT, previous)
-            raise KeyboardInterrupt
+            restore()
+            previous[signum](signum, frame)
+            raise KeyboardInterrupt  # a handler that returns: interrupt the block anyway
         pending.append(signum)
 
-    signal.signal(signal.SIGINT, hold)
+    for sig in previous:
+        signal.signal(sig, hold)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        restore()
     if pending:
-        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(pending[0])
 
 
 def _unlink(p):
@@ -294,6 +473,8 @@ def load_result(path) -> xr.Dataset:
     path = Path(path)
     if not path.is_file():
         raise ScenarioError("file not found", field="RESULT", value=str(path))
+    import xarray as xr
+
     try:
         with xr.open_dataset(path, engine="h5netcdf") as ds:
             ds = ds.load()

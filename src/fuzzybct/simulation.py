@@ -26,7 +26,7 @@ import numba
 import numpy as np
 import xarray as xr
 
-from fuzzybct import __version__
+from fuzzybct import __version__, _preflight
 from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario
 from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
@@ -530,7 +530,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
              progress: bool | None = None, ftpf: str | None = None,
-             chunk_steps: int | None = None, jacobian_every: int = 1) -> xr.Dataset:
+             chunk_steps: int | None = None, jacobian_every: int = 1,
+             max_steps: float | None = None) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -570,6 +571,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     chunk_steps : int, optional
         Steps per kernel call (rounded to a multiple of the record stride);
         default: about 32 MB of Brownian increments.  Results do not depend on it.
+    max_steps : float, optional
+        Most agent-steps per path (``N x horizon / dt``); default
+        :data:`fuzzybct._preflight.DEFAULT_MAX_STEPS` (1e9); ``math.inf`` lifts it.
 
     Returns
     -------
@@ -587,7 +591,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     Raises
     ------
     ScenarioError
-        For invalid options.
+        For invalid options, and before anything is compiled for a request that
+        cannot succeed (:func:`fuzzybct._preflight.preflight`: seed range, step
+        count, memory estimate, numerically singular graph, non-finite user
+        functions on the record grid or at x0).
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if any(v is not None for v in (dt, horizon, noise_scale, method, record_every, ftpf)):
@@ -609,6 +616,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         raise ScenarioError("must be an integer >= 1", field="jacobian_every",
                             value=jacobian_every)
     jac_every = int(jacobian_every)
+    _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps,
+                         brownian_substeps=brownian_substeps, warn=True)
     paths = int(paths)
     mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
     pk = pack(sc)
