@@ -1,5 +1,6 @@
 """Faults while running (issue "Hardening", item 3): Ctrl-C, kill -9, a full disk,
-an unwritable folder and ``--overwrite``.
+an unwritable folder and ``--overwrite``; SIGTERM, SIGHUP and two writers of one
+file (second hardening round).
 
 Decisions these tests pin down (see the docstring of fuzzybct.io):
 
@@ -11,6 +12,12 @@ Decisions these tests pin down (see the docstring of fuzzybct.io):
   previous file stays intact.  Its temporary ``.<name>.*.part`` file may stay
   behind and is not removed by later writes (it could belong to another
   process writing the same name at that moment).
+* SIGTERM and SIGHUP during ``fuzzybct run`` are handled as Ctrl-C, with exit
+  status 128 + the signal (143, 129); one that arrives while the result is
+  written is held until the file is complete.
+* A second ``fuzzybct run`` writing the same ``--out`` while the first runs is
+  refused at once (``<out>.lock``), before any work; a killed writer's lock
+  file does not block the next run.
 * A full disk, a missing permission or a read-only file system is one line,
   ``output = '<file>': could not write the file (<reason>); nothing was written
   under this name``, and the command line exits with status 2.
@@ -442,3 +449,195 @@ def test_run_refuses_an_existing_file_before_simulating(tmp_path, monkeypatch, c
     assert rc == 0, err
     xr.testing.assert_identical(load_result(out), _fake_simulate())
     assert list(tmp_path.iterdir()) == [out]
+
+
+# --------------------------------------------------------------------------
+# SIGTERM and SIGHUP (second hardening round): like Ctrl-C, with 128 + signal
+# --------------------------------------------------------------------------
+
+# `fuzzybct run` with simulate() replaced by a stand-in that behaves as the
+# driver does between chunks (a KeyboardInterrupt ends it with the finished part
+# kept), announcing its chunks on stderr; no kernel is compiled, so the test
+# takes seconds. The real driver is exercised by the slow test below.
+_STAND_IN_CLI = textwrap.dedent("""
+    import sys, time
+    import numpy as np, xarray as xr
+    import fuzzybct, fuzzybct.simulation as simmod
+
+    def stand_in(sc, *, paths, seed, **kw):
+        y = np.full(400, np.nan)
+        partial = 0
+        try:
+            for k in range(400):
+                y[k] = float(k)
+                print(f"test-hook: chunk {k + 1}", file=sys.stderr, flush=True)
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            partial = 1
+        return xr.Dataset(
+            {"y": (("path", "time"), y[None, :]),
+             "funnel_exit_time": (("path",), [np.nan]),
+             "diverged_time": (("path",), [np.nan]),
+             "max_abs_z_after_settling": (("path", "agent"), [[1e-3]])},
+            attrs={"fuzzybct_version": fuzzybct.__version__, "partial": partial, "dt": 1e-5,
+                   "method": "euler-maruyama", "wall_time_s": 0.1})
+
+    simmod.simulate = stand_in
+    from fuzzybct.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def _start(script, args, cwd):
+    return subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint,
+                            cwd=cwd)
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)],
+                         ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_and_sighup_write_the_partial_result(tmp_path, sig, code):
+    """Was: SIGTERM ended the run silently with 143 (killed) and no file."""
+    out = tmp_path / "r.nc"
+    proc = _start(_STAND_IN_CLI, ["run", "numerical", "--out", str(out)], tmp_path)
+    try:
+        _wait_for(proc, "test-hook: chunk 3", limit_s=120)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code, stderr
+    assert f"PARTIAL (interrupted by {sig.name})" in stdout, stdout
+    assert f"wrote {out}" in stdout.replace("\n", "") and "Traceback" not in stderr
+    ds = load_result(out)
+    assert ds.attrs["partial"] == 1
+    y = ds.y.values[0]
+    n = int(np.isfinite(y).sum())
+    assert 3 <= n < y.size and np.isfinite(y[:n]).all() and np.isnan(y[n:]).all()
+    assert [p.name for p in tmp_path.iterdir()] == ["r.nc"]  # the lock file is gone
+
+
+def test_sigterm_while_the_file_is_written_is_held_until_it_is_complete(tmp_path, monkeypatch,
+                                                                         capsys):
+    """A SIGTERM after the run, during the write: the complete file, then exit 143."""
+    out = tmp_path / "r.nc"
+    real = fio._write_bytes
+
+    def terminated_write(tmp, data):
+        real(tmp, data[: len(data) // 2])
+        if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, signal.SIG_IGN, None):
+            raise AssertionError("no SIGTERM handler during the write")  # would kill pytest
+        signal.raise_signal(signal.SIGTERM)  # held back by the handler of `run`
+        real(tmp, data)
+
+    monkeypatch.setattr(fio, "_write_bytes", terminated_write)
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    rc, stdout, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
+    assert rc == 143, err
+    assert "complete: 1 path(s)" in stdout and "SIGTERM arrived after the run" in err
+    xr.testing.assert_identical(load_result(out), _fake_simulate())
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+
+@pytest.mark.slow
+def test_sigterm_during_a_real_run_writes_the_partial_result(tmp_path):
+    """The real driver (compiles the kernel: minutes on a loaded machine): as the
+    Ctrl-C test above, with SIGTERM and exit status 143."""
+    out = tmp_path / "r.nc"
+    proc = _start(_ANNOUNCING_CLI, ["run", "vehicles", "--horizon", "20", "--dt", "1e-5",
+                                    "--out", str(out)], tmp_path)
+    try:
+        _wait_for(proc, "test-hook: chunk 2", limit_s=900)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert "PARTIAL (interrupted by SIGTERM)" in stdout and "Traceback" not in stderr
+    ds = load_result(out)
+    assert ds.attrs["partial"] == 1
+    done = np.isfinite(ds.y.isel(path=0, agent=0).values)
+    n = int(done.sum())
+    assert 0 < n < done.size and done[:n].all()
+
+
+# --------------------------------------------------------------------------
+# two writers of one output file
+# --------------------------------------------------------------------------
+
+def _must_not_run(*a, **k):
+    raise AssertionError("simulated although the output is held by another run")
+
+
+def test_a_second_writer_is_refused_at_once(tmp_path, monkeypatch, capsys):
+    """Was: both ran; the loser's result (106 s of work) was thrown away after its run."""
+    out = tmp_path / "r.nc"
+    first = _start(_STAND_IN_CLI, ["run", "numerical", "--out", str(out)], tmp_path)
+    try:
+        _wait_for(first, "test-hook: chunk 2", limit_s=120)  # it holds r.nc.lock now
+        monkeypatch.setattr(simmod, "simulate", _must_not_run)
+        rc, _, err = _run_cli(["run", "numerical", "--out", str(out)], capsys)
+        line = _one_line_error(rc, err)
+        assert f"--out = {str(out)!r}: is being written by process {first.pid}" in line
+        assert "choose another name" in line
+        # --overwrite does not take the name from the running writer either
+        rc, _, err = _run_cli(["run", "numerical", "--out", str(out), "--overwrite"], capsys)
+        assert "is being written by process" in _one_line_error(rc, err)
+        assert not out.exists()
+        first.send_signal(signal.SIGTERM)
+        first.communicate(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 143
+    assert load_result(out).attrs["partial"] == 1  # the first writer's file, intact
+    # the name is free again once the first writer is gone
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    rc, _, err = _run_cli(["run", "numerical", "--out", str(out), "--overwrite"], capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.nc"]
+
+
+_LOCK_AND_HANG = textwrap.dedent("""
+    import sys, time
+    from fuzzybct.io import output_lock
+    with output_lock(sys.argv[1]):
+        print("locked", flush=True)
+        time.sleep(600)
+""")
+
+
+def test_the_lock_of_a_killed_writer_is_taken_over(tmp_path, monkeypatch, capsys):
+    """kill -9 leaves r.nc.lock behind, but not the lock: the next run proceeds."""
+    out = tmp_path / "r.nc"
+    proc = subprocess.Popen([sys.executable, "-c", _LOCK_AND_HANG, str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked", proc.stderr.read()
+        with pytest.raises(ScenarioError, match=f"is being written by process {proc.pid}"):
+            with fio.output_lock(out):
+                pass
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert fio.lock_path(out).exists()  # debris of the killed writer
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    rc, _, err = _run_cli(["run", "numerical", "--out", str(out)], capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.nc"]
+
+
+def test_a_refused_run_releases_its_lock(tmp_path, monkeypatch, capsys):
+    """A run that fails after taking the lock (here: at the write) leaves no lock."""
+    out = tmp_path / "r.nc"
+    _full_disk_after_half(monkeypatch)
+    monkeypatch.setattr(simmod, "simulate", _fake_simulate)
+    rc, _, err = _run_cli(["run", "numerical", "--out", str(out)], capsys)
+    assert "No space left on device" in _one_line_error(rc, err)
+    assert list(tmp_path.iterdir()) == []
+    with fio.output_lock(out):  # free
+        pass
