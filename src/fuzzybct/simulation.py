@@ -530,7 +530,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
              progress: bool | None = None, ftpf: str | None = None,
-             chunk_steps: int | None = None, jacobian_every: int = 1) -> xr.Dataset:
+             chunk_steps: int | None = None, jacobian_every: int = 1,
+             first_path: int = 0) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -541,6 +542,12 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         Number of independent sample paths.
     seed : int
         Root of ``numpy.random.SeedSequence``; path ``p`` uses ``spawn(paths)[p]``.
+    first_path : int
+        Index of the first path of this run in a larger one: path ``p`` uses
+        ``SeedSequence(seed, spawn_key=(first_path + p,))``, which is
+        ``SeedSequence(seed).spawn(first_path + paths)[first_path + p]``, so runs of
+        consecutive blocks of paths concatenate (along ``path``) into the run of all
+        paths at once.
     dt, horizon, noise_scale, method, record_every : optional
         Override the scenario's ``[simulation]`` values.  ``method`` is one of
         :data:`fuzzybct.integrators.METHODS`.
@@ -637,8 +644,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     W = np.zeros(shape + (shape[-1],))      # LU factors of I - dt J per follower (implicit)
     Wp = np.zeros(shape, dtype=np.int64)
     Wok = np.zeros(shape[:2], dtype=np.bool_)
-    gens = [np.random.Generator(np.random.PCG64(s))
-            for s in np.random.SeedSequence(seed).spawn(paths)]
+    if int(first_path) != first_path or first_path < 0:
+        raise ScenarioError("must be an integer >= 0", field="first_path", value=first_path)
+    gens = [np.random.Generator(np.random.PCG64(np.random.SeedSequence(
+        seed, spawn_key=(int(first_path) + p,)))) for p in range(paths)]
     # chunk: a multiple of the record stride, about 32 MB of increments
     per_step = paths * max(R, 1) * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
