@@ -231,6 +231,16 @@ def _task_threads(threads):
     return max(1, int(numba.config.NUMBA_NUM_THREADS) // max(1, int(w.state.nthreads)))
 
 
+def _in_worker() -> bool:
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
 def _where() -> str:
     try:
         from distributed import get_worker
@@ -276,7 +286,8 @@ def run_block(task: dict) -> dict:
     try:
         sc = parse_scenario(copy.deepcopy(task["scenario"]), source=task.get("source",
                                                                               "<task>"))
-        compile_s = warm_up(sc)
+        if _in_worker():  # in this process the first simulate compiles (and says so)
+            compile_s = warm_up(sc)
         kw = dict(task.get("simulate", {}))
         kw.pop("progress", None)
         kw.pop("threads", None)
@@ -468,7 +479,7 @@ class Executor:
             f = self.client.submit(fn, t, pure=False, retries=self.retries, **kw)
             futs[f] = i
         try:
-            for fut in as_completed(list(futs)):
+            for fut in as_completed(list(futs), loop=self.client.loop):
                 i = futs[fut]
                 try:
                     res = fut.result()

@@ -57,7 +57,6 @@ import difflib
 import hashlib
 import json
 import math
-import os
 import time as _time
 import tomllib
 from dataclasses import dataclass
@@ -677,58 +676,74 @@ def _point_file(folder: Path, point: SweepPoint) -> Path:
     return folder / f"{point.digest}.nc"
 
 
-def _run_point(task: dict) -> dict:
-    """Simulate one grid point, save its summary, return its status (runs in a worker)."""
-    from fuzzybct import simulation as simmod
-    from fuzzybct.io import save_dataset
+def _block_file(folder: Path, digest: str, first: int, n: int) -> Path:
+    """Where block ``[first, first + n)`` of the paths of point `digest` is stored."""
+    return folder / "blocks" / digest / f"paths{first}-{first + n - 1}.nc"
 
-    t0 = _time.perf_counter()
-    error = ""
+
+def _load_verified(file: Path, expect: dict) -> xr.Dataset | None:
+    """The dataset in `file` if it is complete and intact, else None.
+
+    Complete: readable, and every attribute of `expect` has its value.  Intact:
+    the data match the SHA-256 recorded when the file was written (so a
+    truncated, overwritten or bit-flipped file is recomputed, never used).
+    """
+    from fuzzybct._cluster import checksum
+
+    if not file.is_file():
+        return None
     try:
-        sc = parse_scenario(copy.deepcopy(task["scenario"]), source=task["source"])
-        run = task["run"]
-        ds = simmod.simulate(sc, paths=run["paths"], seed=run["seed"],
-                             on_funnel_exit=run["on_funnel_exit"], ftpf=run["ftpf"],
-                             brownian_substeps=run["brownian_substeps"],
-                             threads=task["threads"], progress=False)
-    except Exception as exc:  # noqa: BLE001 - a failing point must not end the sweep
-        error = " ".join(f"{type(exc).__name__}: {exc}".split())[:1000]
-        summary = _failed_summary(task["n_agents"])
-    else:
-        if ds.attrs.get("partial"):
-            raise KeyboardInterrupt  # an interrupted point is not a result: a rerun redoes it
-        summary = summarize(ds)
-        del ds
-    summary.attrs.update({
-        "title": "fuzzybct sweep point", "status": "failed" if error else "ok",
-        "error": error, "point": json.dumps(task["assignment"], default=str),
-        "point_digest": task["digest"], "scenario_toml": _toml(task["scenario"]),
-        "fuzzybct_version": __version__, "elapsed_s": _time.perf_counter() - t0,
-    })
-    save_dataset(summary, task["file"], overwrite=True)
-    return {"digest": task["digest"], "status": summary.attrs["status"], "error": error,
-            "elapsed_s": summary.attrs["elapsed_s"]}
-
-
-def _toml(d: dict) -> str:
-    import tomli_w
-
-    return tomli_w.dumps(d)
+        with xr.open_dataset(file, engine="h5netcdf") as f:
+            ds = f.load()
+    except Exception:  # noqa: BLE001 - an unreadable file is simply redone
+        return None
+    for key, value in expect.items():
+        if ds.attrs.get(key) != value:
+            return None
+    if ds.attrs.get("checksum") != checksum(ds):
+        return None
+    return ds
 
 
 def _finished(file: Path, digest: str) -> bool:
-    """Whether `file` holds the finished, successful result of the point `digest`."""
-    if not file.is_file():
-        return False
-    try:
-        with xr.open_dataset(file, engine="h5netcdf") as ds:
-            return ds.attrs.get("point_digest") == digest and ds.attrs.get("status") == "ok"
-    except Exception:  # noqa: BLE001 - an unreadable file is simply redone
-        return False
+    """Whether `file` holds the finished, successful and intact result of point `digest`."""
+    return _load_verified(file, {"point_digest": digest, "status": "ok"}) is not None
+
+
+def _save_checked(ds: xr.Dataset, file: Path) -> None:
+    """Record the data's checksum in `ds` and write it atomically to `file`."""
+    from fuzzybct._cluster import checksum
+    from fuzzybct.io import save_dataset
+
+    ds.attrs["checksum"] = checksum(ds)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    save_dataset(ds, file, overwrite=True)
+
+
+def _drop_blocks(folder: Path, digest: str) -> None:
+    """Remove the block files of a point once its point file is written."""
+    d = folder / "blocks" / digest
+    if d.is_dir():
+        for f in d.iterdir():
+            if f.suffix == ".nc":
+                f.unlink(missing_ok=True)
+        try:
+            d.rmdir()
+        except OSError:  # a temporary file of a writer still running: left as it is
+            pass
+
+
+def _run_block(task: dict) -> dict:
+    """Simulate one block of one grid point (in a worker or in this process)."""
+    from fuzzybct._cluster import run_block
+
+    return run_block(task)
 
 
 def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
-              progress: bool | None = None) -> xr.Dataset:
+              progress: bool | None = None, scheduler: str | None = None,
+              paths_per_task: int | None = None, log=None,
+              stats: dict | None = None) -> xr.Dataset:
     """Run every point of a sweep and write the gathered summaries as netCDF.
 
     Parameters
@@ -737,16 +752,32 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
         A sweep file, a built-in sweep name, a dict (parsed TOML) or a loaded sweep.
     out : str or Path
         The netCDF file to write.  Per-point files go to
-        :func:`points_folder` ``(out)``, created if missing.
+        :func:`points_folder` ``(out)``, created if missing; the blocks of a point
+        still running to its ``blocks/<digest>/`` sub-folder.
     workers : int
-        Worker processes (Dask's local process scheduler, or the standard
-        library's process pool without the ``dask`` extra); 1 runs the points
-        one after the other in this process.
+        Worker processes of an embedded Dask ``LocalCluster`` (numba threads =
+        cores // workers each); 1 runs the blocks one after the other in this
+        process.  Ignored when a scheduler is given.
     overwrite : bool
-        Replace an existing `out` (finished points are reused either way).
+        Replace an existing `out` (finished points and blocks are reused either way).
     progress : bool, optional
         Report points as they finish on stderr (a rich progress bar on a
         terminal, one line per point otherwise); default: yes.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:8786``); default
+        ``$FUZZYBCT_SCHEDULER``, else the embedded cluster.
+    paths_per_task : int, optional
+        Paths of one task (a block of a point); default
+        :data:`fuzzybct._cluster.DEFAULT_PATHS_PER_TASK`.  The results do not
+        depend on it: path ``p`` of a point is seeded with
+        ``SeedSequence(seed, spawn_key=(p,))`` in whatever block it runs.
+    log : callable, optional
+        Called with lines about the cluster and the work (dashboard address,
+        blocks reused and computed, compile time per worker).
+    stats : dict, optional
+        Filled with ``blocks`` (of the points not finished before), ``reused``
+        (intact block files found), ``computed`` (blocks run now),
+        ``compile_s`` (worker -> seconds) and ``wall_s``.
 
     Returns
     -------
@@ -762,24 +793,26 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
     ------
     ScenarioError
         For an invalid sweep (before anything runs), an unusable `out`, bad
-        `workers`, or a file that cannot be written.
+        `workers` or `paths_per_task`, an unreachable scheduler, or a file that
+        cannot be written.
     KeyboardInterrupt
-        On Ctrl-C; the finished points stay in the points folder and a rerun
-        resumes.
+        On Ctrl-C; the finished points and blocks stay in the points folder and a
+        rerun resumes.
     """
+    from fuzzybct._cluster import DEFAULT_PATHS_PER_TASK, Executor, blocks, merge_paths
     from fuzzybct.io import check_output_path, save_dataset
 
+    t_start = _time.perf_counter()
+    say = log or (lambda line: None)
     if isinstance(sweep, Sweep):
         sw = sweep
     elif isinstance(sweep, dict):
         sw = parse_sweep(sweep)
     else:
         sw = load_sweep(sweep)
-    ncpu = os.cpu_count() or 1
-    if isinstance(workers, bool) or int(workers) != workers or not 1 <= workers <= ncpu:
-        raise ScenarioError(f"must be an integer in 1..{ncpu} (the number of CPUs)",
-                            field="--workers", value=workers)
-    workers = int(workers)
+    per_task = DEFAULT_PATHS_PER_TASK if paths_per_task is None else paths_per_task
+    layout = blocks(sw.run["paths"], per_task)   # validates --paths-per-task
+    ex = Executor(workers, scheduler, log=say)    # validates --workers (starts nothing yet)
     out = check_output_path(out, overwrite=overwrite)
     folder = points_folder(out)
     if folder.exists() and not folder.is_dir():
@@ -788,65 +821,103 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
     folder.mkdir(exist_ok=True)
 
     todo = [p for p in sw.points if not _finished(_point_file(folder, p), p.digest)]
-    threads = None
-    if workers > 1:
-        import numba
-
-        threads = max(1, int(numba.config.NUMBA_NUM_THREADS) // workers)
-    tasks = [{"scenario": p.scenario, "source": f"{sw.base_source} ({p.label()})",
-              "run": sw.run, "threads": threads, "n_agents": p.n_agents,
-              "assignment": p.assignment, "digest": p.digest,
-              "file": str(_point_file(folder, p))} for p in todo]
-    labels = {p.digest: p.label() for p in todo}
+    run = {k: sw.run[k] for k in ("seed", "on_funnel_exit", "ftpf", "brownian_substeps")}
+    parts: dict[str, list] = {p.digest: [] for p in todo}
+    errors: dict[str, str] = {p.digest: "" for p in todo}
+    left: dict[str, int] = {}
+    elapsed: dict[str, float] = {p.digest: 0.0 for p in todo}
+    tasks, owner = [], []
+    by_digest = {p.digest: p for p in todo}
+    for p in todo:
+        left[p.digest] = 0
+        for first, n in layout:
+            file = _block_file(folder, p.digest, first, n)
+            ds = _load_verified(file, {"point_digest": p.digest, "first_path": first,
+                                       "paths": n, "status": "ok"})
+            if ds is not None:
+                parts[p.digest].append(ds)
+                continue
+            left[p.digest] += 1
+            tasks.append({"scenario": p.scenario, "source": f"{sw.base_source} ({p.label()})",
+                          "first_path": first, "paths": n, "simulate": run,
+                          "keep": "per-path"})
+            owner.append((p.digest, first, n))
+    n_blocks = len(todo) * len(layout)
+    reused = n_blocks - len(tasks)
+    info = {"blocks": n_blocks, "reused": reused, "computed": 0, "compile_s": {},
+            "wall_s": 0.0}
+    if todo:
+        say(f"sweep: {len(todo)} point(s) to run in blocks of {min(per_task, sw.run['paths'])}"
+            f" path(s): {n_blocks} block(s), {reused} already stored, {len(tasks)} to compute")
     reporter = _Reporter(len(sw.points), len(sw.points) - len(todo), progress)
+
+    def finish(digest: str) -> None:
+        p = by_digest[digest]
+        error = errors[digest]
+        if error:
+            summary = _failed_summary(p.n_agents)
+        else:
+            summary = summarize(merge_paths(parts[digest]))
+        summary.attrs.update({
+            "title": "fuzzybct sweep point", "status": "failed" if error else "ok",
+            "error": error, "point": json.dumps(p.assignment, default=str),
+            "point_digest": digest, "scenario_toml": _toml(p.scenario),
+            "fuzzybct_version": __version__, "elapsed_s": elapsed[digest],
+            "paths_per_task": int(min(per_task, sw.run["paths"])),
+        })
+        _save_checked(summary, _point_file(folder, p))
+        if not error:
+            _drop_blocks(folder, digest)
+        parts.pop(digest, None)
+        reporter.done(p.label(), {"status": summary.attrs["status"], "error": error,
+                                  "elapsed_s": elapsed[digest]})
+
     try:
+        for p in todo:     # every block stored already: nothing to compute
+            if left[p.digest] == 0:
+                finish(p.digest)
         if tasks:
-            _compute(tasks, workers, reporter, labels)
+            with ex:
+                keys = [f"sweep-block-{d}-{f}-{n}" for d, f, n in owner]
+                for i, res in ex.map(_run_block, tasks, keys):
+                    ex.note(res)
+                    digest, first, n = owner[i]
+                    if isinstance(res, BaseException):  # the worker died too often
+                        res = {"dataset": None, "elapsed_s": 0.0, "error": " ".join(
+                            f"{type(res).__name__}: {res}".split())[:1000]}
+                    info["computed"] += 1
+                    elapsed[digest] += float(res.get("elapsed_s", 0.0))
+                    if res["error"]:
+                        errors[digest] = errors[digest] or res["error"]
+                    else:
+                        ds = res["dataset"]
+                        ds.attrs.update({"point_digest": digest, "paths": n, "status": "ok",
+                                         "fuzzybct_version": __version__})
+                        _save_checked(ds, _block_file(folder, digest, first, n))
+                        parts[digest].append(ds)
+                    left[digest] -= 1
+                    if left[digest] == 0:
+                        finish(digest)
+                info["compile_s"] = dict(ex.compile_s)
+                if ex.compile_summary():
+                    say(ex.compile_summary())
     finally:
         reporter.close()
+        info["wall_s"] = _time.perf_counter() - t_start
+        if stats is not None:
+            stats.update(info)
     ds = _gather(sw, folder)
     save_dataset(ds, out, overwrite=overwrite)
+    info["wall_s"] = _time.perf_counter() - t_start
+    if stats is not None:
+        stats.update(info)
     return ds
 
 
-def _compute(tasks, workers, reporter, labels) -> None:
-    """Run the tasks: in this process (``workers == 1``) or in worker processes."""
-    def report(result):
-        reporter.done(labels.get(result["digest"], ""), result)
+def _toml(d: dict) -> str:
+    import tomli_w
 
-    if workers == 1:
-        for t in tasks:
-            report(_run_point(t))
-        return
-    try:
-        import dask
-        from dask.callbacks import Callback
-    except ImportError:  # the optional extra is not installed: the standard library
-        _compute_futures(tasks, workers, report)
-        return
-
-    def posttask(key, result, dsk, state, worker_id):
-        if isinstance(result, dict) and "digest" in result:
-            report(result)
-
-    run = dask.delayed(_run_point, pure=False)
-    delayed = [run(t, dask_key_name=f"point-{t['digest']}") for t in tasks]
-    with Callback(posttask=posttask):
-        # chunksize=1: hand out one point at a time, so that points finish (and are
-        # saved and reported) one by one and the workers stay balanced
-        dask.compute(*delayed, scheduler="processes", num_workers=workers, chunksize=1)
-
-
-def _compute_futures(tasks, workers, report) -> None:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    ex = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-    try:
-        for fut in as_completed([ex.submit(_run_point, t) for t in tasks]):
-            report(fut.result())
-    finally:
-        ex.shutdown(wait=True, cancel_futures=True)
+    return tomli_w.dumps(d)
 
 
 class _Reporter:
