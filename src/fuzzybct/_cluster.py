@@ -196,14 +196,23 @@ def warm_up(sc) -> float:
 
     Parameters
     ----------
-    sc : fuzzybct.config.Scenario
+    sc : fuzzybct.config.Scenario, str or dict
+        A scenario, a built-in name / TOML file, or a parsed TOML dict.
 
     Returns
     -------
     float
         Seconds spent compiling now (0 when this process had compiled it before).
     """
+    import copy
+
     from fuzzybct import simulation as simmod
+    from fuzzybct.config import Scenario, load_scenario, parse_scenario
+
+    if isinstance(sc, dict):
+        sc = parse_scenario(copy.deepcopy(sc))
+    elif not isinstance(sc, Scenario):
+        sc = load_scenario(sc)
 
     key = _signature(sc)
     with _COMPILE_LOCK:
@@ -214,6 +223,12 @@ def warm_up(sc) -> float:
                         threads=1, progress=False)
         _COMPILED[key] = time.perf_counter() - t0
         return _COMPILED[key]
+
+
+def compile_report() -> list[float]:
+    """Seconds this process spent compiling, one entry per kernel it compiled."""
+    with _COMPILE_LOCK:
+        return sorted(_COMPILED.values())
 
 
 def _task_threads(threads):
@@ -261,7 +276,8 @@ def run_block(task: dict) -> dict:
         :func:`fuzzybct.simulation.simulate`: ``seed``, ``on_funnel_exit`` ...),
         ``threads`` (None: this worker's share), ``keep`` ("per-path": only the
         variables with dimensions ``path`` [and ``agent``], i.e. the running
-        statistics and stop times; "all": the whole result).
+        statistics and stop times; "all": the whole result), ``raise`` (re-raise
+        an exception of the simulation when running in this process).
 
     Returns
     -------
@@ -294,6 +310,8 @@ def run_block(task: dict) -> dict:
         ds = simmod.simulate(sc, paths=int(task["paths"]), first_path=int(task["first_path"]),
                              threads=_task_threads(task.get("threads")), progress=False, **kw)
     except Exception as exc:  # noqa: BLE001 - a failing block is a result (an error)
+        if task.get("raise") and not _in_worker():
+            raise
         error = " ".join(f"{type(exc).__name__}: {exc}".split())[:1000]
         return {"dataset": None, "error": error, "compile_s": compile_s,
                 "elapsed_s": time.perf_counter() - t0, "worker": _where()}
@@ -529,8 +547,8 @@ def executor(workers: int = 1, scheduler: str | None = None, *,
 
 
 def simulate_paths(ex: Executor, runs: Iterable[dict], *, per_task: int | None,
-                   on_done: Callable[[int, xr.Dataset], None] | None = None
-                   ) -> list[xr.Dataset]:
+                   on_done: Callable[[int, xr.Dataset], None] | None = None,
+                   threads: int | None = None) -> list[xr.Dataset]:
     """Simulate several Monte Carlo runs, each split into blocks of paths, on `ex`.
 
     Parameters
@@ -544,6 +562,8 @@ def simulate_paths(ex: Executor, runs: Iterable[dict], *, per_task: int | None,
         Paths per task (None: one task per run).
     on_done : callable, optional
         Called with ``(run index, result)`` as each run completes.
+    threads : int, optional
+        Numba threads of every task (default: the executor's choice).
 
     Returns
     -------
@@ -567,8 +587,11 @@ def simulate_paths(ex: Executor, runs: Iterable[dict], *, per_task: int | None,
         scen = tomllib.loads(sc.to_toml())
         kw = dict(run.get("simulate", {}))
         for first, n in blocks(run["paths"], per_task):
-            tasks.append({"scenario": scen, "source": sc.source, "first_path": first,
-                          "paths": n, "simulate": kw, "keep": "all"})
+            task = {"scenario": scen, "source": sc.source, "first_path": first,
+                    "paths": n, "simulate": kw, "keep": "all", "raise": True}
+            if threads is not None:
+                task["threads"] = int(threads)
+            tasks.append(task)
             owner.append(r)
     parts: dict[int, list] = {r: [] for r in range(len(runs))}
     left = {r: sum(1 for o in owner if o == r) for r in range(len(runs))}

@@ -27,6 +27,9 @@ app.add_typer(study_app, name="study")
 console = Console()
 err_console = Console(stderr=True)
 _STATE = {"debug": False}
+_SCHEDULER_HELP = ("Address of a running Dask scheduler (tcp://host:8786) to run on "
+                   "instead of a local cluster; default $FUZZYBCT_SCHEDULER.")
+_PPT_HELP = "Paths of one task (a block of a point); the results do not depend on it."
 
 
 @app.callback()
@@ -228,6 +231,12 @@ def reproduce(
     topologies: bool = typer.Option(False, help="Also run the topology studies (slow); "
                                                 "otherwise include the saved tables."),
     overwrite: bool = typer.Option(False, help="Replace an earlier reproduction in OUT."),
+    workers: int = typer.Option(1, help="Worker processes of a local Dask cluster "
+                                        "(1: run in this process)."),
+    scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
+                                            help=_SCHEDULER_HELP),
+    paths_per_task: Optional[int] = typer.Option(None, help=_PPT_HELP + " Default: all the "
+                                                 "paths of a run."),
 ):
     """Reproduce Section VI: runs, figures, netCDF results, report.md and report.html.
 
@@ -242,7 +251,8 @@ def reproduce(
 
     try:
         _reproduce(out, paths=paths, topologies=topologies, overwrite=overwrite, log=log,
-                   progress=None)
+                   progress=None, workers=workers, scheduler=scheduler,
+                   paths_per_task=paths_per_task)
     except ScenarioError as err:
         _fail(err)
 
@@ -261,6 +271,12 @@ def study_noise(
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("noise"), help="Output folder."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
+    workers: int = typer.Option(1, help="Worker processes of a local Dask cluster "
+                                        "(1: run in this process)."),
+    scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
+                                            help=_SCHEDULER_HELP),
+    paths_per_task: Optional[int] = typer.Option(None, help=_PPT_HELP + " Default: all the "
+                                                 "paths of a scale."),
 ):
     """Funnel-exit and divergence probability and E max|z| against the noise scale."""
     from fuzzybct.studies.noise import (noise_markdown, noise_rows, noise_study, parse_scales,
@@ -278,7 +294,8 @@ def study_noise(
             console.print(line, markup=False, highlight=False)
 
         results = noise_study(scenario, grid, paths=paths, dt=dt, horizon=horizon, seed=seed,
-                              method=method, threads=threads, log=log)
+                              method=method, threads=threads, log=log, workers=workers,
+                              scheduler=scheduler, paths_per_task=paths_per_task)
         files = write_noise(results, out, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)
@@ -299,7 +316,10 @@ def study_topologies(
                                                        "numerical, 2 vehicles)."),
     retry_horizon: Optional[float] = typer.Option(None, help="Horizon of the retries [s] "
                                                              "(default: the horizon)."),
-    workers: int = typer.Option(2, help="Worker processes (one kernel thread each)."),
+    workers: int = typer.Option(2, help="Worker processes of a local Dask cluster (one "
+                                        "kernel thread each; 1: run in this process)."),
+    scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
+                                            help=_SCHEDULER_HELP),
     limit: Optional[int] = typer.Option(None, help="Simulate only the first N graphs."),
     out: Path = typer.Option(Path("."), help="Output folder (topologies_<example>.md, .csv)."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
@@ -320,7 +340,7 @@ def study_topologies(
 
         results, meta = topology_study(example, dt=dt, horizon=horizon,
                                        retry_horizon=retry_horizon, workers=workers,
-                                       limit=limit, log=log)
+                                       limit=limit, log=log, scheduler=scheduler)
         files = write_topologies(results, meta, out, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)
@@ -335,19 +355,31 @@ def study_topologies(
 def sweep(
     sweep_file: str = typer.Argument(..., help="Sweep file (TOML) or built-in sweep name."),
     out: Path = typer.Option(Path("sweep.nc"), help="netCDF output file."),
-    workers: int = typer.Option(2, help="Worker processes (1: run in this process)."),
+    workers: int = typer.Option(2, help="Worker processes of the local Dask cluster "
+                                        "(1: run in this process)."),
+    scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
+                                            help=_SCHEDULER_HELP),
+    paths_per_task: int = typer.Option(16, help=_PPT_HELP),
     overwrite: bool = typer.Option(False, help="Replace an existing output file."),
 ):
     """Run a parameter sweep; write one netCDF file of Monte Carlo summaries.
 
-    Finished points are kept in OUT-stem.points/ as they finish, so that a rerun
-    after a crash or Ctrl-C resumes. Exit status 1 if some point failed (the file
-    is written, with the errors), 130 when interrupted.
+    Each point's paths run as tasks of --paths-per-task paths (on a local Dask
+    cluster of --workers processes, or on --scheduler); every finished block and
+    point is kept in OUT-stem.points/ as it finishes, so that a rerun after a crash
+    or Ctrl-C computes only what is missing. Exit status 1 if some point failed (the
+    file is written, with the errors), 130 when interrupted.
     """
     from fuzzybct.sweep import points_folder, run_sweep
 
+    def log(line):
+        err_console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    stats: dict = {}
     try:
-        ds = run_sweep(sweep_file, out, workers=workers, overwrite=overwrite)
+        ds = run_sweep(sweep_file, out, workers=workers, overwrite=overwrite,
+                       scheduler=scheduler, paths_per_task=paths_per_task, log=log,
+                       stats=stats)
     except ScenarioError as err:
         _fail(err)
     except KeyboardInterrupt:
@@ -359,12 +391,38 @@ def sweep(
     console.print(f"wrote {out}: {n} point(s), {failed} failed "
                   f"(per-point files in {points_folder(out)})", markup=False, highlight=False,
                   soft_wrap=True)
+    if stats.get("blocks"):
+        console.print(f"blocks: {stats['computed']} computed, {stats['reused']} reused "
+                      f"of {stats['blocks']}; wall {stats['wall_s']:.1f} s", markup=False,
+                      highlight=False)
     if failed:
         for idx in zip(*np.nonzero(ds["status"].values == "failed")):
             where = ", ".join(f"{k} = {ds[k].values[i]}" for k, i in zip(ds["status"].dims, idx))
             console.print(f"failed: {where}: {ds['error'].values[idx]}", markup=False,
                           highlight=False, soft_wrap=True)
         raise typer.Exit(1)
+
+
+@app.command("sweep-summary")
+def sweep_summary(
+    result: Path = typer.Argument(..., help="Sweep result (.nc) written by `fuzzybct sweep`."),
+    out: Optional[Path] = typer.Option(None, help="Also write the table (sweep_summary.md, "
+                                                  ".csv) and figures (PNG, PDF) here."),
+    overwrite: bool = typer.Option(False, help="Replace existing output files."),
+):
+    """Table (and figures) of each statistic of a sweep against each swept parameter."""
+    from fuzzybct.io import load_result
+    from fuzzybct.sweep import summary_table, write_summary
+
+    try:
+        ds = load_result(result)
+        text = summary_table(ds)
+        files = write_summary(ds, out, overwrite=overwrite) if out is not None else []
+    except ScenarioError as err:
+        _fail(err)
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+    for f in files:
+        console.print(f"wrote {f}", markup=False, highlight=False)
 
 
 @app.command()

@@ -285,7 +285,8 @@ def _check_out(out: Path, overwrite: bool) -> None:
 
 def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool = False,
               overwrite: bool = False, log: Callable[[str], None] | None = None,
-              progress: bool | None = None) -> dict[str, Path]:
+              progress: bool | None = None, workers: int = 1, scheduler: str | None = None,
+              paths_per_task: int | None = None) -> dict[str, Path]:
     """Run the plan, save every result and figure, and write the report.
 
     Parameters
@@ -305,7 +306,15 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     log : callable, optional
         Called with each progress line (default: nothing is printed).
     progress : bool, optional
-        Progress bars of the simulations.
+        Kept for compatibility: the runs are tasks of the execution layer
+        (:mod:`fuzzybct._cluster`) and report as they complete through `log`.
+    workers : int
+        Worker processes of a local Dask cluster (1: run in this process).
+    scheduler : str, optional
+        Address of a Dask scheduler to run on (default ``$FUZZYBCT_SCHEDULER``).
+    paths_per_task : int, optional
+        Paths of one task (default: all the paths of a run in one task); the
+        results do not depend on it.
 
     Returns
     -------
@@ -317,12 +326,15 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     ScenarioError
         For a bad output folder or plan.
     """
+    from fuzzybct._cluster import Executor, blocks, simulate_paths
+    from fuzzybct.config import load_scenario
     from fuzzybct.io import save_dataset
     from fuzzybct.plotting import plot_all
-    from fuzzybct.simulation import simulate
 
     say = log or (lambda line: None)
     plan = plan or default_plan(paths)
+    blocks(1, paths_per_task)               # checks --paths-per-task
+    ex = Executor(workers, scheduler, log=say)   # checks --workers (starts nothing yet)
     out = Path(out)
     _check_out(out, overwrite)
     (out / "results").mkdir(parents=True, exist_ok=True)
@@ -334,36 +346,48 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
         noise = "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
         say(f"[{k + 1}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise {noise}, "
             f"dt {r.dt:g} s, {r.horizon:g} s, {r.paths} path(s)")
-        ds = simulate(r.scenario, paths=r.paths, seed=r.seed, dt=r.dt, horizon=r.horizon,
-                      noise_scale=r.noise_scale, method=r.method, record_every=r.record_every,
-                      ftpf=r.ftpf, progress=progress)
+    runs = [{"scenario": load_scenario(r.scenario), "paths": r.paths,
+             "simulate": {"seed": r.seed, "dt": r.dt, "horizon": r.horizon,
+                          "noise_scale": r.noise_scale, "method": r.method,
+                          "record_every": r.record_every, "ftpf": r.ftpf}}
+            for r in plan.runs]
+
+    def finished(k: int, ds: xr.Dataset) -> None:
+        r = plan.runs[k]
         ds.attrs.update({"reproduce_run": r.id, "reproduce_role": r.role,
                          "reproduce_example": r.example, "reproduce_ftpf": r.ftpf,
                          "reproduce_note": r.note, "reproduce_order": k})
         save_dataset(ds, out / "results" / f"{r.id}.nc", overwrite=overwrite)
         fe = an.funnel_exit_probability(ds)
-        say(f"    simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
+        say(f"    {r.id} simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
             f"{fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}")
         if r.figures:
             t1 = time.perf_counter()
             plot_all(ds, out / "figures" / r.id)
             say(f"    figures in {time.perf_counter() - t1:.1f} s")
-    if plan.noise is not None:
-        from fuzzybct.studies.noise import noise_study, write_noise
 
-        n = plan.noise
-        say(f"[{len(plan.runs) + 1}/{n_steps}] noise study of {n.scenario}")
-        res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt, horizon=n.horizon,
-                          seed=n.seed, record_every=n.record_every, progress=progress,
-                          log=lambda line: say("    " + line))
-        write_noise(res, out / "noise", overwrite=overwrite)
-    if topologies:
-        from fuzzybct.studies.topologies import topology_study, write_topologies
+    with ex:
+        simulate_paths(ex, runs, per_task=paths_per_task, on_done=finished)
+        if plan.noise is not None:
+            from fuzzybct.studies.noise import noise_study, write_noise
 
-        for j, ex in enumerate(EXAMPLES):
-            say(f"[{len(plan.runs) + 2 + j}/{n_steps}] topology study of {ex}")
-            res, meta = topology_study(ex, workers=2, log=lambda line: say("    " + line))
-            write_topologies(res, meta, out, overwrite=overwrite)
+            n = plan.noise
+            say(f"[{len(plan.runs) + 1}/{n_steps}] noise study of {n.scenario}")
+            res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt,
+                              horizon=n.horizon, seed=n.seed, record_every=n.record_every,
+                              log=lambda line: say("    " + line), executor=ex,
+                              paths_per_task=paths_per_task)
+            write_noise(res, out / "noise", overwrite=overwrite)
+        if topologies:
+            from fuzzybct.studies.topologies import topology_study, write_topologies
+
+            for j, ex_name in enumerate(EXAMPLES):
+                say(f"[{len(plan.runs) + 2 + j}/{n_steps}] topology study of {ex_name}")
+                res, meta = topology_study(ex_name, log=lambda line: say("    " + line),
+                                           workers=max(1, ex.workers), executor=ex)
+                write_topologies(res, meta, out, overwrite=overwrite)
+        if ex.compile_summary():
+            say(ex.compile_summary())
     files = build_report(out)
     say(f"total wall time {time.perf_counter() - t0:.0f} s")
     for f in files.values():

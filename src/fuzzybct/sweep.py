@@ -73,7 +73,8 @@ from fuzzybct.config import ScenarioCfg, builtin_scenarios, parse_scenario
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep", "parse_sweep", "run_sweep", "summarize",
-           "points_folder", "builtin_sweeps"]
+           "points_folder", "builtin_sweeps", "summary_rows", "summary_table", "summary_figure",
+           "write_summary"]
 
 Num = Union[int, float]
 
@@ -906,6 +907,10 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
         info["wall_s"] = _time.perf_counter() - t_start
         if stats is not None:
             stats.update(info)
+    try:
+        (folder / "blocks").rmdir()   # only if empty: every point finished
+    except OSError:
+        pass
     ds = _gather(sw, folder)
     save_dataset(ds, out, overwrite=overwrite)
     info["wall_s"] = _time.perf_counter() - t_start
@@ -1020,3 +1025,206 @@ def _gather(sw: Sweep, folder: Path) -> xr.Dataset:
     })
     return ds
 
+
+
+# ---------------------------------------------------------------------------
+# Summary of a sweep result: table and figures
+# ---------------------------------------------------------------------------
+
+_STATS = (
+    ("zmax", "E max_{t>=T_s} abs(z_i1) (worst agent)", "max_abs_z_after_settling"),
+    ("p_exit", "P(left the funnel)", "funnel_exit_probability"),
+    ("p_div", "P(diverged)", "divergence_probability"),
+)
+
+
+def _grid_keys(ds: xr.Dataset) -> list[str]:
+    if "grid_keys" not in ds.attrs or "status" not in ds:
+        raise ScenarioError("not a sweep result (no grid_keys attribute or status variable)",
+                            field="RESULT", value=str(ds.attrs.get("title", "")))
+    return list(json.loads(ds.attrs["grid_keys"]))
+
+
+def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
+    """One row per grid point: its values, then each statistic with its 95 % interval.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`run_sweep`.
+
+    Returns
+    -------
+    header : list of str
+    rows : list of list of str
+        ``E max |z|`` is the largest over agents of the per-agent mean (with that
+        agent's Student-t interval); the probabilities carry Wilson intervals.
+
+    Raises
+    ------
+    ScenarioError
+        If `ds` is not a sweep result.
+    """
+    keys = _grid_keys(ds)
+    header = keys + ["status", "paths", _STATS[0][1] + " [95 % CI]",
+                     "P(left the funnel) [95 % CI]", "P(diverged) [95 % CI]", "max abs(u)"]
+    rows = []
+    for index in np.ndindex(*(ds.sizes[k] for k in keys)):
+        sel = {k: i for k, i in zip(keys, index)}
+        pt = ds.isel(sel)
+        row = [_cell(pt[k].values) for k in keys]
+        row += [str(pt.status.values), str(ds.attrs.get("paths", ""))]
+        z = pt.max_abs_z_after_settling_mean.values
+        if np.isfinite(z).any():
+            a = int(np.nanargmax(z))
+            lo = pt.max_abs_z_after_settling_ci95_low.values[a]
+            hi = pt.max_abs_z_after_settling_ci95_high.values[a]
+            row.append(f"{z[a]:.4g} [{lo:.4g}, {hi:.4g}] (agent {a + 1})")
+        else:
+            row.append("n/a")
+        for name in ("funnel_exit_probability", "divergence_probability"):
+            v = float(pt[name].values)
+            row.append("n/a" if not math.isfinite(v) else
+                       f"{v:.3g} [{float(pt[name + '_ci95_low']):.3g}, "
+                       f"{float(pt[name + '_ci95_high']):.3g}]")
+        u = pt.max_abs_u.values
+        row.append(f"{np.nanmax(u):.4g}" if np.isfinite(u).any() else "n/a")
+        rows.append(row)
+    return header, rows
+
+
+def _cell(v) -> str:
+    v = v.item() if hasattr(v, "item") else v
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def summary_table(ds: xr.Dataset) -> str:
+    """:func:`summary_rows` as a markdown table with a caption.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`run_sweep`.
+
+    Returns
+    -------
+    str
+    """
+    header, rows = summary_rows(ds)
+    cap = (f"Sweep of `{ds.attrs.get('scenario', '')}`"
+           + (f" ({ds.attrs['description']})" if ds.attrs.get("description") else "")
+           + f": {ds.attrs.get('points', len(rows))} point(s), {ds.attrs.get('paths', '?')} "
+           f"path(s) each, seed {ds.attrs.get('seed', '?')}; intervals 95 % (Student t for "
+           "the mean, Wilson for the probabilities).")
+    lines = [cap, "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def summary_figure(ds: xr.Dataset, key: str):
+    """Each statistic against the grid key `key`, one line per value of the other keys.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`run_sweep`.
+    key : str
+        One of its grid keys.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three panels: E max |z_i1| after T_s (worst agent, Student-t 95 %),
+        P(left the funnel) and P(diverged) (Wilson 95 %).
+    """
+    from matplotlib.figure import Figure
+
+    keys = _grid_keys(ds)
+    others = [k for k in keys if k != key]
+    x = ds[key].values
+    numeric = x.dtype.kind in "if"
+    xs = x.astype(float) if numeric else np.arange(len(x), dtype=float)
+    fig = Figure(figsize=(7.16, 2.6), layout="constrained")
+    axes = fig.subplots(1, 3)
+    combos = list(np.ndindex(*(ds.sizes[k] for k in others))) or [()]
+    for combo in combos:
+        sub = ds.isel({k: i for k, i in zip(others, combo)})
+        label = ", ".join(f"{k} = {_cell(sub[k].values)}" for k in others) or None
+        zm = sub.max_abs_z_after_settling_mean.values      # (key, agent)
+        with np.errstate(invalid="ignore"):
+            a = np.array([int(np.nanargmax(r)) if np.isfinite(r).any() else 0 for r in zm])
+        rows = np.arange(len(a))
+        z = zm[rows, a]
+        lo = sub.max_abs_z_after_settling_ci95_low.values[rows, a]
+        hi = sub.max_abs_z_after_settling_ci95_high.values[rows, a]
+        panels = [(z, lo, hi)]
+        for name in ("funnel_exit_probability", "divergence_probability"):
+            panels.append((sub[name].values, sub[name + "_ci95_low"].values,
+                           sub[name + "_ci95_high"].values))
+        for ax, (m, l, h) in zip(axes, panels):
+            with np.errstate(invalid="ignore"):   # rounding can make m - l = -1e-19
+                err = np.vstack([np.where(np.isfinite(l) & np.isfinite(m), m - l, 0.0),
+                                 np.where(np.isfinite(h) & np.isfinite(m), h - m, 0.0)])
+            err = np.maximum(err, 0.0)
+            ax.errorbar(xs, m, yerr=err, marker="o", capsize=3, label=label)
+    for ax, (_, title, _) in zip(axes, _STATS):
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel(key, fontsize=8)
+        if not numeric:
+            ax.set_xticks(xs, [str(v) for v in x], fontsize=6)
+    axes[1].set_ylim(-0.05, 1.05)
+    axes[2].set_ylim(-0.05, 1.05)
+    if len(combos) > 1:
+        axes[0].legend(fontsize=6)
+    fig.suptitle(f"sweep of {ds.attrs.get('scenario', '')}: {ds.attrs.get('paths', '?')} "
+                 "path(s) per point, 95 % intervals", fontsize=8)
+    return fig
+
+
+def write_summary(ds: xr.Dataset, out, *, overwrite: bool = False) -> list[Path]:
+    """Write ``sweep_summary.md``, ``.csv`` and one figure per grid key into `out`.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`run_sweep`.
+    out : path
+        Folder (created if missing).
+    overwrite : bool
+        Replace existing files.
+
+    Returns
+    -------
+    list of Path
+
+    Raises
+    ------
+    ScenarioError
+        If a file exists (and not `overwrite`) or cannot be written.
+    """
+    import csv
+
+    from fuzzybct.io import check_output_path
+    from fuzzybct.plotting import save_figure
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
+                            value=str(out)) from None
+    md = check_output_path(out / "sweep_summary.md", overwrite=overwrite)
+    md.write_text(summary_table(ds), encoding="utf-8")
+    cp = check_output_path(out / "sweep_summary.csv", overwrite=overwrite)
+    header, rows = summary_rows(ds)
+    with open(cp, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+    files = [md, cp]
+    for key in _grid_keys(ds):
+        stem = "sweep_" + "".join(c if c.isalnum() else "_" for c in key)
+        for suffix in (".png", ".pdf"):
+            check_output_path(out / f"{stem}{suffix}", overwrite=overwrite)
+        files += list(save_figure(summary_figure(ds, key), out, stem))
+    return files

@@ -167,8 +167,16 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
                 dt: float | None = None, horizon: float | None = None, seed: int = 0,
                 method: str | None = None, record_every: float | None = None,
                 threads: int | None = None, progress: bool | None = None,
-                log: Callable[[str], None] | None = None) -> list[xr.Dataset]:
+                log: Callable[[str], None] | None = None, workers: int = 1,
+                scheduler: str | None = None, paths_per_task: int | None = None,
+                executor=None) -> list[xr.Dataset]:
     """Simulate a scenario at several noise scales (same seed, same Brownian paths).
+
+    The scales and blocks of ``paths_per_task`` paths run as tasks of the execution
+    layer (:mod:`fuzzybct._cluster`): in this process, on a local Dask cluster of
+    `workers` processes or on the scheduler `scheduler`; the merged result of each
+    scale is bit-identical to one :func:`fuzzybct.simulation.simulate` call of all
+    its paths (but for the wall time).
 
     Parameters
     ----------
@@ -186,11 +194,21 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     record_every : float, optional
         Sampling interval (default ``max(dt, 0.01)``).
     threads : int, optional
-        Kernel threads.
+        Kernel threads of each task (default: all in this process, the worker's
+        share on a cluster).
     progress : bool, optional
-        Progress bar of each simulation.
+        Kept for compatibility: the simulations run as tasks without a progress
+        bar; `log` reports each scale as it completes.
     log : callable, optional
-        Called with one line per scale (progress messages).
+        Called with one line per scale (progress messages) and about the cluster.
+    workers : int
+        Worker processes of a local Dask cluster (1: this process).
+    scheduler : str, optional
+        Address of a Dask scheduler (default ``$FUZZYBCT_SCHEDULER``).
+    paths_per_task : int, optional
+        Paths of one task (default: all the paths of a scale in one task).
+    executor : fuzzybct._cluster.Executor, optional
+        An open executor to use instead (`workers`, `scheduler` ignored).
 
     Returns
     -------
@@ -202,8 +220,8 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     ScenarioError
         For bad options.
     """
+    from fuzzybct._cluster import Executor, blocks, simulate_paths
     from fuzzybct.config import Scenario, load_scenario
-    from fuzzybct.simulation import simulate
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if not scales:
@@ -214,17 +232,31 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     dt_used = float(dt if dt is not None else sc.dt)
     if record_every is None:
         record_every = max(dt_used, 0.01)
-    out = []
-    for k, s in enumerate(scales):
-        ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=horizon, noise_scale=float(s),
-                      method=method, record_every=record_every, threads=threads,
-                      progress=progress)
-        out.append(ds)
-        if log is not None:
-            r = noise_row(ds)
-            log(f"[{k + 1}/{len(scales)}] noise scale {fmt(s)}: left the funnel "
-                f"{r.exited}/{r.paths}, diverged {r.diverged}/{r.paths} "
-                f"(dt = {fmt(r.dt)}, wall {ds.attrs['wall_time_s']:.1f} s)")
+    if isinstance(paths, bool) or int(paths) != paths or paths < 1:
+        raise ScenarioError("must be an integer >= 1", field="--paths", value=paths)
+    blocks(paths, paths_per_task)   # checks --paths-per-task before anything starts
+    say = log or (lambda line: None)
+    runs = [{"scenario": sc, "paths": paths,
+             "simulate": {"seed": seed, "dt": dt, "horizon": horizon,
+                          "noise_scale": float(s), "method": method,
+                          "record_every": record_every}} for s in scales]
+    count = [0]
+
+    def done(k, ds):
+        count[0] += 1
+        r = noise_row(ds)
+        say(f"[{count[0]}/{len(scales)}] noise scale {fmt(scales[k])}: left the funnel "
+            f"{r.exited}/{r.paths}, diverged {r.diverged}/{r.paths} "
+            f"(dt = {fmt(r.dt)}, wall {ds.attrs['wall_time_s']:.1f} s)")
+
+    if executor is not None:
+        return simulate_paths(executor, runs, per_task=paths_per_task, on_done=done,
+                              threads=threads)
+    with Executor(workers, scheduler, log=say) as ex:
+        out = simulate_paths(ex, runs, per_task=paths_per_task, on_done=done,
+                             threads=threads)
+        if ex.compile_summary():
+            say(ex.compile_summary())
     return out
 
 

@@ -407,24 +407,27 @@ def _builtin_graphs(example: str) -> dict:
 _WORKER: dict = {}
 
 
-def _worker_init(base_name: str) -> None:     # pragma: no cover - runs in a subprocess
+def _candidate_task(task: dict) -> dict:
+    """Simulate one candidate (a task of the execution layer; the base scenario is
+    loaded and the kernel compiled once per process)."""
+    from fuzzybct._cluster import _in_worker, _where, warm_up
     from fuzzybct.config import load_scenario
-    from fuzzybct.simulation import simulate
 
-    sc = load_scenario(base_name)
-    _WORKER["base"] = sc
-    simulate(sc, paths=1, horizon=sc.dt * 2, noise_scale=0.0, threads=1, progress=False)
-
-
-def _worker_run(cand: Candidate, kw: dict) -> TopologyResult:     # pragma: no cover
-    return simulate_candidate(_WORKER["base"], cand, **kw)
+    name = task["base"]
+    if name not in _WORKER:
+        _WORKER[name] = load_scenario(name)
+    base = _WORKER[name]
+    compile_s = warm_up(base) if _in_worker() else 0.0
+    res = simulate_candidate(base, task["candidate"], **task["kw"])
+    return {"result": res, "compile_s": compile_s, "worker": _where()}
 
 
 def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = None,
                    retry_horizon: float | None = None, stiff_time: float = 0.05,
                    record_every: float = 0.05, workers: int = 1,
                    limit: int | None = None,
-                   log: Callable[[str], None] | None = None) -> tuple[list[TopologyResult], dict]:
+                   log: Callable[[str], None] | None = None, scheduler: str | None = None,
+                   executor=None) -> tuple[list[TopologyResult], dict]:
     """Enumerate the text-consistent topologies of an example and simulate each.
 
     Parameters
@@ -442,12 +445,17 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
     record_every : float
         Sampling interval (the statistics are running ones).
     workers : int
-        Processes (each simulates with one kernel thread); 1 runs in this
-        process.
+        Worker processes of a local Dask cluster (each simulates with one kernel
+        thread); 1 runs in this process.
     limit : int, optional
         Simulate only the first `limit` candidates (tests).
     log : callable, optional
-        Called with one progress line per candidate.
+        Called with one progress line per candidate (and lines about the cluster).
+    scheduler : str, optional
+        Address of a Dask scheduler to run the candidates on (default
+        ``$FUZZYBCT_SCHEDULER``).
+    executor : fuzzybct._cluster.Executor, optional
+        An open executor to use instead (`workers`, `scheduler` ignored).
 
     Returns
     -------
@@ -468,8 +476,9 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
                             value=example)
     if not (dt > 0 and math.isfinite(dt)):
         raise ScenarioError("must be a positive number", field="--dt", value=dt)
-    if int(workers) != workers or workers < 1:
-        raise ScenarioError("must be an integer >= 1", field="--workers", value=workers)
+    from fuzzybct._cluster import Executor
+
+    own = Executor(workers, scheduler, log=log) if executor is None else None  # checks
     cfg = EXAMPLES[example]
     horizon = float(cfg["horizon"] if horizon is None else horizon)
     if not (horizon > 0 and math.isfinite(horizon)):
@@ -496,21 +505,22 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
                 + (f" at {res.stop_time:.3g} s" if math.isfinite(res.stop_time) else "")
                 + (f" ({res.builtin})" if res.builtin else ""))
 
-    if workers == 1:
-        from fuzzybct.config import load_scenario
+    tasks = [{"base": cfg["base"], "candidate": c, "kw": kw, "threads": 1} for c in todo]
 
-        base = load_scenario(cfg["base"])
-        for c in todo:
-            done(simulate_candidate(base, c, **kw))
+    def run_all(ex):
+        for _, res in ex.map(_candidate_task, tasks):
+            if isinstance(res, BaseException):
+                raise RuntimeError(f"a candidate failed: {res!r}") from res
+            ex.note(res)
+            done(res["result"])
+
+    if executor is not None:
+        run_all(executor)
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(cfg["base"],)) as pool:
-            futs = [pool.submit(_worker_run, c, kw) for c in todo]
-            for f in as_completed(futs):
-                done(f.result())
+        with own as ex:
+            run_all(ex)
+            if log is not None and ex.compile_summary():
+                log(ex.compile_summary())
     ordered = [results[c.index] for c in todo]
     counts: dict[str, int] = {}
     for r in ordered:
