@@ -47,8 +47,15 @@ def _fmt_set(idx) -> str:
 
 
 @app.command()
-def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file.")):
-    """Load and validate a scenario; print the graph facts and Assumptions 1-3."""
+def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
+          diagnose: bool = typer.Option(True, "--diagnose/--no-diagnose",
+                                        help="Stiffness and feasibility diagnosis "
+                                             "(compiles the kernel)."),
+          after_settling: bool = typer.Option(True, "--after-settling/--at-start-only",
+                                              help="Also diagnose after a short noise-free "
+                                                   "run past T_s.")):
+    """Load and validate a scenario; print the graph facts, Assumptions 1-3 and a
+    stiffness diagnosis with recommendations."""
     from fuzzybct.config import initial_consensus_error, load_scenario
 
     try:
@@ -86,6 +93,43 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
                   f"({len(sc.faults)} fault windows)")
     console.print("Assumption 3 (signs of l_ih known): holds "
                   f"(M = {n_act[0] if len(set(n_act)) == 1 else n_act})")
+    if diagnose:
+        from fuzzybct.diagnosis import diagnose as _diagnose
+
+        try:
+            d = _diagnose(sc, after_settling=after_settling)
+        except ScenarioError as err:
+            _fail(err)
+        _print_diagnosis(d)
+
+
+def _mode(lam) -> str:
+    if lam is None or not np.isfinite(lam.real):
+        return "-"
+    return f"{lam.real:.3g}{lam.imag:+.2g}j" if lam.imag else f"{lam.real:.3g}"
+
+
+def _print_diagnosis(d) -> None:
+    """The table and the recommendations of :func:`fuzzybct.diagnosis.diagnose`."""
+    console.print("[bold]stiffness diagnosis[/bold] (drift Jacobian without the sgn terms; "
+                  "EM limit = largest stable explicit step)")
+    t = Table(show_header=True, header_style="bold")
+    for col in ("agent", "q_i", "|u(0)|", "|z(0)|/sigma(0)", "xi(sigma_inf)",
+                "fastest mode t=0 [1/s]", "EM limit t=0 [s]", "fastest mode late [1/s]",
+                "EM limit late [s]"):
+        t.add_column(col, justify="right")
+    for a in d.agents:
+        t.add_row(str(a.agent), f"{a.q:.3g}", f"{a.u0:.3g}", f"{a.z0_ratio:.3g}",
+                  f"{a.xi_inf:.3g}", _mode(a.fastest0), f"{a.limit0:.2g}",
+                  _mode(a.fastest_late),
+                  f"{a.limit_late:.2g}" if a.limit_late is not None else "-")
+    console.print(t)
+    if d.network_fastest0 is not None:
+        console.print(f"network at t = 0: fastest mode {_mode(d.network_fastest0)} 1/s, "
+                      f"EM limit {d.network_limit0:.2g} s")
+    console.print(f"late Jacobian: {d.late_note}")
+    for r in d.recommendations:
+        console.print(f"  - {r}", markup=False, highlight=False)
 
 
 @app.command()

@@ -1,0 +1,414 @@
+"""Stiffness and feasibility diagnosis of a scenario, before anything long is run.
+
+The closed loop of eqs. (11)-(34) stiffens without bound as ``|z_i1| -> sigma``
+(``xi -> infinity``) and its gains grow like ``q_i^4 xi^4``: whether a run keeps the
+funnel often depends on the integrator as much as on the design.  This module
+measures, per follower and for the whole network,
+
+* ``|u_i(0)|``, ``|z_i1(0)| / sigma(0)``, ``q_i`` and ``xi`` at ``sigma_inf``;
+* the fastest mode of the drift's Jacobian (eigenvalue of largest modulus) at
+  ``t = 0`` and, optionally, after a short noise-free run past ``T_s``;
+* the step below which explicit Euler-Maruyama is linearly stable for those modes,
+  ``h < min_k -2 Re(lambda_k) / |lambda_k|^2``;
+
+and turns them into one-line recommendations, each with its reason.
+
+The Jacobian is the one of the drift with the set-valued ``-lambda sgn(eta)``
+terms of eqs. (17), (23) and (30) left out: their derivative is zero almost
+everywhere, and a difference quotient across ``eta = 0`` (which is exactly where
+every path starts) would report a spurious mode of size ``lambda / h``.  It is
+computed by central differences with a relative step of ``eps^(1/3)`` per
+state, the neighbours' states frozen for a follower's block.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fuzzybct.config import Scenario, initial_consensus_error, load_scenario, parse_scenario
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["AgentDiagnosis", "Diagnosis", "diagnose", "drift_jacobian", "em_growth_rate",
+           "explicit_stability_limit"]
+
+_FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differences
+
+
+def _block_offsets(sc: Scenario) -> np.ndarray:
+    lens = [3 * a.order + 2 for a in sc.agents]
+    return np.concatenate([[0], np.cumsum(lens)]).astype(int)
+
+
+def _without_sign_terms(sc: Scenario) -> Scenario:
+    """The scenario with ``lambda = 1e-300`` (the a.e. Jacobian of the sgn terms is 0)."""
+    raw = copy.deepcopy(sc.raw)
+    raw.setdefault("controller", {})["lambda"] = 1e-300  # schema needs > 0; lambda / h ~ 1e-295
+    return parse_scenario(raw, source=sc.source)
+
+
+def drift_jacobian(scenario: Scenario, state, t: float, *, agent: int | None = None,
+                   _smooth: Scenario | None = None) -> np.ndarray:
+    """Jacobian of the closed loop's drift by central differences.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario (the ``-lambda sgn(eta)`` terms are left out, see the module notes).
+    state : ndarray, shape (n_state,)
+        A path's state vector (blocks as in :func:`fuzzybct.controller.block_layout`).
+    t : float
+        Time [s].
+    agent : int, optional
+        0-based follower index: return the Jacobian of that follower's block with
+        respect to its own block (neighbours frozen).  Default: the whole network.
+
+    Returns
+    -------
+    ndarray, shape (m, m)
+        ``m = 3 n_i + 2`` for one follower, ``n_state`` for the network.
+
+    Raises
+    ------
+    ScenarioError
+        When a perturbed state leaves the funnel in both directions (the Jacobian
+        is not defined there).
+    """
+    from fuzzybct.simulation import closed_loop_rhs
+
+    sc = _smooth if _smooth is not None else _without_sign_terms(scenario)
+    s = np.array(state, dtype=float)
+    boff = _block_offsets(sc)
+    lo, hi = (0, s.size) if agent is None else (boff[agent], boff[agent + 1])
+    m = hi - lo
+    J = np.empty((m, m))
+    for c in range(m):
+        old = s[lo + c]
+        h = _FD_REL * max(1.0, abs(old))
+        s[lo + c] = old + h
+        fp = closed_loop_rhs(sc, s, t)
+        s[lo + c] = old - h
+        fm = closed_loop_rhs(sc, s, t)
+        s[lo + c] = old
+        if fp["status"] == 1 or fm["status"] == 1:
+            raise ScenarioError("the drift is not defined on both sides of this state "
+                                "(a perturbation leaves the funnel)", field="state",
+                                value=f"component {lo + c}")
+        J[:, c] = (fp["drift"][lo:hi] - fm["drift"][lo:hi]) / (2.0 * h)
+    return J
+
+
+def explicit_stability_limit(eigenvalues) -> float:
+    """Largest step for which explicit Euler is stable on the given modes.
+
+    Parameters
+    ----------
+    eigenvalues : array_like of complex
+        Eigenvalues ``lambda_k`` of the drift's Jacobian [1/s].
+
+    Returns
+    -------
+    float
+        ``min_k -2 Re(lambda_k) / |lambda_k|^2`` over the modes with
+        ``Re(lambda_k) < 0`` [s] (``|1 + h lambda_k| < 1`` for every such mode);
+        ``inf`` when there is none.  Modes with ``Re(lambda_k) >= 0`` grow for every
+        step and are reported separately by :func:`diagnose`.
+    """
+    lam = np.asarray(eigenvalues, dtype=complex)
+    stable = lam[lam.real < 0]
+    if stable.size == 0:
+        return math.inf
+    return float(np.min(-2.0 * stable.real / np.abs(stable) ** 2))
+
+
+def em_growth_rate(eigenvalue, dt: float) -> float:
+    """Growth rate of explicit Euler on one mode: ``ln|1 + dt lambda| / dt``.
+
+    Parameters
+    ----------
+    eigenvalue : complex
+        ``lambda`` [1/s].
+    dt : float
+        Step [s].
+
+    Returns
+    -------
+    float
+        [1/s]; positive when explicit Euler amplifies the mode.
+    """
+    return float(math.log(abs(1.0 + dt * complex(eigenvalue))) / dt)
+
+
+@dataclass(frozen=True)
+class AgentDiagnosis:
+    """The diagnosis of one follower.
+
+    Attributes
+    ----------
+    agent : int
+        1-based follower number.
+    order : int
+        ``n_i``.
+    q : float
+        ``q_i`` of eq. (11).
+    u0 : float
+        ``max_h |u_ih(0)|`` (eq. (33)).
+    z0_ratio : float
+        ``|z_i1(0)| / sigma(0)``: 1 or more is outside the funnel.
+    xi_inf : float
+        ``xi`` of eq. (15) at ``z = 0``, ``sigma = sigma_inf``: ``pi / (2 sigma_inf)``.
+    fastest0 : complex
+        Eigenvalue of largest modulus of the block's Jacobian at ``t = 0`` [1/s].
+    limit0 : float
+        Explicit Euler-Maruyama stability limit of the block at ``t = 0`` [s].
+    growing0 : float
+        Largest real part among the block's modes at ``t = 0`` [1/s].
+    fastest_late, limit_late : complex, float or None
+        The same after the short run past ``T_s`` (None when not run).
+    manifold_gap : float
+        ``max_j |x_i,j+1(0) - alphastar_ij(0)|`` (0 on the virtual-control manifold).
+    """
+
+    agent: int
+    order: int
+    q: float
+    u0: float
+    z0_ratio: float
+    xi_inf: float
+    fastest0: complex
+    limit0: float
+    growing0: float
+    fastest_late: complex | None = None
+    limit_late: float | None = None
+    manifold_gap: float = 0.0
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """The diagnosis of a scenario (see :func:`diagnose`).
+
+    Attributes
+    ----------
+    scenario : str
+        Its name.
+    dt, method : float, str
+        The scenario's step [s] and scheme.
+    agents : tuple of AgentDiagnosis
+    network_fastest0 : complex or None
+        Fastest mode of the whole network's Jacobian at ``t = 0`` (None when the
+        network is too large for a dense Jacobian).
+    network_limit0 : float or None
+        Its explicit Euler-Maruyama limit [s].
+    late_time : float or None
+        Time of the late Jacobian [s] (None when the short run was not made).
+    late_note : str
+        Why the short run was skipped or how it ended.
+    recommendations : tuple of str
+        One line each: what to do and why.
+    """
+
+    scenario: str
+    dt: float
+    method: str
+    agents: tuple
+    network_fastest0: complex | None
+    network_limit0: float | None
+    late_time: float | None = None
+    late_note: str = ""
+    recommendations: tuple = field(default_factory=tuple)
+
+
+def _state_at(ds, sc: Scenario, k: int) -> np.ndarray:
+    """Rebuild path 0's state vector at record ``k`` of a result."""
+    from fuzzybct.controller import block_layout
+
+    boff = _block_offsets(sc)
+    s = np.empty(boff[-1])
+    for i, a in enumerate(sc.agents):
+        n = a.order
+        lay = block_layout(n)
+        blk = np.empty(3 * n + 2)
+        blk[lay["x"]] = ds["x"].values[0, k, i, :n]
+        blk[lay["alpha_star"]] = ds["alpha_star"].values[0, k, i, :n - 1]
+        blk[lay["eta"]] = ds["eta"].values[0, k, i, :n]
+        blk[lay["theta_hat"]] = ds["theta_hat"].values[0, k, i]
+        blk[lay["vartheta_hat"]] = ds["vartheta_hat"].values[0, k, i]
+        blk[lay["phi_hat"]] = ds["phi_hat"].values[0, k, i]
+        s[boff[i]:boff[i + 1]] = blk
+    return s
+
+
+def _fastest(eigs) -> complex:
+    eigs = np.asarray(eigs, dtype=complex)
+    return complex(eigs[np.argmax(np.abs(eigs))])
+
+
+def _round_down(h: float) -> float:
+    """``h`` rounded down to one significant digit (a step to print)."""
+    if not math.isfinite(h) or h <= 0:
+        return h
+    e = math.floor(math.log10(h))
+    return math.floor(h / 10 ** e) * 10 ** e
+
+
+def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_000,
+             max_dense: int = 400) -> Diagnosis:
+    """Diagnose stiffness and feasibility of a scenario.
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        A built-in name, a TOML file or a loaded scenario.
+    after_settling : bool
+        Also make a short noise-free run with explicit Euler-Maruyama to
+        ``min(T_s + 0.25, horizon)`` and take the Jacobian at its last sample
+        (skipped when that run would need more than `max_steps` steps at a stable
+        step, or leaves the funnel before; the reason is in ``late_note``).
+    max_steps : int
+        Step budget of that run.
+    max_dense : int
+        Largest ``n_state`` for which the whole network's Jacobian is formed.
+
+    Returns
+    -------
+    Diagnosis
+    """
+    from fuzzybct.integrators import METHODS
+    from fuzzybct.simulation import closed_loop_rhs, initial_state
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    smooth = _without_sign_terms(sc)
+    s0 = initial_state(sc)
+    boff = _block_offsets(sc)
+    rhs0 = closed_loop_rhs(sc, s0, 0.0)
+    z0 = np.abs(initial_consensus_error(sc))
+    sigma0 = float(sc.performance(0.0))
+    xi_inf = math.pi / (2.0 * float(sc.performance.sigma_inf))
+    q = np.asarray(sc.graph.q, dtype=float)
+    u0 = np.abs(np.asarray(rhs0["u"], dtype=float))
+    act = np.concatenate([[0], np.cumsum([a.n_actuators for a in sc.agents])]).astype(int)
+
+    blocks0 = []
+    for i in range(sc.n_agents):
+        if rhs0["status"] == 1:
+            blocks0.append(None)
+            continue
+        blocks0.append(np.linalg.eigvals(drift_jacobian(sc, s0, 0.0, agent=i,
+                                                        _smooth=smooth)))
+    net_fast = net_lim = None
+    if rhs0["status"] != 1 and boff[-1] <= max_dense:
+        eig = np.linalg.eigvals(drift_jacobian(sc, s0, 0.0, _smooth=smooth))
+        net_fast, net_lim = _fastest(eig), explicit_stability_limit(eig)
+
+    # ---- the short run past T_s (noise off, explicit EM at a stable step)
+    late_eigs = [None] * sc.n_agents
+    late_time = None
+    late_note = "not requested"
+    ts = sc.performance.settling_time
+    if after_settling and rhs0["status"] != 1:
+        lim = min([explicit_stability_limit(e) for e in blocks0 if e is not None]
+                  + ([net_lim] if net_lim is not None else []))
+        t_end = min((float(ts) if ts else 0.0) + 0.25, sc.horizon)
+        h = min(sc.dt, 0.5 * lim)
+        n = int(math.ceil(t_end / h))
+        if n > max_steps:
+            late_note = (f"skipped: explicit EM would need {n:.3g} steps at the stable step "
+                         f"{h:.2g} s (budget {max_steps:.3g})")
+        else:
+            from fuzzybct.simulation import simulate
+
+            h = t_end / n
+            rec = max(1, n // 50)
+            ds = simulate(sc, paths=1, dt=h, horizon=n * h, noise_scale=0.0,
+                          method="euler-maruyama", record_every=rec * h, progress=False)
+            ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
+            k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
+            late_time = float(ds["time"].values[k])
+            stop = [f"left the funnel at {float(ds.funnel_exit_time[0]):.4g} s"
+                    if np.isfinite(ds.funnel_exit_time[0]) else "",
+                    f"diverged at {float(ds.diverged_time[0]):.4g} s"
+                    if np.isfinite(ds.diverged_time[0]) else ""]
+            stop = " and ".join(x for x in stop if x)
+            late_note = (f"noise-free explicit EM at dt = {h:.3g} s to t = {late_time:.4g} s"
+                         + (f" ({stop})" if stop else ""))
+            s_late = _state_at(ds, sc, k)
+            if closed_loop_rhs(sc, s_late, late_time)["status"] != 1:
+                for i in range(sc.n_agents):
+                    late_eigs[i] = np.linalg.eigvals(drift_jacobian(
+                        sc, s_late, late_time, agent=i, _smooth=smooth))
+
+    agents = []
+    for i, a in enumerate(sc.agents):
+        e0 = blocks0[i]
+        gap = 0.0
+        for j in range(1, a.order):
+            gap = max(gap, abs(s0[boff[i] + j] - s0[boff[i] + a.order + j - 1]))
+        agents.append(AgentDiagnosis(
+            agent=i + 1, order=a.order, q=float(q[i]),
+            u0=float(u0[act[i]:act[i + 1]].max()) if act[i + 1] > act[i] else 0.0,
+            z0_ratio=float(z0[i] / sigma0), xi_inf=xi_inf,
+            fastest0=_fastest(e0) if e0 is not None else complex(math.nan),
+            limit0=explicit_stability_limit(e0) if e0 is not None else math.nan,
+            growing0=float(np.max(e0.real)) if e0 is not None else math.nan,
+            fastest_late=_fastest(late_eigs[i]) if late_eigs[i] is not None else None,
+            limit_late=(explicit_stability_limit(late_eigs[i])
+                        if late_eigs[i] is not None else None),
+            manifold_gap=float(gap)))
+    recs = _recommend(sc, agents, net_lim, net_fast, METHODS)
+    return Diagnosis(scenario=sc.name, dt=float(sc.dt), method=sc.method, agents=tuple(agents),
+                     network_fastest0=net_fast, network_limit0=net_lim, late_time=late_time,
+                     late_note=late_note, recommendations=tuple(recs))
+
+
+def _recommend(sc: Scenario, agents, net_lim, net_fast, methods) -> list[str]:
+    """One line per finding: what to do, and why."""
+    recs = []
+    stiff = [m for m in methods if m not in ("euler-maruyama", "implicit-em")]
+    for a in agents:
+        if a.z0_ratio > 0.9:  # (>= 1 is refused when the scenario is loaded)
+            recs.append(f"agent {a.agent}: starts near the funnel edge (|z_i1(0)| / sigma(0) = "
+                        f"{a.z0_ratio:.3g}): xi(0) is large, expect a stiff start")
+        if a.order >= 3 and a.manifold_gap > 1.0:
+            recs.append(f"agent {a.agent}: consider a start on the virtual-control manifold "
+                        f"(fuzzybct.simulation.on_manifold; it changes x_i2(0)..x_in(0)): "
+                        f"x_i,j+1(0) is {a.manifold_gap:.3g} away from alphastar_ij(0), and "
+                        f"the cubic and quartic adaptive laws of eq. (34) amplify zbar_in(0)")
+        if a.growing0 > 0:
+            recs.append(f"agent {a.agent}: the frozen-time linearisation at t = 0 has a "
+                        f"growing mode (Re lambda = {a.growing0:.3g} 1/s, e-folding "
+                        f"{1.0 / a.growing0:.2g} s): the start is locally unstable, an "
+                        f"accurate scheme reproduces that growth")
+    cands = [(a.limit0, a.fastest0, f"agent {a.agent}") for a in agents
+             if math.isfinite(a.limit0)]
+    if net_lim is not None and math.isfinite(net_lim):
+        cands.append((net_lim, net_fast, "the network"))
+    if cands:
+        lim, lam, where = min(cands, key=lambda c: c[0])
+        if sc.dt > lim:
+            rate = em_growth_rate(lam, sc.dt)
+            alt = (f", or an implicit method solved to convergence ({', '.join(stiff)})"
+                   if stiff else "")
+            ts = float(sc.performance.settling_time or sc.horizon)
+            if rate * min(ts, sc.horizon) < 1.0:
+                recs.append(f"explicit EM at dt = {sc.dt:.3g} s is weakly unstable at t = 0 "
+                            f"({where}: limit {lim:.2g} s, growth {rate:.2g} 1/s, less than one "
+                            f"e-folding over T_s): acceptable if that mode is transient; "
+                            f"confirm with 'fuzzybct study convergence' or use "
+                            f"dt <= {_round_down(0.5 * lim):.1g} s")
+            else:
+                recs.append(f"explicit EM: use dt <= {_round_down(0.5 * lim):.1g} s at the "
+                            f"start{alt}: the explicit stability limit at t = 0 is {lim:.2g} s "
+                            f"({where}), below the scenario's dt = {sc.dt:.3g} s (EM growth "
+                            f"{rate:.2g} 1/s there)")
+        else:
+            recs.append(f"explicit EM at dt = {sc.dt:.3g} s is linearly stable at t = 0 "
+                        f"(limit {lim:.2g} s, {where}); confirm the step with "
+                        f"'fuzzybct study convergence'")
+    late = [a.limit_late for a in agents if a.limit_late is not None]
+    if late and min(late) < sc.dt:
+        recs.append(f"after T_s the explicit limit falls to {min(late):.2g} s, below "
+                    f"dt = {sc.dt:.3g} s: the loop stiffens as the funnel narrows")
+    return recs

@@ -1,0 +1,106 @@
+"""Tests of the stiffness and feasibility diagnosis (fuzzybct.diagnosis, `fuzzybct check`)."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fuzzybct.cli import app
+from fuzzybct.config import load_scenario
+from fuzzybct.diagnosis import (diagnose, drift_jacobian, em_growth_rate,
+                                explicit_stability_limit)
+from fuzzybct.simulation import closed_loop_rhs, initial_state
+
+
+@pytest.mark.parametrize("lam", [-1e4, -737 + 2.2e4j, -3.5 + 907j, -0.1 - 5j])
+def test_stability_limit_is_where_euler_stops_contracting(lam):
+    h = explicit_stability_limit([lam, -1.0])
+    # |1 + h lambda| = 1 at the limit: just below it contracts, just above it grows
+    assert abs(1 + 0.999 * h * lam) < 1.0 < abs(1 + 1.001 * h * lam)
+    assert em_growth_rate(lam, 0.999 * h) < 0 < em_growth_rate(lam, 1.001 * h)
+
+
+def test_stability_limit_ignores_growing_modes_and_is_inf_without_stable_ones():
+    assert explicit_stability_limit([0.5, 2j]) == math.inf
+    assert explicit_stability_limit([0.5, -2.0]) == pytest.approx(1.0)
+
+
+def test_block_jacobian_predicts_directional_derivative():
+    """J v from the column differences must match a difference along a random v
+    (a different set of evaluations): tolerance 1e-5 relative, the truncation error
+    of central differences at the eps^(1/3) step on gains of order 1e5."""
+    sc = load_scenario("vehicles")
+    s = initial_state(sc)
+    rng = np.random.default_rng(3)
+    i = 2
+    o, L = 16, 8  # agent 3's block (blocks of 3 n + 2 = 8 states)
+    J = drift_jacobian(sc, s, 0.3, agent=i)
+    v = rng.standard_normal(L)
+    eps = 1e-6
+    # the sgn(eta) terms are removed in the diagnosis; remove them here the same way
+    from fuzzybct.diagnosis import _without_sign_terms
+    smooth = _without_sign_terms(sc)
+    sp, sm = s.copy(), s.copy()
+    sp[o:o + L] += eps * v
+    sm[o:o + L] -= eps * v
+    d = (closed_loop_rhs(smooth, sp, 0.3)["drift"][o:o + L]
+         - closed_loop_rhs(smooth, sm, 0.3)["drift"][o:o + L]) / (2 * eps)
+    np.testing.assert_allclose(J @ v, d, rtol=1e-5, atol=1e-5 * np.abs(d).max())
+
+
+def test_vehicles_start_matches_the_independent_prototype():
+    """DESIGN.md section 4 (an independent prototype): at t = 0 agent 3 of `vehicles`
+    has a mode near -737 +- 2.2e4j; EM needs dt < 3e-6 there."""
+    d = diagnose("vehicles", after_settling=False)
+    lam = d.agents[2].fastest0
+    assert lam.real == pytest.approx(-737, rel=0.02)
+    assert abs(lam.imag) == pytest.approx(2.2e4, rel=0.02)
+    assert 2.5e-6 < d.agents[2].limit0 < 3.5e-6
+
+
+def test_cooperative_vehicles_recommend_a_tiny_first_step():
+    """Issue: the diagnosis must recommend, for `vehicles-cooperative`, a step below
+    1e-8 at the start (its explicit limit is 3e-9 at t = 0, DESIGN.md section 4)."""
+    d = diagnose("vehicles-cooperative", after_settling=False)
+    assert 2.5e-9 < d.network_limit0 < 3.5e-9
+    rec = [r for r in d.recommendations if r.startswith("explicit EM: use dt <=")]
+    assert rec, d.recommendations
+    step = float(re.search(r"dt <= ([0-9.e+-]+) s", rec[0]).group(1))
+    assert step < 1e-8
+
+
+def test_start_near_the_funnel_edge_is_named():
+    sc = load_scenario("numerical")
+    raw = dict(sc.raw)
+    # agent 4 starts at |z_41(0)| = 0.4: sigma(0) = 0.42 puts it at 95 % of the funnel
+    raw["performance"] = dict(raw["performance"], sigma0=0.42)
+    from fuzzybct.config import parse_scenario
+    edge = parse_scenario(raw, source="test")
+    d = diagnose(edge, after_settling=False)
+    assert d.agents[3].z0_ratio == pytest.approx(0.4 / 0.42)
+    assert [r for r in d.recommendations if "near the funnel edge" in r] == [
+        r for r in d.recommendations if r.startswith("agent 4: starts near")]
+    assert any(r.startswith("agent 4: starts near the funnel edge") for r in d.recommendations)
+
+
+def test_late_jacobian_after_settling_is_stiffer():
+    """After T_s the funnel is at sigma_inf and the fastest mode of every block is real
+    and of order 1e4 (DESIGN.md section 4 measured -1.5e4 .. -3.8e4 on vehicles)."""
+    d = diagnose("numerical", after_settling=True)
+    assert d.late_time is not None and d.late_time >= 0.8
+    for a in d.agents:
+        assert abs(a.fastest_late) > 10 * abs(a.fastest0)
+        assert a.limit_late < a.limit0
+
+
+def test_check_prints_the_diagnosis():
+    res = CliRunner().invoke(app, ["check", "vehicles-cooperative", "--at-start-only"])
+    assert res.exit_code == 0, res.output
+    assert "stiffness diagnosis" in res.output
+    assert "dt <= 1e-09 s" in res.output
+    res = CliRunner().invoke(app, ["check", "vehicles", "--no-diagnose"])
+    assert res.exit_code == 0 and "stiffness diagnosis" not in res.output
