@@ -376,6 +376,89 @@ def study_topologies(
 
 
 @app.command()
+def tune(
+    scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
+    params: str = typer.Option("controller.k", help="Comma-separated parameters, e.g. "
+                               "controller.k,controller.tau or controller.k[3] (agent 3)."),
+    bounds: Optional[str] = typer.Option(None, help="Comma-separated low:high per parameter "
+                                         "(default: a range per known parameter)."),
+    objective: str = typer.Option("iae", help="iae, max_u or max_z (minimised among settings "
+                                  "that keep every path in the funnel)."),
+    paths: int = typer.Option(2, help="Monte Carlo paths per trial."),
+    noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term."),
+    horizon: Optional[float] = typer.Option(None, help="Simulated time per trial (s)."),
+    dt: Optional[float] = typer.Option(None, help="Time step (s)."),
+    method: Optional[str] = typer.Option(None, help="Integration scheme."),
+    budget: int = typer.Option(40, help="Largest number of trials."),
+    seed: int = typer.Option(0, help="Seed of the search and of the trials' paths."),
+    workers: int = typer.Option(1, help="Processes running a generation's trials."),
+    out: Path = typer.Option(Path("tuned.toml"), help="Tuned scenario file (TOML)."),
+    store: Optional[Path] = typer.Option(None, help="Folder of trial files (resumable; "
+                                         "default: OUT with suffix .trials)."),
+    overwrite: bool = typer.Option(False, help="Replace existing output files."),
+):
+    """Search for settings that keep the funnel on every path; write the tuned scenario,
+    a CSV table and a figure of the trials."""
+    import multiprocessing
+    import shlex
+    from concurrent.futures import ProcessPoolExecutor
+
+    from fuzzybct.io import check_output_path
+    from fuzzybct.tune import plot_trials, tune as _tune, write_tuned
+
+    table = out.with_suffix(".csv")
+    figure = out.with_suffix(".png")
+    try:
+        for p_, f_ in ((out, "--out"), (table, "table"), (figure, "figure")):
+            check_output_path(p_, overwrite=overwrite, field=f_)
+        if workers < 1:
+            raise ScenarioError("must be an integer >= 1", field="--workers", value=workers)
+        ex = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+              if workers > 1 else None)
+
+        def _progress(done, total, best):
+            console.print(f"  trials {done}/{total}, best objective "
+                          + (f"{best:.5g}" if best is not None else "(none feasible yet)"),
+                          highlight=False)
+
+        try:
+            res = _tune(scenario, params, bounds, objective=objective, paths=paths,
+                        noise_scale=noise_scale, horizon=horizon, dt=dt, method=method,
+                        budget=budget, seed=seed,
+                        store=store or out.with_suffix(".trials"), executor=ex,
+                        progress=_progress)
+        finally:
+            if ex is not None:
+                ex.shutdown()
+        table.write_text(res.table())
+        plot_trials(res, figure, overwrite=True)
+        n_ok = sum(t["feasible"] for t in res.trials)
+        console.print(f"{len(res.trials)} trials in {res.wall:.1f} s, {n_ok} kept the funnel "
+                      f"on every path; table {table}, figure {figure}", highlight=False)
+        if res.best is None:
+            fails = [t for t in res.trials if t.get("first_failure") == t.get("first_failure")]
+            latest = max((t["first_failure"] for t in fails), default=float("nan"))
+            raise ScenarioError(f"no setting kept the funnel (latest failure at {latest:.3g} s "
+                                "among the trials); widen --bounds, add --params, raise "
+                                "--budget, or lower --noise-scale", field="--params",
+                                value=params)
+        path = write_tuned(res, out, overwrite=overwrite,
+                           command="fuzzybct " + " ".join(
+                               shlex.quote(a) for a in sys.argv[1:]))
+        console.print("best: " + ", ".join(f"{p.name} = {res.best[p.name]:.6g}"
+                                           for p in res.params)
+                      + f", {objective} = {res.best['objective']:.5g}", highlight=False)
+        if res.check is not None:
+            c = res.check
+            console.print(f"held-out check on {c['paths']} fresh paths: "
+                          + ("held" if c["feasible"] else f"{c['n_failed']} failed"),
+                          highlight=False)
+        console.print(f"wrote {path}", highlight=False)
+    except ScenarioError as err:
+        _fail(err)
+
+
+@app.command()
 def sweep(
     sweep_file: str = typer.Argument(..., help="Sweep file (TOML) or built-in sweep name."),
     out: Path = typer.Option(Path("sweep.nc"), help="netCDF output file."),

@@ -1,0 +1,603 @@
+"""Search for controller settings that keep a user's network inside the funnel.
+
+:func:`tune` searches over named scenario parameters (``controller.k``,
+``controller.tau``, ..., one value for every agent, or ``controller.k[3]`` for
+agent 3 only) for a setting under which **every** Monte Carlo path keeps
+``|z_i1| < sigma`` over the horizon at the given noise level, and among those
+minimises an objective (``iae``: ``E sum_i int_0^{T_s} |z_i1| dt``; ``max_u``:
+``E max_i max_t |u_i|``; ``max_z``: ``E max_i max_{t >= T_s} |z_i1|``).
+
+The optimiser is scipy's differential evolution (:func:`scipy.optimize.differential_evolution`),
+chosen over Optuna because (i) it is deterministic for a given seed and, with
+``updating="deferred"``, evaluates a whole generation at once (so the trials of a
+generation can run on any executor, the Dask layer included) while its proposals do
+not depend on how or where they ran; (ii) it needs no storage server: every trial is
+written atomically to a point file keyed by a hash of the scenario, the parameter
+values and the run settings, so a search that is interrupted and started again with
+the same command re-proposes the same points and reads the finished ones back
+(resumable, bit-identical); (iii) it handles the flat infeasible plateaus of this
+problem (most settings lose the funnel) without a surrogate model.  Infeasible trials
+are cheap anyway: the simulation of a path stops when it leaves the funnel.
+Parameters whose bounds span more than two decades are searched on a log scale.
+
+Infeasible settings are ranked behind every feasible one by the fraction of the
+horizon their paths survived (a graded penalty, so that the search can climb out
+of the infeasible region).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import re
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fuzzybct.config import Scenario, load_scenario, parse_scenario
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["OBJECTIVES", "TuneParam", "TuneResult", "parse_params", "apply_params",
+           "evaluate", "tune", "write_tuned", "plot_trials"]
+
+OBJECTIVES = ("iae", "max_u", "max_z")
+"""Objectives :func:`tune` can minimise (see the module docstring)."""
+
+_INFEASIBLE = 1e20  # every infeasible trial scores above this, every feasible one below
+
+_PARAM = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\.([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
+
+
+@dataclass(frozen=True)
+class TuneParam:
+    """One searched parameter.
+
+    Attributes
+    ----------
+    name : str
+        As given, e.g. ``"controller.k"`` or ``"controller.k[3]"``.
+    section, key : str
+        The TOML table and key.
+    agent : int or None
+        1-based agent for a per-agent value, None for one value for all agents.
+    low, high : float
+        Bounds.
+    log : bool
+        Searched on a log scale (bounds spanning more than two decades).
+    """
+
+    name: str
+    section: str
+    key: str
+    agent: int | None
+    low: float
+    high: float
+    log: bool
+
+    def from_unit(self, u: float) -> float:
+        """The parameter value at position ``u`` in [0, 1] of its range."""
+        if self.log:
+            return float(10 ** (math.log10(self.low)
+                                + u * (math.log10(self.high) - math.log10(self.low))))
+        return float(self.low + u * (self.high - self.low))
+
+
+# defaults for the parameters a user is most likely to tune (from the paper's ranges)
+DEFAULT_BOUNDS = {"k": (1.0, 30.0), "tau": (1e-4, 0.05), "lambda": (1e-3, 1.0),
+                  "eps_tanh": (0.01, 1.0), "eps_u": (0.01, 1.0), "delta": (0.1, 10.0),
+                  "delta_bar": (0.05, 2.0), "Gamma": (0.1, 10.0), "Gamma_bar": (0.05, 2.0),
+                  "Psi": (0.1, 10.0), "Psi_bar": (0.05, 2.0)}
+
+
+def parse_params(params, bounds=None, scenario: Scenario | None = None) -> list[TuneParam]:
+    """Parse ``--params`` and ``--bounds``.
+
+    Parameters
+    ----------
+    params : str or sequence of str
+        Comma-separated names ``section.key`` or ``section.key[agent]`` (1-based agent).
+    bounds : str or sequence of str, optional
+        Comma-separated ``low:high`` per parameter, in the same order; a parameter
+        without bounds takes its default range (:data:`DEFAULT_BOUNDS`).
+    scenario : Scenario, optional
+        Used to check the agent numbers and that the key exists.
+
+    Returns
+    -------
+    list of TuneParam
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``--params`` or ``--bounds``, the value and the rule.
+    """
+    names = [p.strip() for p in (params.split(",") if isinstance(params, str) else params)
+             if p.strip()]
+    if not names:
+        raise ScenarioError("name at least one parameter, e.g. controller.k",
+                            field="--params", value=params)
+    if bounds is None or bounds == "":
+        blist = [None] * len(names)
+    else:
+        blist = [b.strip() for b in (bounds.split(",") if isinstance(bounds, str) else bounds)]
+        if len(blist) != len(names):
+            raise ScenarioError(f"give one low:high per parameter ({len(names)} parameters)",
+                                field="--bounds", value=bounds)
+    out = []
+    for name, b in zip(names, blist):
+        m = _PARAM.match(name)
+        if not m:
+            raise ScenarioError("must look like section.key or section.key[agent]",
+                                field="--params", value=name)
+        section, key, agent = m.group(1), m.group(2), m.group(3)
+        agent = int(agent) if agent is not None else None
+        if scenario is not None:
+            if section not in scenario.raw or not isinstance(scenario.raw[section], dict):
+                raise ScenarioError(f"the scenario has no [{section}] table",
+                                    field="--params", value=name)
+            if agent is not None and not 1 <= agent <= scenario.n_agents:
+                raise ScenarioError(f"agent must lie in 1..{scenario.n_agents}",
+                                    field="--params", value=name)
+        if b is None:
+            if key not in DEFAULT_BOUNDS:
+                raise ScenarioError("no default range for this parameter: give --bounds",
+                                    field="--bounds", value=name)
+            lo, hi = DEFAULT_BOUNDS[key]
+        else:
+            try:
+                lo, hi = (float(v) for v in b.split(":"))
+            except ValueError:
+                raise ScenarioError("must be low:high with two numbers", field="--bounds",
+                                    value=b) from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ScenarioError("needs finite low < high", field="--bounds", value=b or name)
+        log = lo > 0 and hi / lo > 100.0
+        out.append(TuneParam(name, section, key, agent, lo, hi, log))
+    if len({p.name for p in out}) != len(out):
+        raise ScenarioError("a parameter is named twice", field="--params", value=params)
+    return out
+
+
+def _set_agent(value, agent: int, v: float, n_agents: int, orders):
+    """Set agent ``agent``'s entry of a per-agent (or per-agent-per-step) value."""
+    if isinstance(value, list) and value and isinstance(value[0], list):
+        rows = copy.deepcopy(value)
+        rows[agent - 1] = [v] * len(rows[agent - 1])
+        return rows
+    if isinstance(value, list):
+        vals = list(value)
+        if len(vals) == 1:
+            vals = vals * n_agents
+        vals[agent - 1] = v
+        return vals
+    vals = [value] * n_agents
+    vals[agent - 1] = v
+    return vals
+
+
+def apply_params(scenario: Scenario, params, values) -> Scenario:
+    """Return the scenario with the parameters set to the values.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    params : sequence of TuneParam
+    values : sequence of float
+
+    Returns
+    -------
+    Scenario
+        Validated through the one schema (a bad value is refused there).
+    """
+    raw = copy.deepcopy(scenario.raw)
+    orders = [a.order for a in scenario.agents]
+    for p, v in zip(params, values):
+        table = raw.setdefault(p.section, {})
+        if p.agent is None:
+            table[p.key] = float(v)
+        else:
+            table[p.key] = _set_agent(table.get(p.key, float(v)), p.agent, float(v),
+                                      scenario.n_agents, orders)
+    return parse_scenario(raw, source=scenario.source)
+
+
+def _outcome(ds, horizon: float) -> dict:
+    """Per-path outcome of a run: left the funnel, diverged, or held."""
+    exit_t = np.asarray(ds["funnel_exit_time"].values, float)
+    div_t = np.asarray(ds["diverged_time"].values, float)
+    stop = np.fmin(exit_t, div_t)
+    if "status" in ds:
+        st = np.asarray(ds["status"].values)
+        failed = st != 0
+        if "stop_time" in ds:
+            stop = np.where(failed, np.asarray(ds["stop_time"].values, float), np.nan)
+    else:
+        failed = np.isfinite(stop)
+    survived = np.where(failed, np.nan_to_num(stop, nan=0.0) / horizon, 1.0)
+    return {"n_exit": int(np.isfinite(exit_t).sum()), "n_diverged": int(np.isfinite(div_t).sum()),
+            "n_failed": int(failed.sum()), "survival": float(np.mean(survived)),
+            "first_failure": float(np.nanmin(stop)) if failed.any() else math.nan}
+
+
+def evaluate(scenario: Scenario, *, objective: str = "iae", paths: int = 2, seed: int = 0,
+             horizon: float | None = None, noise_scale: float | None = None,
+             dt: float | None = None, method: str | None = None) -> dict:
+    """Run one trial and score it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    objective : {"iae", "max_u", "max_z"}
+    paths, seed : int
+        Monte Carlo paths and root seed.
+    horizon, noise_scale, dt, method : optional
+        Override the scenario's ``[simulation]`` values.
+
+    Returns
+    -------
+    dict
+        ``feasible`` (every path held the funnel), ``objective`` (NaN when infeasible),
+        ``score`` (what the search minimises), ``n_exit``, ``n_diverged``,
+        ``n_failed``, ``survival`` (mean fraction of the horizon survived),
+        ``first_failure`` [s], ``wall`` [s].
+    """
+    from fuzzybct.simulation import simulate
+
+    if objective not in OBJECTIVES:
+        raise ScenarioError(f"must be one of {list(OBJECTIVES)}", field="--objective",
+                            value=objective)
+    t0 = _time.perf_counter()
+    sc = scenario.replace(horizon=horizon, noise_scale=noise_scale, dt=dt, method=method)
+    h = sc.horizon
+    rec = sc.horizon  # one sample at t = 0 and one at the end: only statistics are used
+    ds = simulate(sc, paths=paths, seed=seed, record_every=rec, progress=False)
+    out = _outcome(ds, h)
+    feasible = out["n_failed"] == 0
+    if objective == "iae":
+        val = ds["iae_transient"].sum("agent").mean("path")
+    elif objective == "max_u":
+        val = ds["max_abs_u"].max("agent").mean("path")
+    else:
+        val = ds["max_abs_z_after_settling"].max("agent").mean("path")
+    val = float(val)
+    if feasible and not math.isfinite(val):
+        raise ScenarioError(f"objective {objective!r} is not defined for this run (is the "
+                            f"horizon {h} s past T_s?)", field="--objective", value=objective)
+    out.update(feasible=bool(feasible), objective=val if feasible else math.nan,
+               score=val if feasible else _INFEASIBLE * (2.0 - out["survival"]),
+               wall=_time.perf_counter() - t0)
+    return out
+
+
+@dataclass
+class TuneResult:
+    """The outcome of :func:`tune`.
+
+    Attributes
+    ----------
+    params : list of TuneParam
+    trials : list of dict
+        One per evaluated setting, in evaluation order: the values (by name), and
+        the fields of :func:`evaluate`.
+    best : dict or None
+        The best feasible trial (None when no trial was feasible).
+    scenario : Scenario or None
+        The scenario with the best values (None when no trial was feasible).
+    settings : dict
+        The search's settings (objective, paths, seed, noise, horizon, budget, bounds).
+    check : dict or None
+        The best setting re-run on fresh seeds (see `check_paths` of :func:`tune`).
+    wall : float
+        Wall time of the search [s].
+    """
+
+    params: list
+    trials: list
+    best: dict | None
+    scenario: Scenario | None
+    settings: dict
+    check: dict | None = None
+    wall: float = 0.0
+    influence: dict = field(default_factory=dict)
+
+    def table(self) -> str:
+        """The trials as CSV text (one row per trial)."""
+        cols = ([p.name for p in self.params]
+                + ["feasible", "objective", "n_exit", "n_diverged", "survival", "first_failure",
+                   "wall"])
+        lines = [",".join(cols)]
+        for t in self.trials:
+            lines.append(",".join(f"{t[c]:.6g}" if isinstance(t[c], float) else str(t[c])
+                                  for c in cols))
+        return "\n".join(lines) + "\n"
+
+
+def _trial_key(toml: str, values, run: dict) -> str:
+    blob = json.dumps({"scenario": toml, "values": [repr(float(v)) for v in values],
+                       "run": run}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def _run_trial(task: dict) -> dict:
+    """Evaluate one setting, reading or writing its point file (runs in a worker)."""
+    from fuzzybct.io import _atomic_write
+
+    path = Path(task["file"]) if task["file"] else None
+    if path is not None and path.exists():
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            pass  # a damaged point file is recomputed
+    base = parse_scenario(task["raw"], source=task["source"])
+    params = [TuneParam(**p) for p in task["params"]]
+    try:
+        sc = apply_params(base, params, task["values"])
+        res = evaluate(sc, **task["run"])
+    except ScenarioError as err:  # a value the schema refuses is an infeasible trial
+        res = {"feasible": False, "objective": math.nan, "score": _INFEASIBLE * 2.0,
+               "n_exit": 0, "n_diverged": 0, "n_failed": task["run"]["paths"],
+               "survival": 0.0, "first_failure": math.nan, "wall": 0.0, "error": str(err)}
+    if path is not None:
+        _atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(res)))
+    return res
+
+
+def tune(scenario, params, bounds=None, *, objective: str = "iae", paths: int = 2,
+         noise_scale: float | None = None, horizon: float | None = None,
+         dt: float | None = None, method: str | None = None, budget: int = 40,
+         seed: int = 0, store=None, executor=None, check_paths: int | None = None,
+         progress=None) -> TuneResult:
+    """Search for a setting that keeps every path in the funnel, minimising `objective`.
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+    params, bounds : str or sequence of str
+        See :func:`parse_params`.
+    objective : {"iae", "max_u", "max_z"}
+    paths : int
+        Monte Carlo paths per trial (seeds ``seed .. `` of ``SeedSequence``).
+    noise_scale, horizon, dt, method : optional
+        Override the scenario's ``[simulation]`` values for every trial.
+    budget : int
+        Largest number of trials (settings evaluated).
+    seed : int
+        Seed of the search and of the trials' paths: the same seed gives the same
+        search.
+    store : str or Path, optional
+        Folder of point files (one JSON file a trial).  A second call with the same
+        arguments and store evaluates nothing that is already there.
+    executor : object with a ``map(fn, iterable)`` method, optional
+        Where a generation's trials run (default: in this process).  A
+        ``concurrent.futures`` executor or a Dask client wrapper both work.
+    check_paths : int, optional
+        Re-run the best setting on this many fresh paths (seed ``seed + 1``) and
+        report it in ``result.check`` (default: `paths`; 0 to skip).
+    progress : callable, optional
+        Called as ``progress(done, budget, best_score)`` after each generation.
+
+    Returns
+    -------
+    TuneResult
+
+    Raises
+    ------
+    ScenarioError
+        For bad parameters, bounds or settings.
+    """
+    from scipy.optimize import differential_evolution
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    plist = parse_params(params, bounds, sc)
+    if objective not in OBJECTIVES:
+        raise ScenarioError(f"must be one of {list(OBJECTIVES)}", field="--objective",
+                            value=objective)
+    for name, v, lo in (("--budget", budget, 2), ("--paths", paths, 1)):
+        if int(v) != v or v < lo:
+            raise ScenarioError(f"must be an integer >= {lo}", field=name, value=v)
+    run = {"objective": objective, "paths": int(paths), "seed": int(seed), "horizon": horizon,
+           "noise_scale": noise_scale, "dt": dt, "method": method}
+    folder = Path(store) if store is not None else None
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+    toml = sc.to_toml()
+    d = len(plist)
+    popsize = max(2, min(8, int(budget) // (3 * d)))   # individuals = popsize * d
+    maxiter = max(0, int(budget) // (popsize * d) - 1)
+    trials: list[dict] = []
+    cache: dict[tuple, dict] = {}
+    t_start = _time.perf_counter()
+    pdicts = [p.__dict__ for p in plist]
+    mapper = executor.map if executor is not None else map
+
+    def batch(units):
+        todo = []
+        for u in units:
+            vals = tuple(p.from_unit(float(x)) for p, x in zip(plist, u))
+            if vals not in cache and vals not in [t for t, _ in todo]:
+                todo.append((vals, {"raw": sc.raw, "source": sc.source, "params": pdicts,
+                                    "values": list(vals), "run": run,
+                                    "file": str(folder / f"{_trial_key(toml, vals, run)}.json")
+                                    if folder is not None else ""}))
+        room = int(budget) - len(trials)
+        for (vals, _), res in zip(todo[:max(room, 0)],
+                                  mapper(_run_trial, [t for _, t in todo[:max(room, 0)]])):
+            cache[vals] = res
+            trials.append(dict(zip([p.name for p in plist], vals)) | res)
+        out = []
+        for u in units:
+            vals = tuple(p.from_unit(float(x)) for p, x in zip(plist, u))
+            out.append(cache[vals]["score"] if vals in cache else _INFEASIBLE * 3.0)
+        if progress is not None and todo:
+            feas = [t["score"] for t in trials if t["feasible"]]
+            progress(len(trials), int(budget), min(feas) if feas else None)
+        return out
+
+    def vec_objective(x):
+        x = np.atleast_2d(np.asarray(x, float).T)  # vectorized=True passes (d, S)
+        return np.asarray(batch(x))
+
+    differential_evolution(vec_objective, [(0.0, 1.0)] * d, popsize=popsize, maxiter=maxiter,
+                           seed=int(seed), polish=False, init="sobol" if popsize * d >= 4
+                           else "latinhypercube", updating="deferred", vectorized=True,
+                           tol=0.0, atol=0.0)
+    feasible = [t for t in trials if t["feasible"]]
+    best = min(feasible, key=lambda t: t["objective"]) if feasible else None
+    best_sc = apply_params(sc, plist, [best[p.name] for p in plist]) if best else None
+    check = None
+    n_check = paths if check_paths is None else int(check_paths)
+    if best_sc is not None and n_check > 0:
+        check = evaluate(best_sc, objective=objective, paths=n_check, seed=int(seed) + 1,
+                         horizon=horizon, noise_scale=noise_scale, dt=dt, method=method)
+        check["seed"] = int(seed) + 1
+        check["paths"] = n_check
+    settings = {"objective": objective, "paths": int(paths), "seed": int(seed),
+                "noise_scale": float(sc.noise_scale if noise_scale is None else noise_scale),
+                "horizon": float(sc.horizon if horizon is None else horizon),
+                "dt": float(sc.dt if dt is None else dt),
+                "method": sc.method if method is None else method, "budget": int(budget),
+                "bounds": {p.name: [p.low, p.high, "log" if p.log else "linear"]
+                           for p in plist}}
+    res = TuneResult(plist, trials, best, best_sc, settings, check,
+                     _time.perf_counter() - t_start)
+    res.influence = _influence(res)
+    return res
+
+
+def _influence(res: TuneResult) -> dict:
+    """|Spearman rank correlation| of each parameter with the score (a ranking only)."""
+    from scipy.stats import spearmanr
+
+    if len(res.trials) < 3:
+        return {p.name: math.nan for p in res.params}
+    score = np.array([t["score"] for t in res.trials])
+    out = {}
+    for p in res.params:
+        x = np.array([t[p.name] for t in res.trials])
+        if np.ptp(x) == 0 or np.ptp(score) == 0:
+            out[p.name] = 0.0
+        else:
+            out[p.name] = float(abs(spearmanr(x, score).statistic))
+    return out
+
+
+def write_tuned(res: TuneResult, path, *, command: str = "", overwrite: bool = False):
+    """Write the tuned scenario: a valid scenario file with the search in a comment header.
+
+    Parameters
+    ----------
+    res : TuneResult
+    path : str or Path
+        ``.toml`` file.
+    command : str
+        The command line that ran the search (recorded in the header).
+    overwrite : bool
+        Replace an existing file.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ScenarioError
+        When no trial was feasible (nothing to write), or the file exists.
+    """
+    from fuzzybct import __version__
+    from fuzzybct.io import _atomic_write, check_output_path
+
+    if res.scenario is None:
+        raise ScenarioError(f"no feasible setting in {len(res.trials)} trials: nothing to "
+                            "write; widen --bounds, raise --budget or lower --noise-scale",
+                            field="--out", value=str(path))
+    path = check_output_path(path, overwrite=overwrite, field="--out")
+    s = res.settings
+    best = res.best
+    head = [f"# Tuned by fuzzybct {__version__} (differential evolution, seed {s['seed']}).",
+            f"# command: {command}" if command else "# command: (library call)",
+            f"# search: {len(res.trials)} trials of budget {s['budget']}, objective "
+            f"{s['objective']}, {s['paths']} paths per trial, noise scale {s['noise_scale']}, "
+            f"horizon {s['horizon']} s, dt {s['dt']} s, method {s['method']}",
+            "# bounds: " + ", ".join(f"{k} in [{lo:g}, {hi:g}] ({sc})"
+                                     for k, (lo, hi, sc) in s["bounds"].items()),
+            "# best: " + ", ".join(f"{p.name} = {best[p.name]:.6g}" for p in res.params)
+            + f"; objective {best['objective']:.6g}",
+            f"# feasible trials: {sum(t['feasible'] for t in res.trials)} of {len(res.trials)}"]
+    if res.check is not None:
+        c = res.check
+        head.append(f"# held-out check ({c['paths']} fresh paths, seed {c['seed']}): "
+                    + ("every path kept the funnel" if c["feasible"] else
+                       f"{c['n_failed']} paths failed (first at {c['first_failure']:.4g} s)")
+                    + (f", objective {c['objective']:.6g}" if c["feasible"] else ""))
+    text = "\n".join(head) + "\n\n" + res.scenario.to_toml()
+    _atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return path
+
+
+def plot_trials(res: TuneResult, path, *, overwrite: bool = False):
+    """Figure of the trials over the two most influential parameters.
+
+    Feasible trials are coloured by their objective, infeasible ones are grey
+    crosses; the best is circled.  With one parameter the score is plotted against it.
+
+    Parameters
+    ----------
+    res : TuneResult
+    path : str or Path
+        Image file (``.png``, ``.pdf``, ``.svg``).
+    overwrite : bool
+
+    Returns
+    -------
+    Path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fuzzybct.io import check_output_path
+
+    path = check_output_path(path, overwrite=overwrite, field="--figure")
+    ranked = sorted(res.params, key=lambda p: -(res.influence.get(p.name) or 0.0))
+    feas = [t for t in res.trials if t["feasible"]]
+    infe = [t for t in res.trials if not t["feasible"]]
+    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    if len(ranked) == 1:
+        p = ranked[0]
+        ax.plot([t[p.name] for t in infe], [t["survival"] for t in infe], "x", color="0.5",
+                label="left the funnel / diverged (fraction of horizon survived)")
+        ax2 = ax.twinx()
+        ax2.plot([t[p.name] for t in feas], [t["objective"] for t in feas], "o", color="C0",
+                 label=f"held: {res.settings['objective']}")
+        ax.set_xlabel(p.name)
+        ax.set_ylabel("survived fraction (infeasible trials)")
+        ax2.set_ylabel(res.settings["objective"])
+        if p.log:
+            ax.set_xscale("log")
+    else:
+        px, py = ranked[0], ranked[1]
+        ax.plot([t[px.name] for t in infe], [t[py.name] for t in infe], "x", color="0.6",
+                label="left the funnel / diverged")
+        if feas:
+            sc = ax.scatter([t[px.name] for t in feas], [t[py.name] for t in feas],
+                            c=[t["objective"] for t in feas], cmap="viridis", label="held")
+            fig.colorbar(sc, ax=ax, label=res.settings["objective"])
+        ax.set_xlabel(f"{px.name} (influence {res.influence.get(px.name, 0):.2f})")
+        ax.set_ylabel(f"{py.name} (influence {res.influence.get(py.name, 0):.2f})")
+        if px.log:
+            ax.set_xscale("log")
+        if py.log:
+            ax.set_yscale("log")
+    if res.best is not None and len(ranked) >= 2:
+        ax.plot(res.best[ranked[0].name], res.best[ranked[1].name], "o", ms=14, mfc="none",
+                mec="C3", label="best")
+    ax.set_title(f"{len(res.trials)} trials, {len(feas)} kept the funnel on every path")
+    ax.legend(loc="best", fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
