@@ -50,8 +50,8 @@ def _without_sign_terms(sc: Scenario) -> Scenario:
     return parse_scenario(raw, source=sc.source)
 
 
-def drift_jacobian(scenario: Scenario, state, t: float, *, agent: int | None = None,
-                   _smooth: Scenario | None = None) -> np.ndarray:
+def drift_jacobian(scenario: Scenario, state, t: float, *,
+                   agent: int | None = None) -> np.ndarray:
     """Jacobian of the closed loop's drift by central differences.
 
     Parameters
@@ -77,9 +77,13 @@ def drift_jacobian(scenario: Scenario, state, t: float, *, agent: int | None = N
         When a perturbed state leaves the funnel in both directions (the Jacobian
         is not defined there).
     """
+    return _jacobian(_without_sign_terms(scenario), state, t, agent)
+
+
+def _jacobian(sc: Scenario, state, t: float, agent: int | None) -> np.ndarray:
+    """:func:`drift_jacobian` of a scenario whose sgn terms are already removed."""
     from fuzzybct.simulation import closed_loop_rhs
 
-    sc = _smooth if _smooth is not None else _without_sign_terms(scenario)
     s = np.array(state, dtype=float)
     boff = _block_offsets(sc)
     lo, hi = (0, s.size) if agent is None else (boff[agent], boff[agent + 1])
@@ -296,11 +300,10 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
         if rhs0["status"] == 1:
             blocks0.append(None)
             continue
-        blocks0.append(np.linalg.eigvals(drift_jacobian(sc, s0, 0.0, agent=i,
-                                                        _smooth=smooth)))
+        blocks0.append(np.linalg.eigvals(_jacobian(smooth, s0, 0.0, i)))
     net_fast = net_lim = None
     if rhs0["status"] != 1 and boff[-1] <= max_dense:
-        eig = np.linalg.eigvals(drift_jacobian(sc, s0, 0.0, _smooth=smooth))
+        eig = np.linalg.eigvals(_jacobian(smooth, s0, 0.0, None))
         net_fast, net_lim = _fastest(eig), explicit_stability_limit(eig)
 
     # ---- the short run past T_s (noise off, explicit EM at a stable step)
@@ -337,8 +340,7 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
             s_late = _state_at(ds, sc, k)
             if closed_loop_rhs(sc, s_late, late_time)["status"] != 1:
                 for i in range(sc.n_agents):
-                    late_eigs[i] = np.linalg.eigvals(drift_jacobian(
-                        sc, s_late, late_time, agent=i, _smooth=smooth))
+                    late_eigs[i] = np.linalg.eigvals(_jacobian(smooth, s_late, late_time, i))
 
     agents = []
     for i, a in enumerate(sc.agents):

@@ -79,7 +79,17 @@ class TuneParam:
     log: bool
 
     def from_unit(self, u: float) -> float:
-        """The parameter value at position ``u`` in [0, 1] of its range."""
+        """The parameter value at a position in its range.
+
+        Parameters
+        ----------
+        u : float
+            Position in [0, 1] (0: `low`, 1: `high`; logarithmic when `log`).
+
+        Returns
+        -------
+        float
+        """
         if self.log:
             return float(10 ** (math.log10(self.low)
                                 + u * (math.log10(self.high) - math.log10(self.low))))
@@ -293,6 +303,10 @@ class TuneResult:
         The best setting re-run on fresh seeds (see `check_paths` of :func:`tune`).
     wall : float
         Wall time of the search [s].
+    influence : dict
+        Per parameter, ``|Spearman rank correlation|`` of its values with the
+        score over the trials: a ranking of influence (the figure's axes), not a
+        sensitivity.
     """
 
     params: list
