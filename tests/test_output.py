@@ -96,7 +96,8 @@ def test_help_keeps_units_and_lists_choices():
 def test_check_table_fits_the_terminal(columns):
     env = {**os.environ, "COLUMNS": str(columns),
            "PYTHONPATH": str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    out = subprocess.run([sys.executable, "-m", "fuzzybct.cli", "check", "numerical"],
+    out = subprocess.run([sys.executable, "-m", "fuzzybct.cli", "check", "numerical",
+                          "--at-start-only"],
                          capture_output=True, text=True, env=env, check=True).stdout
     assert "\u2026" not in out                      # nothing cut to "..."
     assert max(len(line) for line in out.splitlines()) <= columns

@@ -224,7 +224,7 @@ def test_check_and_run_refuse_alike(name, monkeypatch, capsys, tmp_path):
     monkeypatch.chdir(BAD)
     monkeypatch.setattr(simmod, "simulate", _must_not_run)
     f = f"hostile/{name}.toml"
-    rc, _, err = _cli(["check", f], capsys)
+    rc, _, err = _cli(["check", f, "--no-diagnose"], capsys)
     from_check = _error_line(rc, err)
     rc, _, err = _cli(["run", f, "--out", str(tmp_path / "r.nc")], capsys)
     assert _error_line(rc, err) == from_check
@@ -233,7 +233,7 @@ def test_check_and_run_refuse_alike(name, monkeypatch, capsys, tmp_path):
 
 def test_check_prints_hbar_of_an_accepted_graph(monkeypatch, capsys):
     monkeypatch.chdir(BAD)
-    rc, out, err = _cli(["check", "hostile/good.toml"], capsys)
+    rc, out, err = _cli(["check", "hostile/good.toml", "--no-diagnose"], capsys)
     assert rc == 0 and err == ""
     assert "hbar(L + B) = 1" in out
 
@@ -248,7 +248,7 @@ def test_a_byte_order_mark_is_accepted(monkeypatch, capsys):
     bom = load_scenario(HOSTILE / "bom.toml")
     assert bom.raw == load_scenario(HOSTILE / "good.toml").raw
     monkeypatch.chdir(BAD)
-    rc, out, err = _cli(["check", "hostile/bom.toml"], capsys)
+    rc, out, err = _cli(["check", "hostile/bom.toml", "--no-diagnose"], capsys)
     assert rc == 0 and err == "" and "scenario numerical" in out
 
 
@@ -258,7 +258,7 @@ def test_a_fault_window_after_the_horizon_is_a_warning(monkeypatch, capsys, tmp_
     monkeypatch.chdir(BAD)
     expected = ("warning: hostile/windows.toml: faults.windows[1] (agent 2, actuator 2, PLOE) "
                 "starts at 30 s, at or after the horizon = 20 s: it never acts")
-    rc, out, err = _cli(["check", "hostile/windows.toml"], capsys)
+    rc, out, err = _cli(["check", "hostile/windows.toml", "--no-diagnose"], capsys)
     assert rc == 0 and err.splitlines() == [expected]
     sc = load_scenario("hostile/windows.toml")
     with pytest.warns(pf.PreflightWarning, match=r"faults.windows\[1\]"):

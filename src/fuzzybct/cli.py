@@ -133,13 +133,15 @@ def _mode(lam) -> str:
 
 def _print_diagnosis(d) -> None:
     """The table and the recommendations of :func:`fuzzybct.diagnosis.diagnose`."""
-    console.print("[bold]stiffness diagnosis[/bold] (drift Jacobian without the sgn terms; "
-                  "EM limit = largest stable explicit step)")
-    t = Table(show_header=True, header_style="bold")
-    for col in ("agent", "q_i", "|u(0)|", "|z(0)|/sigma(0)", "xi(sigma_inf)",
-                "fastest mode t=0 [1/s]", "EM limit t=0 [s]", "fastest mode late [1/s]",
-                "EM limit late [s]"):
-        t.add_column(col, justify="right")
+    console.print("stiffness diagnosis (drift Jacobian without the sgn terms; EM limit: the "
+                  "largest stable explicit step)", markup=False, highlight=False)
+    t = Table(show_header=True, header_style="bold",
+              caption="|u(0)|: max_h |u_ih(0)|; xi_inf: xi at sigma_inf (eq. 15); mode: "
+                      "fastest eigenvalue [1/s] at t = 0 and after T_s; limit [s]",
+              caption_justify="left")
+    for col in ("agent", "q_i", "|u(0)|", "|z(0)|/ sigma(0)", "xi_inf", "mode t=0",
+                "limit t=0", "mode late", "limit late"):
+        t.add_column(col, justify="right", overflow="fold")
     for a in d.agents:
         t.add_row(str(a.agent), f"{a.q:.3g}", f"{a.u0:.3g}", f"{a.z0_ratio:.3g}",
                   f"{a.xi_inf:.3g}", _mode(a.fastest0), f"{a.limit0:.2g}",
@@ -149,7 +151,7 @@ def _print_diagnosis(d) -> None:
     if d.network_fastest0 is not None:
         console.print(f"network at t = 0: fastest mode {_mode(d.network_fastest0)} 1/s, "
                       f"EM limit {d.network_limit0:.2g} s")
-    console.print(f"late Jacobian: {d.late_note}")
+    console.print(f"late Jacobian: {d.late_note}", markup=False, highlight=False)
     for r in d.recommendations:
         console.print(f"  - {r}", markup=False, highlight=False)
 
