@@ -508,7 +508,7 @@ def test_sigterm_and_sighup_write_the_partial_result(tmp_path, sig, code):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == code, stderr
-    assert f"PARTIAL (interrupted by {sig.name})" in stdout, stdout
+    assert f"PARTIAL (interrupted) by {sig.name}:" in stdout, stdout
     assert f"wrote {out}" in stdout.replace("\n", "") and "Traceback" not in stderr
     ds = load_result(out)
     assert ds.attrs["partial"] == 1
@@ -555,7 +555,7 @@ def test_sigterm_during_a_real_run_writes_the_partial_result(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143, stderr
-    assert "PARTIAL (interrupted by SIGTERM)" in stdout and "Traceback" not in stderr
+    assert "PARTIAL (interrupted) by SIGTERM:" in stdout and "Traceback" not in stderr
     ds = load_result(out)
     assert ds.attrs["partial"] == 1
     done = np.isfinite(ds.y.isel(path=0, agent=0).values)

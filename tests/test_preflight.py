@@ -183,7 +183,7 @@ def test_memory_estimate_counts_the_recorded_samples():
     noise columns each; 0.1 s at dt 1e-5 recorded every 1e-3 s: 101 samples."""
     pf = _pf()
     sc = load_scenario("numerical").replace(horizon=0.1)
-    need, parts, _ = pf.memory_estimate(sc, 3)
+    need, parts, _ = pf.memory_estimate(sc, 3, writes=True)
     per_sample = 4 * 8 + 2 * 4 + 2 * 8           # state, z and e*, u and omega
     assert parts["recorded samples"] == 8 * 3 * 101 * per_sample
     per_sample_ds = 4 * (2 + 1 + 2 + 3 + 2 * 2 + 1)  # x, alpha*, eta, 3 estimates, u, omega, e
@@ -195,9 +195,9 @@ def test_memory_refusal_names_the_estimate_and_what_reduces_it(monkeypatch):
     pf = _pf()
     monkeypatch.setattr(pf, "available_memory", lambda: 2 ** 30)
     sc = load_scenario("numerical")
-    pf.preflight(sc, paths=1, seed=0)  # 26 MiB: fits
+    pf.preflight(sc, paths=1, seed=0, writes=True)  # 26 MiB: fits
     with pytest.raises(ScenarioError) as info:
-        pf.preflight(sc, paths=100, seed=0)
+        pf.preflight(sc, paths=100, seed=0, writes=True)
     msg = str(info.value)
     # by hand: 100 paths x 20001 samples x 8 B; the peak is the dataset (52 values a
     # sample) and its encoded file (52 + 8 values) held together, + 2 KiB a path:
@@ -205,6 +205,10 @@ def test_memory_refusal_names_the_estimate_and_what_reduces_it(monkeypatch):
     assert msg.startswith("numerical: memory: the run needs about 1.67 GiB")
     assert "GiB of memory (recorded samples" in msg and "but about 1 GiB is available" in msg
     assert msg.endswith("reduce --paths, shorten --horizon or raise --record-every")
+    # simulate() alone does not encode a file: samples and dataset together,
+    # 8 * 100 * 20001 * (56 + 52) + 100 * 2048 = 1.728e9 B = 1.61 GiB
+    with pytest.raises(ScenarioError, match="needs about 1.61 GiB"):
+        pf.preflight(sc, paths=100, seed=0)
 
 
 def test_available_memory_is_known_here():
@@ -303,3 +307,18 @@ def test_run_prints_the_statuses(monkeypatch, capsys, tmp_path):
 
 def test_without_statuses_the_summary_counts_exits_and_divergences():
     assert outcome_lines(_fake_result()) == ["funnel exits: 0/1, diverged: 0/1"]
+
+
+def test_an_unexpected_exception_is_one_line_without_debug(monkeypatch, capsys, tmp_path):
+    def broken(*a, **k):
+        raise TypeError("unsupported operand\ntype(s)")
+
+    monkeypatch.setattr(simmod, "simulate", broken)
+    argv = ["run", "numerical", "--out", str(tmp_path / "r.nc")]
+    rc, _, err = _cli(argv, capsys)
+    assert rc == 1
+    assert err.splitlines() == ["error: unexpected TypeError: unsupported operand type(s) (a bug "
+                                "in fuzzybct; run with --debug for the traceback)"]
+    with pytest.raises(TypeError):
+        main(["--debug", *argv])
+    assert list(tmp_path.iterdir()) == []  # the lock is released

@@ -1,4 +1,4 @@
-"""User functions with defects, for the hostile-input tests (importable as "user_functions:<name>")."""
+"""User functions with defects for the hostile-input tests ("user_functions:<name>")."""
 
 import math
 

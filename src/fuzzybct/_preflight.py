@@ -102,7 +102,7 @@ class Plan:
 
 
 def preflight(sc, *, paths: int, seed: int, max_steps: float | None = None,
-              brownian_substeps: int = 1, warn: bool = False) -> Plan:
+              brownian_substeps: int = 1, writes: bool = False, warn: bool = False) -> Plan:
     """Every check of a run that can be made before compiling (see the module docstring).
 
     Parameters
@@ -115,6 +115,9 @@ def preflight(sc, *, paths: int, seed: int, max_steps: float | None = None,
         Most agent-steps per path; default :data:`DEFAULT_MAX_STEPS`;
         ``math.inf`` lifts the limit.
     brownian_substeps : int
+    writes : bool
+        The result will be written as netCDF (``fuzzybct run``): the file encoded in
+        memory counts in the memory estimate.
     warn : bool
         Also issue each warning as a :class:`PreflightWarning`.
 
@@ -132,7 +135,8 @@ def preflight(sc, *, paths: int, seed: int, max_steps: float | None = None,
     paths = int(paths)
     check_seed(seed)
     n_steps, agent_steps = step_count(sc, max_steps)
-    need, parts, hint = memory_estimate(sc, paths, brownian_substeps=brownian_substeps)
+    need, parts, hint = memory_estimate(sc, paths, brownian_substeps=brownian_substeps,
+                                        writes=writes)
     have = available_memory()
     if have is not None and need > have:
         detail = "; ".join(f"{k} {_size(v)}" for k, v in parts.items() if v)
@@ -207,21 +211,26 @@ def step_count(sc, max_steps: float | None = None) -> tuple[int, int]:
     return n_steps, agent_steps
 
 
-def memory_estimate(sc, paths: int, *, brownian_substeps: int = 1):
+def memory_estimate(sc, paths: int, *, brownian_substeps: int = 1, writes: bool = True):
     """Peak memory of a run of the simulation driver, estimated before allocating.
 
     Counts the recorded samples (state, ``z``, ``e*``, ``u``, ``omega`` at every
     record time, per path), the result dataset built from them, the netCDF
-    file encoded in memory (taken as large as the dataset: compression may not
-    help), the Brownian increments of one chunk (at least one record interval
-    of steps) and a per-path overhead.  The peak is the largest of: samples +
-    chunk, samples + dataset, dataset + encoded file.
+    file encoded in memory when it is written (taken as large as the float
+    variables: compression may not help), the Brownian increments of one chunk
+    (at least one record interval of steps) and a per-path overhead.  The peak
+    is the largest of: samples + chunk, samples + dataset, dataset + encoded
+    file.  It describes the driver of :mod:`fuzzybct.simulation` as it
+    allocates today (recorded samples dominate; the increments only when one
+    record interval holds very many steps).
 
     Parameters
     ----------
     sc : Scenario
     paths : int
     brownian_substeps : int
+    writes : bool
+        Count the encoded netCDF file.
 
     Returns
     -------
@@ -247,7 +256,7 @@ def memory_estimate(sc, paths: int, *, brownian_substeps: int = 1):
     # bipartite_error (z and e_star reuse the sample buffers)
     per_rec_ds = N * (nmax + (nmax - 1) + nmax + 3 + 2 * Mmax + 1)
     dataset = 8 * P * n_rec * per_rec_ds
-    encoded = dataset + 8 * P * n_rec * 2 * N
+    encoded = dataset + 8 * P * n_rec * 2 * N if writes else 0
     # one chunk: ~32 MiB of increments, never less than one record interval
     per_step = P * R * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)

@@ -5,6 +5,8 @@ Every refusal of bad input prints one line (``error: <file>: <field> = <value>:
 instead.  Usage errors of the command line itself (``--paths abc``, an unknown
 option) are one line too (``error: --paths: 'abc' is not an integer``), status 2.
 
+An unexpected exception (a bug) is one line too, status 1, naming ``--debug``.
+
 Exit status of ``run``: 0 done; 2 refused (bad input, an output that is held by
 another process, not enough memory, too many steps); 130 interrupted by SIGINT
 (Ctrl-C), 143 by SIGTERM, 129 by SIGHUP (128 + the signal's number): the part
@@ -155,7 +157,8 @@ def run(
         if max_steps is not None and not max_steps > 0:
             raise ScenarioError("must be > 0 (agent-steps per path)", field="--max-steps",
                                 value=max_steps)
-        plan = _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps)
+        plan = _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps,
+                                    writes=True)
     except ScenarioError as err:
         _fail(err)
     _warn(plan.warnings)
@@ -195,7 +198,7 @@ def run(
     finally:
         lock.release()
     partial = bool(ds.attrs["partial"])
-    state = f"PARTIAL (interrupted by {sig.name})" if partial else "complete"
+    state = f"PARTIAL (interrupted) by {sig.name}" if partial else "complete"
     console.print(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g}, "
                   f"method = {ds.attrs['method']}, wall {ds.attrs['wall_time_s']:.1f} s",
                   markup=False, highlight=False)
@@ -204,7 +207,7 @@ def run(
     zmax = ds.max_abs_z_after_settling.mean("path").values
     console.print("mean over paths of max_{t >= T_s} |z_i1|: "
                   + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(zmax)),
-                  markup=False, highlight=False)
+                  markup=False, highlight=False, soft_wrap=True)
     console.print(f"wrote {out}" + (f" and {mat}" if mat is not None else ""), markup=False,
                   highlight=False)
     if partial or sig.signum is not None:
@@ -340,7 +343,8 @@ class _Signals:
     def name(self) -> str:
         if self.signum is None:
             return self._NAMES["SIGINT"]
-        return self._NAMES.get(signal.Signals(self.signum).name, signal.Signals(self.signum).name)
+        name = signal.Signals(self.signum).name
+        return self._NAMES.get(name, name)
 
     @property
     def exit_code(self) -> int:
@@ -627,6 +631,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     click = _click()
     args = list(sys.argv[1:] if argv is None else argv)
+    _STATE["debug"] = False  # set by the callback of this invocation
     try:
         rv = app(args=args, standalone_mode=False, prog_name="fuzzybct")
     except click.exceptions.NoArgsIsHelpError as exc:
@@ -649,6 +654,20 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except SystemExit as exc:
         return int(exc.code or 0)
+    except MemoryError:
+        if _STATE["debug"]:
+            raise
+        err_console.print("error: out of memory (MemoryError); reduce the problem size",
+                          markup=False, highlight=False)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback with --debug
+        if _STATE["debug"] or "--debug" in args:
+            raise
+        err_console.print(f"error: unexpected {type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:300]} (a bug in fuzzybct; run with "
+                          "--debug for the traceback)", markup=False, highlight=False,
+                          emoji=False, soft_wrap=True)
+        return 1
     return int(rv) if isinstance(rv, int) else 0
 
 
