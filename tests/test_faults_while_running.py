@@ -641,3 +641,34 @@ def test_a_refused_run_releases_its_lock(tmp_path, monkeypatch, capsys):
     assert list(tmp_path.iterdir()) == []
     with fio.output_lock(out):  # free
         pass
+
+
+_COMPILING_CLI = textwrap.dedent("""
+    import sys, time
+    import fuzzybct.simulation as simmod
+
+    def compiling(*args, **kw):  # a signal during the compilation, before any step
+        print("test-hook: compiling", file=sys.stderr, flush=True)
+        time.sleep(60)
+        raise AssertionError("not interrupted")
+
+    simmod.simulate = compiling
+    from fuzzybct.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_sigterm_before_the_first_step_is_one_line_and_no_file(tmp_path):
+    out = tmp_path / "r.nc"
+    proc = _start(_COMPILING_CLI, ["run", "numerical", "--out", str(out)], tmp_path)
+    try:
+        _wait_for(proc, "test-hook: compiling", limit_s=120)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert stderr.splitlines() == [f"error: interrupted by SIGTERM before the result was "
+                                   f"written; nothing was written under {out}"]
+    assert list(tmp_path.iterdir()) == []  # no result, no lock file

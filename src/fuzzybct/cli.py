@@ -64,7 +64,11 @@ def _fmt_set(idx) -> str:
 
 @app.command()
 def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file.")):
-    """Load and validate a scenario; print the graph facts and Assumptions 1-3."""
+    """Load and validate a scenario; print the graph facts and Assumptions 1-3.
+
+    The scenario's checks of `run` are made too (a numerically singular L + B,
+    non-finite user functions), so that both accept and refuse the same files.
+    """
     from fuzzybct._preflight import check_scenario
     from fuzzybct.config import initial_consensus_error, load_scenario
 

@@ -44,7 +44,6 @@ import signal
 import tempfile
 import threading
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 import numpy as np
