@@ -638,7 +638,7 @@ def main(argv: list[str] | None = None) -> int:
     _STATE["debug"] = False  # set by the callback of this invocation
     try:
         rv = app(args=args, standalone_mode=False, prog_name="fuzzybct")
-    except click.exceptions.NoArgsIsHelpError as exc:
+    except getattr(click.exceptions, "NoArgsIsHelpError", ()) as exc:  # click >= 8.2
         text = exc.ctx.get_help()  # a bare command: its help, as before (typer's rich
         if text:                   # help prints itself and returns "")
             click.echo(text)

@@ -185,6 +185,8 @@ class output_lock:
             lockpath, fd = self._held.pop()
             _unlink(lockpath)  # while still held: no one can have locked this file
             os.close(fd)
+            if os.name == "nt":  # pragma: no cover - an open file cannot be removed there
+                _unlink(lockpath)
 
 
 def lock_path(path) -> Path:
@@ -194,9 +196,11 @@ def lock_path(path) -> Path:
 
 
 def _acquire(path: Path, field: str):
-    import fcntl
-
     lockpath = lock_path(path)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: an exclusively created file
+        return _acquire_excl(lockpath, path, field)
     for _ in range(100):
         try:
             fd = os.open(lockpath, os.O_RDWR | os.O_CREAT, 0o666)
@@ -228,6 +232,21 @@ def _acquire(path: Path, field: str):
         os.close(fd)
     raise ScenarioError(f"cannot lock {str(lockpath)!r} (it keeps being replaced)",
                         field=field, value=str(path))  # pragma: no cover
+
+
+def _acquire_excl(lockpath: Path, path: Path, field: str):  # pragma: no cover - not POSIX
+    """Without ``flock``: the lock is the existence of the file (a killed holder's stays)."""
+    try:
+        fd = os.open(lockpath, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
+    except FileExistsError:
+        raise ScenarioError(f"is being written by another process (it holds {lockpath.name}; "
+                            "remove that file if no fuzzybct process is running)",
+                            field=field, value=str(path)) from None
+    except OSError as exc:
+        raise ScenarioError(f"cannot create the lock file {str(lockpath)!r} "
+                            f"({_reason(exc)})", field=field, value=str(path)) from None
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return lockpath, fd
 
 
 def _read_pid(fd) -> int | None:
