@@ -508,7 +508,7 @@ def test_sigterm_and_sighup_write_the_partial_result(tmp_path, sig, code):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == code, stderr
-    assert f"PARTIAL (interrupted by {sig.name})" in stdout, stdout
+    assert f"PARTIAL (interrupted) by {sig.name}:" in stdout, stdout
     assert f"wrote {out}" in stdout.replace("\n", "") and "Traceback" not in stderr
     ds = load_result(out)
     assert ds.attrs["partial"] == 1
@@ -555,7 +555,7 @@ def test_sigterm_during_a_real_run_writes_the_partial_result(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143, stderr
-    assert "PARTIAL (interrupted by SIGTERM)" in stdout and "Traceback" not in stderr
+    assert "PARTIAL (interrupted) by SIGTERM:" in stdout and "Traceback" not in stderr
     ds = load_result(out)
     assert ds.attrs["partial"] == 1
     done = np.isfinite(ds.y.isel(path=0, agent=0).values)
@@ -641,3 +641,34 @@ def test_a_refused_run_releases_its_lock(tmp_path, monkeypatch, capsys):
     assert list(tmp_path.iterdir()) == []
     with fio.output_lock(out):  # free
         pass
+
+
+_COMPILING_CLI = textwrap.dedent("""
+    import sys, time
+    import fuzzybct.simulation as simmod
+
+    def compiling(*args, **kw):  # a signal during the compilation, before any step
+        print("test-hook: compiling", file=sys.stderr, flush=True)
+        time.sleep(60)
+        raise AssertionError("not interrupted")
+
+    simmod.simulate = compiling
+    from fuzzybct.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_sigterm_before_the_first_step_is_one_line_and_no_file(tmp_path):
+    out = tmp_path / "r.nc"
+    proc = _start(_COMPILING_CLI, ["run", "numerical", "--out", str(out)], tmp_path)
+    try:
+        _wait_for(proc, "test-hook: compiling", limit_s=120)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, stderr
+    assert stderr.splitlines() == [f"error: interrupted by SIGTERM before the result was "
+                                   f"written; nothing was written under {out}"]
+    assert list(tmp_path.iterdir()) == []  # no result, no lock file

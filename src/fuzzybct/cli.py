@@ -5,6 +5,8 @@ Every refusal of bad input prints one line (``error: <file>: <field> = <value>:
 instead.  Usage errors of the command line itself (``--paths abc``, an unknown
 option) are one line too (``error: --paths: 'abc' is not an integer``), status 2.
 
+An unexpected exception (a bug) is one line too, status 1, naming ``--debug``.
+
 Exit status of ``run``: 0 done; 2 refused (bad input, an output that is held by
 another process, not enough memory, too many steps); 130 interrupted by SIGINT
 (Ctrl-C), 143 by SIGTERM, 129 by SIGHUP (128 + the signal's number): the part
@@ -73,7 +75,11 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
                                               help="Also diagnose after a short noise-free "
                                                    "run past T_s.")):
     """Load and validate a scenario; print the graph facts, Assumptions 1-3 and a
-    stiffness diagnosis with recommendations."""
+    stiffness diagnosis with recommendations.
+
+    The scenario's checks of `run` are made too (a numerically singular L + B,
+    non-finite user functions), so that both accept and refuse the same files.
+    """
     from fuzzybct._preflight import check_scenario
     from fuzzybct.config import initial_consensus_error, load_scenario
 
@@ -237,7 +243,8 @@ def run(
         if max_steps is not None and not max_steps > 0:
             raise ScenarioError("must be > 0 (agent-steps per path)", field="--max-steps",
                                 value=max_steps)
-        plan = _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps)
+        plan = _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps,
+                                    writes=True)
     except ScenarioError as err:
         _fail(err)
     _warn(plan.warnings)
@@ -421,7 +428,8 @@ class _Signals:
     def name(self) -> str:
         if self.signum is None:
             return self._NAMES["SIGINT"]
-        return self._NAMES.get(signal.Signals(self.signum).name, signal.Signals(self.signum).name)
+        name = signal.Signals(self.signum).name
+        return self._NAMES.get(name, name)
 
     @property
     def exit_code(self) -> int:
@@ -436,7 +444,7 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
     say = lambda text: console.print(text, markup=False, highlight=False,  # noqa: E731
                                      soft_wrap=True)
     if ds.attrs["partial"]:
-        state = f"PARTIAL (interrupted by {interrupted_by})" if interrupted_by else \
+        state = f"PARTIAL (interrupted) by {interrupted_by}" if interrupted_by else \
             "PARTIAL (interrupted)"
     else:
         state = "complete"
@@ -893,9 +901,10 @@ def main(argv: list[str] | None = None) -> int:
     """
     click = _click()
     args = list(sys.argv[1:] if argv is None else argv)
+    _STATE["debug"] = False  # set by the callback of this invocation
     try:
         rv = app(args=args, standalone_mode=False, prog_name="fuzzybct")
-    except click.exceptions.NoArgsIsHelpError as exc:
+    except getattr(click.exceptions, "NoArgsIsHelpError", ()) as exc:  # click >= 8.2
         text = exc.ctx.get_help()  # a bare command: its help, as before (typer's rich
         if text:                   # help prints itself and returns "")
             click.echo(text)
@@ -915,6 +924,20 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except SystemExit as exc:
         return int(exc.code or 0)
+    except MemoryError:
+        if _STATE["debug"]:
+            raise
+        err_console.print("error: out of memory (MemoryError); reduce the problem size",
+                          markup=False, highlight=False)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback with --debug
+        if _STATE["debug"] or "--debug" in args:
+            raise
+        err_console.print(f"error: unexpected {type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:300]} (a bug in fuzzybct; run with "
+                          "--debug for the traceback)", markup=False, highlight=False,
+                          emoji=False, soft_wrap=True)
+        return 1
     return int(rv) if isinstance(rv, int) else 0
 
 
