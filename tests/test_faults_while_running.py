@@ -72,7 +72,11 @@ def _fake_simulate(*args, **kw):
     ds["funnel_exit_time"] = (("path",), [np.nan])
     ds["diverged_time"] = (("path",), [np.nan])
     ds["max_abs_z_after_settling"] = (("path", "agent"), [[1e-3, 2e-3]])
-    ds.attrs.update({"dt": 1e-5, "method": "euler-maruyama", "wall_time_s": 0.1})
+    ds["max_abs_u"] = (("path", "agent"), [[1.0, 2.0]])
+    ds["iae_transient"] = (("path", "agent"), [[1e-2, 2e-2]])
+    ds["max_abs_x"] = (("path", "agent"), [[1.0, 1.0]])
+    ds.attrs.update({"dt": 1e-5, "method": "euler-maruyama", "wall_time_s": 0.1,
+                     "horizon": 20.0, "sigma_inf": 0.05, "settling_time": 1.5})
     return ds
 
 
@@ -478,9 +482,13 @@ _STAND_IN_CLI = textwrap.dedent("""
             {"y": (("path", "time"), y[None, :]),
              "funnel_exit_time": (("path",), [np.nan]),
              "diverged_time": (("path",), [np.nan]),
-             "max_abs_z_after_settling": (("path", "agent"), [[1e-3]])},
+             "max_abs_z_after_settling": (("path", "agent"), [[1e-3]]),
+             "max_abs_u": (("path", "agent"), [[1.0]]),
+             "iae_transient": (("path", "agent"), [[1e-2]]),
+             "max_abs_x": (("path", "agent"), [[1.0]])},
             attrs={"fuzzybct_version": fuzzybct.__version__, "partial": partial, "dt": 1e-5,
-                   "method": "euler-maruyama", "wall_time_s": 0.1})
+                   "method": "euler-maruyama", "wall_time_s": 0.1, "horizon": 20.0,
+                   "sigma_inf": 0.05, "settling_time": 1.5})
 
     simmod.simulate = stand_in
     from fuzzybct.cli import main

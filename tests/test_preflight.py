@@ -72,9 +72,13 @@ def _fake_result(statuses=None, stop_time=None, stop_agent=None, n_agents=4):
         {"y": (("path", "time"), np.zeros((P, 3))),
          "funnel_exit_time": (("path",), np.full(P, np.nan)),
          "diverged_time": (("path",), np.full(P, np.nan)),
-         "max_abs_z_after_settling": (("path", "agent"), np.full((P, n_agents), 1e-3))},
+         "max_abs_z_after_settling": (("path", "agent"), np.full((P, n_agents), 1e-3)),
+         "max_abs_u": (("path", "agent"), np.full((P, n_agents), 1.0)),
+         "iae_transient": (("path", "agent"), np.full((P, n_agents), 1e-2)),
+         "max_abs_x": (("path", "agent"), np.full((P, n_agents), 1.0))},
         attrs={"fuzzybct_version": fuzzybct.__version__, "partial": 0, "dt": 1e-5,
-               "method": "euler-maruyama", "wall_time_s": 0.1})
+               "method": "euler-maruyama", "wall_time_s": 0.1, "horizon": 20.0,
+               "sigma_inf": 0.1, "settling_time": 0.8})
     if statuses is not None:
         ds["status"] = (("path",), np.asarray(statuses, dtype=np.int64))
         ds["stop_time"] = (("path",), np.asarray(stop_time, dtype=float))
