@@ -115,3 +115,16 @@ def test_tuning_tau_alone_finds_a_holding_filter():
     assert res.best is not None
     assert _held(simulate(res.scenario, paths=1, noise_scale=0.0, horizon=2.0, seed=5,
                           progress=False, record_every=0.5))
+
+
+@pytest.mark.slow
+def test_trials_on_a_local_dask_cluster_give_the_same_search(tmp_path):
+    """The search does not depend on where its trials run (two Dask worker processes)."""
+    from fuzzybct._cluster import Executor
+
+    kw = dict(budget=4, seed=2, check_paths=0, **RUN)
+    here = tune("numerical-antagonistic", "controller.k", "2:16", **kw)
+    with Executor(2) as ex:
+        there = tune("numerical-antagonistic", "controller.k", "2:16", executor=ex, **kw)
+    assert [t["controller.k"] for t in here.trials] == [t["controller.k"] for t in there.trials]
+    assert [t["score"] for t in here.trials] == [t["score"] for t in there.trials]

@@ -705,7 +705,10 @@ def tune(
     method: Optional[str] = typer.Option(None, help="Integration scheme."),
     budget: int = typer.Option(40, help="Largest number of trials."),
     seed: int = typer.Option(0, help="Seed of the search and of the trials' paths."),
-    workers: int = typer.Option(1, help="Processes running a generation's trials."),
+    workers: int = typer.Option(1, help="Dask worker processes running a generation's "
+                                "trials (1: in this process)."),
+    scheduler: Optional[str] = typer.Option(None, help="Address of an existing Dask "
+                                            "scheduler (or $FUZZYBCT_SCHEDULER)."),
     out: Path = typer.Option(Path("tuned.toml"), help="Tuned scenario file (TOML)."),
     store: Optional[Path] = typer.Option(None, help="Folder of trial files (resumable; "
                                          "default: OUT with suffix .trials)."),
@@ -713,10 +716,9 @@ def tune(
 ):
     """Search for settings that keep the funnel on every path; write the tuned scenario,
     a CSV table and a figure of the trials."""
-    import multiprocessing
     import shlex
-    from concurrent.futures import ProcessPoolExecutor
 
+    from fuzzybct._cluster import Executor
     from fuzzybct.io import check_output_path
     from fuzzybct.tune import plot_trials, tune as _tune, write_tuned
 
@@ -725,25 +727,22 @@ def tune(
     try:
         for p_, f_ in ((out, "--out"), (table, "table"), (figure, "figure")):
             check_output_path(p_, overwrite=overwrite, field=f_)
-        if workers < 1:
-            raise ScenarioError("must be an integer >= 1", field="--workers", value=workers)
-        ex = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-              if workers > 1 else None)
+        ex = Executor(workers, scheduler,
+                      log=lambda line: console.print(line, markup=False, highlight=False))
 
         def _progress(done, total, best):
             console.print(f"  trials {done}/{total}, best objective "
                           + (f"{best:.5g}" if best is not None else "(none feasible yet)"),
                           highlight=False)
 
-        try:
+        with ex:
             res = _tune(scenario, params, bounds, objective=objective, paths=paths,
                         noise_scale=noise_scale, horizon=horizon, dt=dt, method=method,
                         budget=budget, seed=seed,
                         store=store or out.with_suffix(".trials"), executor=ex,
                         progress=_progress)
-        finally:
-            if ex is not None:
-                ex.shutdown()
+            if ex.compile_summary():
+                console.print(ex.compile_summary(), markup=False, highlight=False)
         table.write_text(res.table())
         plot_trials(res, figure, overwrite=True)
         n_ok = sum(t["feasible"] for t in res.trials)

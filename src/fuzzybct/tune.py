@@ -235,7 +235,8 @@ def _outcome(ds, horizon: float) -> dict:
 
 def evaluate(scenario: Scenario, *, objective: str = "iae", paths: int = 2, seed: int = 0,
              horizon: float | None = None, noise_scale: float | None = None,
-             dt: float | None = None, method: str | None = None) -> dict:
+             dt: float | None = None, method: str | None = None,
+             threads: int | None = None) -> dict:
     """Run one trial and score it.
 
     Parameters
@@ -246,6 +247,8 @@ def evaluate(scenario: Scenario, *, objective: str = "iae", paths: int = 2, seed
         Monte Carlo paths and root seed.
     horizon, noise_scale, dt, method : optional
         Override the scenario's ``[simulation]`` values.
+    threads : int, optional
+        Numba threads of the simulation (default: numba's).
 
     Returns
     -------
@@ -264,7 +267,7 @@ def evaluate(scenario: Scenario, *, objective: str = "iae", paths: int = 2, seed
     sc = scenario.replace(horizon=horizon, noise_scale=noise_scale, dt=dt, method=method)
     h = sc.horizon
     rec = sc.horizon  # one sample at t = 0 and one at the end: only statistics are used
-    ds = simulate(sc, paths=paths, seed=seed, record_every=rec, progress=False)
+    ds = simulate(sc, paths=paths, seed=seed, record_every=rec, progress=False, threads=threads)
     out = _outcome(ds, h)
     feasible = out["n_failed"] == 0
     if objective == "iae":
@@ -330,6 +333,34 @@ class TuneResult:
         return "\n".join(lines) + "\n"
 
 
+def _ordered_map(executor):
+    """``map(fn, tasks)`` returning results in task order on `executor`.
+
+    `executor` is None (this process), a :class:`fuzzybct._cluster.Executor` (whose
+    ``map`` yields ``(index, result)`` as tasks complete; a task that failed yields
+    its exception, raised here) or any object with a ``concurrent.futures``-style
+    ordered ``map``.
+    """
+    if executor is None:
+        return map
+    from fuzzybct._cluster import Executor
+
+    if not isinstance(executor, Executor):
+        return executor.map
+
+    def ordered(fn, tasks):
+        tasks = list(tasks)
+        out = [None] * len(tasks)
+        for i, res in executor.map(fn, tasks):
+            if isinstance(res, BaseException):
+                raise res
+            executor.note(res)
+            out[i] = res
+        return out
+
+    return ordered
+
+
 def _trial_key(toml: str, values, run: dict) -> str:
     blob = json.dumps({"scenario": toml, "values": [repr(float(v)) for v in values],
                        "run": run}, sort_keys=True)
@@ -350,7 +381,7 @@ def _run_trial(task: dict) -> dict:
     params = [TuneParam(**p) for p in task["params"]]
     try:
         sc = apply_params(base, params, task["values"])
-        res = evaluate(sc, **task["run"])
+        res = evaluate(sc, threads=task.get("threads"), **task["run"])
     except ScenarioError as err:  # a value the schema refuses is an infeasible trial
         res = {"feasible": False, "objective": math.nan, "score": _INFEASIBLE * 2.0,
                "n_exit": 0, "n_diverged": 0, "n_failed": task["run"]["paths"],
@@ -385,9 +416,10 @@ def tune(scenario, params, bounds=None, *, objective: str = "iae", paths: int = 
     store : str or Path, optional
         Folder of point files (one JSON file a trial).  A second call with the same
         arguments and store evaluates nothing that is already there.
-    executor : object with a ``map(fn, iterable)`` method, optional
-        Where a generation's trials run (default: in this process).  A
-        ``concurrent.futures`` executor or a Dask client wrapper both work.
+    executor : object, optional
+        Where a generation's trials run (default: in this process): an open
+        :class:`fuzzybct._cluster.Executor` (a Dask LocalCluster or scheduler), or
+        any object with a ``concurrent.futures``-style ``map``.
     check_paths : int, optional
         Re-run the best setting on this many fresh paths (seed ``seed + 1``) and
         report it in ``result.check`` (default: `paths`; 0 to skip).
@@ -426,7 +458,7 @@ def tune(scenario, params, bounds=None, *, objective: str = "iae", paths: int = 
     cache: dict[tuple, dict] = {}
     t_start = _time.perf_counter()
     pdicts = [p.__dict__ for p in plist]
-    mapper = executor.map if executor is not None else map
+    mapper = _ordered_map(executor)
 
     def batch(units):
         todo = []
