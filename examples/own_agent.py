@@ -25,7 +25,7 @@ def main(argv=None):
     sc = fuzzybct.load_scenario(HERE / "custom_network.toml")
     sc = on_manifold(sc)                 # x_(i,j+1)(0) = alphastar_ij(0)
     print(f"{sc.name}: N = {sc.n_agents}, orders {[a.order for a in sc.agents]}, "
-          f"groups S = {list(sc.graph.gauge)}")
+          f"groups S = {[int(s) for s in sc.graph.gauge]}")
     if args.quick:
         ds = fuzzybct.simulate(sc, paths=1, horizon=0.002, dt=1e-6, record_every=1e-4,
                                noise_scale=0.0, progress=False)

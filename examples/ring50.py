@@ -21,7 +21,7 @@ def ring_scenario(n=50, cuts=(9, 19, 29, 39)):
     g = ring_with_cuts(n, cuts=cuts, leader_weight=1.0, leaders=(0,))
     A = np.asarray(g.adjacency.todense() if hasattr(g.adjacency, "todense")
                    else g.adjacency)
-    edges = [[i + 1, m + 1, float(A[i, m])] for i, m in zip(*np.nonzero(A))]
+    edges = [[int(i) + 1, int(m) + 1, float(A[i, m])] for i, m in zip(*np.nonzero(A))]
     d = tomllib.loads(fuzzybct.load_scenario("numerical").to_toml())
     d["name"] = f"ring{n}"
     d["description"] = f"{n} numerical agents on a ring with cuts {list(cuts)}"

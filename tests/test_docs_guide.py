@@ -97,7 +97,10 @@ def _run_document(name, tmp_path, monkeypatch, *, slow: bool):
         elif block["tag"] == "slow" and not slow:
             continue
         elif block["lang"] == "python":
-            exec(compile(block["code"], where, "exec"), ns)  # noqa: S102
+            # from a real file, so that numba's cache=True finds the source
+            src = tmp_path / f"_{name}_line{block['line']}.py"
+            src.write_text(block["code"], encoding="utf-8")
+            exec(compile(block["code"], str(src), "exec"), ns)  # noqa: S102
         elif block["lang"] in ("bash", "sh", "console"):
             _run_bash(block, monkeypatch)
         else:
@@ -133,6 +136,13 @@ def test_readme_is_short_and_starts_with_the_set_up():
     assert "docs/guide.md" in text
     for img in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
         assert (ROOT / img).is_file(), img
+
+
+def test_the_dynamics_shown_in_the_guide_are_those_of_the_example():
+    shown = next(b["code"] for b in _blocks(DOCS["guide"]) if "def third_order" in b["code"])
+    module = (ROOT / "examples" / "my_agents.py").read_text()
+    for line in shown.splitlines():
+        assert line.strip() in module, line
 
 
 @pytest.mark.parametrize("script", ["own_agent.py", "ring50.py", "fault_severity.py"])

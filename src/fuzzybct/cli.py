@@ -220,7 +220,7 @@ def plot(
     out: Path = typer.Option(Path("figures"), help="Output folder (created if missing)."),
     overwrite: bool = typer.Option(False, help="Replace existing figure files."),
 ):
-    """Draw the paper's figures (cf. Figs. 2-16) of a result as PNG (300 dpi) and PDF."""
+    """Draw the paper's figures (as its Figs. 2-16) of a result as PNG (300 dpi) and PDF."""
     from fuzzybct.io import load_result
     from fuzzybct.plotting import plot_all
 
