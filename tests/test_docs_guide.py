@@ -17,6 +17,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -90,6 +91,7 @@ def _run_document(name, tmp_path, monkeypatch, *, slow: bool):
     ran = 0
     for block in _blocks(DOCS[name]):
         where = f"{DOCS[name].name}:{block['line']}"
+        t0 = time.perf_counter()
         if block["tag"] == "setup":
             _check_setup(block)
         elif block["tag"] == "matlab" or block["lang"] == "matlab":
@@ -105,6 +107,7 @@ def _run_document(name, tmp_path, monkeypatch, *, slow: bool):
             _run_bash(block, monkeypatch)
         else:
             raise AssertionError(f"{where}: a {block['lang'] or 'plain'} block is not tested")
+        print(f"{where}: {time.perf_counter() - t0:.1f} s")   # shown with pytest -s
         ran += 1
     return ran
 
