@@ -95,11 +95,15 @@ def test_reproduce_writes_every_file(repro):
     assert len(list((repro / "noise").glob("*.nc"))) == 2
 
 
-def test_html_embeds_the_figures(repro):
-    text = (repro / "report.html").read_text()
+def test_html_links_every_figure_and_stays_small(repro):
+    page = repro / "report.html"
+    text = page.read_text()
     n_png = len(list(repro.glob("figures/*/*.png"))) + 1     # + the noise study's figure
-    assert text.count('src="data:image/png;base64,') == n_png
-    assert "missing figure" not in text
+    srcs = re.findall(r'<img src="([^"]+\.png)"', text)
+    assert len(srcs) == n_png
+    assert all((repro / s).is_file() for s in srcs)          # relative to report.html
+    assert "missing figure" not in text and "base64" not in text
+    assert page.stat().st_size < 2_000_000
     assert "<table>" in text and "<h1>" in text
     assert "\\|" not in text                                 # escaped pipes were rendered
 

@@ -70,8 +70,8 @@ import xarray as xr
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from fuzzybct import __version__
-from fuzzybct.config import ScenarioCfg, builtin_scenarios, parse_scenario
 from fuzzybct import stats as _stats
+from fuzzybct.config import ScenarioCfg, builtin_scenarios, parse_scenario
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["Sweep", "SweepPoint", "load_sweep", "parse_sweep", "run_sweep", "summarize",
