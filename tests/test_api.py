@@ -132,3 +132,10 @@ def test_every_public_name_has_a_numpydoc_docstring_with_every_parameter():
     assert not problems, "\n".join(problems)
     fixed = sorted(n for n in KNOWN_GAPS if n in found and not found[n])
     assert not fixed, f"documented now, remove from KNOWN_GAPS: {fixed}"
+
+
+def test_every_public_module_declares_its_public_names():
+    # the command line module's names are its commands (documented by --help)
+    missing = [m.__name__ for m in _public_modules()
+               if not hasattr(m, "__all__") and m.__name__ != "fuzzybct.cli"]
+    assert not missing
