@@ -80,3 +80,12 @@ def test_every_path_stopped_gives_a_note():
     var = stats.summarize(ds).max_abs_z_after_settling_mean
     assert np.isnan(var.values).all()
     assert "no path ran to the horizon (1 of 2 left the funnel, 1 diverged)" in var.attrs["note"]
+
+
+def test_summary_units_follow_the_models():
+    toml = 'name = "v"\n[agents]\nmodel = "vehicle"\n'
+    ds = _result([[1.0], [2.0]], [np.nan] * 2, [np.nan] * 2, scenario_toml=toml)
+    s = stats.summarize(ds)
+    assert s.max_abs_z_after_settling_mean.attrs["units"] == "m"
+    assert s.max_abs_u.attrs["units"] == "N"
+    assert stats.summarize(_result([[1.0]], [np.nan], [np.nan])).max_abs_u.attrs["units"] == "1"

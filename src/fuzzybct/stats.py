@@ -249,8 +249,11 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
                          for i in range(u.shape[1])])
     pe, pe_lo, pe_hi = wilson_interval(st["n_exited"], P)
     pd, pd_lo, pd_hi = wilson_interval(st["n_diverged"], P)
+    from fuzzybct._metadata import _units
+
     note = _nan_note(ds, st)
-    zattrs = {"units": "1"}
+    out_u, in_u = _units(ds)   # the models' output and input units ("1", or m and N)
+    zattrs = {"units": out_u}
     if note and np.isnan(mean).all():
         zattrs["note"] = note
     a = ("agent",)
@@ -273,7 +276,7 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
                 "long_name": "paths averaged: ran to the horizon and reached T_s",
                 "units": "1"}),
             "max_abs_u": (a, umax, {"long_name": "max over paths and steps of |u_ih| "
-                                                 "(eq. 33)", "units": "1"}),
+                                                 "(eq. 33)", "units": in_u}),
             "funnel_exit_probability": ((), pe, {
                 "long_name": "fraction of paths with |z_i1| >= sigma at some step",
                 "units": "1"}),
