@@ -130,3 +130,13 @@ def test_a_legend_with_many_agents_fits_the_figure():
     fig.canvas.draw()
     box = fig.legends[0].get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width + 0.5   # half a pixel of rounding
+
+
+def test_the_attributes_say_what_was_recorded(written):
+    # (uses the kernel compiled by the fixture) record_every beyond the horizon records
+    # t = 0 only, and the attribute says 1 s (it used to say 1e-05)
+    from fuzzybct.simulation import simulate
+
+    ds = simulate("numerical", horizon=0.01, dt=1e-5, record_every=1.0, progress=False)
+    assert ds.time.values.tolist() == [0.0] and ds.attrs["record_every"] == 1.0
+    assert ds.attrs["horizon"] == 0.01 and ds.attrs["dt"] == 1e-5
