@@ -23,6 +23,8 @@ results                            :func:`summarize`, :func:`mean_ci`,
 studies                            :func:`convergence_study`, :func:`noise_study`,
                                    :func:`topology_study`, :func:`run_sweep`,
                                    :func:`load_sweep`
+diagnosis and tuning               :func:`diagnose` (stiffness, feasibility),
+                                   :func:`tune` (settings that keep the funnel)
 errors                             :class:`ScenarioError` (a ``ValueError``)
 =================================  ===========================================
 
@@ -66,6 +68,8 @@ _LAZY = {
     "topology_study": "fuzzybct.studies.topologies",
     "run_sweep": "fuzzybct.sweep",
     "load_sweep": "fuzzybct.sweep",
+    "diagnose": "fuzzybct.diagnosis",
+    "tune": "fuzzybct.tuning",
 }
 
 __all__ = ["ScenarioError", "__version__", *_LAZY]

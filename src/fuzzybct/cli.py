@@ -720,7 +720,7 @@ def tune(
 
     from fuzzybct._cluster import Executor
     from fuzzybct.io import check_output_path
-    from fuzzybct.tune import plot_trials, tune as _tune, write_tuned
+    from fuzzybct.tuning import plot_trials, tune as _tune, write_tuned
 
     table = out.with_suffix(".csv")
     figure = out.with_suffix(".png")

@@ -1,4 +1,4 @@
-"""Tests of the tuner (fuzzybct.tune, `fuzzybct tune`).
+"""Tests of the tuner (fuzzybct.tuning, `fuzzybct tune`).
 
 `numerical-antagonistic` with the printed gains loses the funnel at about 0.65 s
 (DESIGN.md section 3, an independent prototype); with k = 12 for every agent, or
@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import fuzzybct.tune as tunemod
+import fuzzybct.tuning as tunemod
 from fuzzybct.cli import app
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
 from fuzzybct.simulation import simulate
-from fuzzybct.tune import apply_params, parse_params, tune
+from fuzzybct.tuning import apply_params, parse_params, tune
 
 RUN = dict(paths=1, noise_scale=0.0, horizon=1.5)  # noise off: the failure is deterministic
 
