@@ -24,16 +24,24 @@ simulated with :func:`fuzzybct.simulation.simulate` and reduced by
 one :class:`xarray.Dataset` with one dimension per grid key (and ``agent``)
 and written as netCDF (atomically, :func:`fuzzybct.io.save_dataset`).
 
-Nothing is lost when a run stops early: each finished point is saved at once
-as ``<out stem>.points/<hash>.nc`` next to the output, where ``<hash>`` is a
-digest of the point's complete scenario, the ``[run]`` settings and the
-package version.  A rerun of the same sweep skips the points already there
-(a changed base scenario or ``[run]`` changes the digests, so stale points are
-never reused; points added to a grid reuse the old ones).  A point whose
-simulation raises is recorded as failed, with NaN summaries and the error text
-in the variable ``error``; failed points are tried again by a rerun.  Paths
-that leave the funnel or diverge are results, not failures: they show in
-``funnel_exit_probability`` and ``divergence_probability``.
+Each point's paths run as tasks of ``paths_per_task`` paths (blocks; path
+``p`` of a point is seeded with ``SeedSequence(seed, spawn_key=(p,))`` in
+whatever block it runs, so the result does not depend on the block size, the
+workers or the completion order: bit-identical to one process running all
+paths).  Nothing is lost when a run stops early: each finished block is saved
+at once (atomically, with a SHA-256 of its data) as
+``<out stem>.points/blocks/<hash>/paths<first>-<last>.nc``, and when all blocks
+of a point are there its summary ``<out stem>.points/<hash>.nc`` is saved and
+the blocks removed; ``<hash>`` is a digest of the point's complete scenario,
+the ``[run]`` settings and the package version.  A rerun of the same sweep
+skips the points and blocks already there and intact (a truncated or corrupted
+file fails its checksum and is recomputed; a changed base scenario or ``[run]``
+changes the digests, so stale points are never reused; points added to a grid
+reuse the old ones).  A point whose simulation raises is recorded as failed,
+with NaN summaries and the error text in the variable ``error``; failed points
+are tried again by a rerun.  Paths that leave the funnel or diverge are
+results, not failures: they show in ``funnel_exit_probability`` and
+``divergence_probability``.
 
 ``[run]`` keys: ``paths`` (1), ``seed`` (0; every grid point uses the same
 seed, i.e. common random numbers across the grid), ``horizon``, ``dt``,
@@ -43,11 +51,11 @@ step, so a coarse sampling only saves memory), ``noise_scale``, ``method``
 not also be a grid key), ``on_funnel_exit`` ("stop"), ``ftpf`` ("improved")
 and ``brownian_substeps`` (1), as in :func:`fuzzybct.simulation.simulate`.
 
-The points run in parallel with Dask's local process scheduler (``workers``
-processes, started with "spawn"; each compiles the kernel once, about 20 s,
-and uses ``cpus // workers`` numba threads; without the optional ``dask``
-extra the standard library's process pool does the same); ``workers=1`` runs
-them one after the other in this process.
+The tasks run on :mod:`fuzzybct._cluster`'s execution layer: a Dask
+``LocalCluster`` of ``workers`` processes (numba threads = cores // workers
+each; every worker compiles the kernel once, on its first task), an existing
+Dask scheduler (``scheduler``, or ``$FUZZYBCT_SCHEDULER``), or, for
+``workers=1``, this process.  See docs/cluster.md.
 """
 
 from __future__ import annotations
