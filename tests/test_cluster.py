@@ -359,6 +359,7 @@ def test_a_sweep_through_an_external_scheduler_equals_one_process(warm_cluster, 
     path, ref = long_reference
     compile_s = _compile_seconds(cluster)
     assert all(s > 0 for s in compile_s)
+    print(f"kernel compilation per worker: {', '.join(f'{s:.1f} s' for s in compile_s)}")
     monkeypatch.setenv("FUZZYBCT_SCHEDULER", cluster["address"])   # as --scheduler
     capsys.readouterr()
     rc = main(["sweep", str(path), "--out", str(tmp_path / "c.nc"), "--paths-per-task", "2"])
@@ -425,6 +426,8 @@ def test_sigkill_of_the_client_then_a_rerun_computes_only_the_missing_blocks(
     assert m, stdout
     assert (int(m[1]), int(m[2]), int(m[3])) == (
         n_todo - len(unfinished_stored), len(unfinished_stored), n_todo)
+    print(f"client SIGKILLed with {len(finished)} point(s) and {len(unfinished_stored)} "
+          f"block(s) of unfinished points stored; the rerun: {m[0]}")
     xr.testing.assert_identical(_no_times(load_result(out)), _no_times(ref))
 
 
@@ -449,6 +452,7 @@ def test_killing_a_worker_during_a_sweep_it_still_completes_identically(
         time.sleep(0.1)
         assert proc.poll() is None, "the sweep finished before a worker could be killed"
         os.kill(cluster["pids"][victim], signal.SIGKILL)
+        print(f"SIGKILLed worker {victim} (pid {cluster['pids'][victim]}) holding {keys}")
         stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:

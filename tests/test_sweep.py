@@ -381,9 +381,9 @@ def test_cli_sweep_ctrl_c_exits_130_and_says_how_to_resume(swept, tmp_path, monk
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs for two workers")
 def test_points_fail_and_are_recorded_in_worker_processes(tmp_path):
-    """The process pool (Dask's, or the standard library's without the extra), cheaply:
-    points made invalid after validation fail in the workers before any compilation,
-    and come back recorded, each with its own error."""
+    """The embedded Dask LocalCluster, cheaply: points made invalid after validation fail
+    in the workers before any compilation, and come back recorded, each with its own
+    error."""
     path = _write_sweep(tmp_path)
     sw = load_sweep(path)
     broken = []

@@ -219,8 +219,12 @@ def warm_up(sc) -> float:
         if key in _COMPILED:
             return 0.0
         t0 = time.perf_counter()
-        simmod.simulate(sc, paths=1, seed=0, horizon=2 * float(sc.dt), noise_scale=0.0,
-                        threads=1, progress=False)
+        try:
+            simmod.simulate(sc, paths=1, seed=0, horizon=2 * float(sc.dt),
+                            record_every=float(sc.dt), noise_scale=0.0, threads=1,
+                            progress=False)
+        except Exception:  # noqa: BLE001 - the task's own simulate reports the problem
+            pass
         _COMPILED[key] = time.perf_counter() - t0
         return _COMPILED[key]
 
