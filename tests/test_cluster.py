@@ -135,6 +135,33 @@ def test_merge_refuses_blocks_that_do_not_tile(reference_64):
         _cluster.merge_paths([a, c])
 
 
+def test_a_noise_study_in_blocks_equals_one_block_per_scale():
+    from fuzzybct.studies.noise import noise_study
+
+    kw = {"paths": 4, "dt": 1e-5, "horizon": 0.05, "seed": 2}
+    whole = noise_study("vehicles", [0.0, 1.0], **kw)
+    split = noise_study("vehicles", [0.0, 1.0], paths_per_task=1, **kw)
+    for a, b in zip(whole, split):
+        a, b = a.copy(), b.copy()
+        a.attrs.pop("wall_time_s"), b.attrs.pop("wall_time_s")
+        xr.testing.assert_identical(a, b)
+    assert not np.array_equal(whole[1].y.values[0], whole[1].y.values[1])  # noisy paths differ
+    with pytest.raises(ScenarioError, match="--paths-per-task"):
+        noise_study("vehicles", [0.0], paths_per_task=0, **kw)
+
+
+def test_the_topology_study_runs_its_candidates_as_tasks():
+    from fuzzybct.studies.topologies import topology_study
+
+    lines: list[str] = []
+    res, meta = topology_study("vehicles", horizon=0.01, limit=2, workers=1, log=lines.append)
+    assert [r.candidate.index for r in res] == [1, 2] and meta["simulated"] == 2
+    assert sum(meta["counts"].values()) == 2
+    assert sum(line.startswith("[") for line in lines) == 2
+    with pytest.raises(ScenarioError, match="--workers"):
+        topology_study("vehicles", limit=1, workers=0)
+
+
 @pytest.fixture(scope="module")
 def wide(tmp_path_factory):
     """The 64-path point swept in this process with blocks of 8, 16 and 64 paths."""
