@@ -135,6 +135,33 @@ def test_merge_refuses_blocks_that_do_not_tile(reference_64):
         _cluster.merge_paths([a, c])
 
 
+def test_a_noise_study_in_blocks_equals_one_block_per_scale():
+    from fuzzybct.studies.noise import noise_study
+
+    kw = {"paths": 4, "dt": 1e-5, "horizon": 0.05, "seed": 2}
+    whole = noise_study("vehicles", [0.0, 1.0], **kw)
+    split = noise_study("vehicles", [0.0, 1.0], paths_per_task=1, **kw)
+    for a, b in zip(whole, split):
+        a, b = a.copy(), b.copy()
+        a.attrs.pop("wall_time_s"), b.attrs.pop("wall_time_s")
+        xr.testing.assert_identical(a, b)
+    assert not np.array_equal(whole[1].y.values[0], whole[1].y.values[1])  # noisy paths differ
+    with pytest.raises(ScenarioError, match="--paths-per-task"):
+        noise_study("vehicles", [0.0], paths_per_task=0, **kw)
+
+
+def test_the_topology_study_runs_its_candidates_as_tasks():
+    from fuzzybct.studies.topologies import topology_study
+
+    lines: list[str] = []
+    res, meta = topology_study("vehicles", horizon=0.01, limit=2, workers=1, log=lines.append)
+    assert [r.candidate.index for r in res] == [1, 2] and meta["simulated"] == 2
+    assert sum(meta["counts"].values()) == 2
+    assert sum(line.startswith("[") for line in lines) == 2
+    with pytest.raises(ScenarioError, match="--workers"):
+        topology_study("vehicles", limit=1, workers=0)
+
+
 @pytest.fixture(scope="module")
 def wide(tmp_path_factory):
     """The 64-path point swept in this process with blocks of 8, 16 and 64 paths."""
@@ -359,6 +386,7 @@ def test_a_sweep_through_an_external_scheduler_equals_one_process(warm_cluster, 
     path, ref = long_reference
     compile_s = _compile_seconds(cluster)
     assert all(s > 0 for s in compile_s)
+    print(f"kernel compilation per worker: {', '.join(f'{s:.1f} s' for s in compile_s)}")
     monkeypatch.setenv("FUZZYBCT_SCHEDULER", cluster["address"])   # as --scheduler
     capsys.readouterr()
     rc = main(["sweep", str(path), "--out", str(tmp_path / "c.nc"), "--paths-per-task", "2"])
@@ -425,6 +453,8 @@ def test_sigkill_of_the_client_then_a_rerun_computes_only_the_missing_blocks(
     assert m, stdout
     assert (int(m[1]), int(m[2]), int(m[3])) == (
         n_todo - len(unfinished_stored), len(unfinished_stored), n_todo)
+    print(f"client SIGKILLed with {len(finished)} point(s) and {len(unfinished_stored)} "
+          f"block(s) of unfinished points stored; the rerun: {m[0]}")
     xr.testing.assert_identical(_no_times(load_result(out)), _no_times(ref))
 
 
@@ -449,6 +479,7 @@ def test_killing_a_worker_during_a_sweep_it_still_completes_identically(
         time.sleep(0.1)
         assert proc.poll() is None, "the sweep finished before a worker could be killed"
         os.kill(cluster["pids"][victim], signal.SIGKILL)
+        print(f"SIGKILLed worker {victim} (pid {cluster['pids'][victim]}) holding {keys}")
         stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
