@@ -132,7 +132,7 @@ def merge_paths(parts: Sequence[xr.Dataset]) -> xr.Dataset:
     else:
         out = xr.concat(parts, dim="path", data_vars="minimal", coords="minimal",
                         compat="equals", join="exact", combine_attrs="override")
-    out = out.assign_coords(path=np.arange(expect))
+    out = out.assign_coords(path=("path", np.arange(expect), dict(parts[0]["path"].attrs)))
     attrs = dict(parts[0].attrs)
     attrs.pop("first_path", None)
     if "paths" in attrs:
@@ -325,7 +325,8 @@ def run_block(task: dict) -> dict:
         names = [n for n, v in ds.data_vars.items()
                  if "path" in v.dims and set(v.dims) <= {"path", "agent"}]
         ds = ds[names]
-    ds = ds.assign_coords(path=int(task["first_path"]) + np.arange(ds.sizes["path"]))
+    ds = ds.assign_coords(path=("path", int(task["first_path"]) + np.arange(ds.sizes["path"]),
+                                dict(ds["path"].attrs)))
     ds.attrs["first_path"] = int(task["first_path"])
     return {"dataset": ds, "error": "", "compile_s": compile_s,
             "elapsed_s": time.perf_counter() - t0, "worker": _where()}

@@ -1023,11 +1023,12 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
     keys = _grid_keys(ds)
     header = keys + ["status", "paths", _STATS[0][1] + " [95 % CI]",
                      "P(left the funnel) [95 % CI]", "P(diverged) [95 % CI]", "max abs(u)"]
+    dims = [dim_name(k) for k in keys]  # the dataset's dimensions (identifiers)
     rows = []
-    for index in np.ndindex(*(ds.sizes[k] for k in keys)):
-        sel = {k: i for k, i in zip(keys, index)}
+    for index in np.ndindex(*(ds.sizes[d] for d in dims)):
+        sel = {d: i for d, i in zip(dims, index)}
         pt = ds.isel(sel)
-        row = [_cell(pt[k].values) for k in keys]
+        row = [_cell(pt[d].values) for d in dims]
         row += [str(pt.status.values), str(ds.attrs.get("paths", ""))]
         z = pt.max_abs_z_after_settling_mean.values
         if np.isfinite(z).any():
@@ -1095,8 +1096,8 @@ def summary_figure(ds: xr.Dataset, key: str):
     from matplotlib.figure import Figure
 
     keys = _grid_keys(ds)
-    others = [k for k in keys if k != key]
-    x = ds[key].values
+    others = [dim_name(k) for k in keys if k != key]   # dataset dimensions
+    x = ds[dim_name(key)].values
     numeric = x.dtype.kind in "if"
     xs = x.astype(float) if numeric else np.arange(len(x), dtype=float)
     fig = Figure(figsize=(7.16, 2.6), layout="constrained")
@@ -1104,7 +1105,8 @@ def summary_figure(ds: xr.Dataset, key: str):
     combos = list(np.ndindex(*(ds.sizes[k] for k in others))) or [()]
     for combo in combos:
         sub = ds.isel({k: i for k, i in zip(others, combo)})
-        label = ", ".join(f"{k} = {_cell(sub[k].values)}" for k in others) or None
+        label = ", ".join(f"{sub[k].attrs.get('key', k)} = {_cell(sub[k].values)}"
+                          for k in others) or None
         zm = sub.max_abs_z_after_settling_mean.values      # (key, agent)
         with np.errstate(invalid="ignore"):
             a = np.array([int(np.nanargmax(r)) if np.isfinite(r).any() else 0 for r in zm])
