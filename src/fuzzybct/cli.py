@@ -412,6 +412,19 @@ def bench(
         _fail(err)
 
 
+@app.command()
+def warmup():
+    """Compile the kernel for the built-in models ahead (cached on disk for later runs)."""
+    import time
+
+    from fuzzybct._kernel.compile import warmup as _warmup
+
+    t0 = time.perf_counter()
+    _warmup()
+    console.print(f"kernel ready ({time.perf_counter() - t0:.1f} s)", markup=False,
+                  highlight=False)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fuzzybct`` console script."""
     try:

@@ -486,37 +486,52 @@ def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0
     Returns
     -------
     dict
-        ``status``, ``drift`` (n_state,), ``diffusion`` (n_state, n_noise),
+        ``status`` (0 fine, 1 ``|z| >= sigma``, 2 a ratio was clipped, or a kernel
+        status code 4/5), ``drift`` (n_state,), ``diffusion`` (n_state, n_noise),
         ``u`` and ``omega`` (n_act,), ``z`` and ``e_star`` (N,).
     """
     pk = pack(scenario)
-    kern = get_kernel(pk.dynamics, pk.leader_fn)
-    seg = _fault_segment(pk, t)
-    st, drift, diff, u, om, z, es = kern["rhs_once"](
-        np.ascontiguousarray(state, dtype=float), float(t), pk.C, pk.rho[seg], pk.nu[seg],
-        pk.perf_kind, pk.perf_params, pk.leader_kind, pk.leader_params, float(mu_clip))
+    mod, m = _kernel_model(scenario, noise_scale=1.0, mu_clip=mu_clip)
+    s = np.ascontiguousarray(state, dtype=float).reshape(-1, 1).copy()
+    f = np.zeros((m.ns, 1))
+    g = np.zeros((m.ns, m.rmax, 1))
+    out = np.zeros((m.n_out, 1))
+    st = np.zeros(1, np.int64)
+    mod.rhs_once(m, np.array([float(t)]), s, f, g, out, st)
+    N, M = m.N, m.M
+    status = int(st[0])
+    if status == 0 and out[2 * N + 2 * M, 0] != 0.0:
+        status = STATUS_SATURATED
     full = np.zeros((pk.n_state, pk.n_noise))  # each agent's rows, in global noise columns
     for i in range(len(pk.orders)):
         o, n = pk.block_off[i], pk.orders[i]
         r0, r1 = pk.noise_off[i], pk.noise_off[i + 1]
-        full[o:o + n, r0:r1] = diff[o:o + n, :r1 - r0]
-    return {"status": int(st), "drift": drift, "diffusion": full, "u": u,
-            "omega": om, "z": z, "e_star": es}
+        full[o:o + n, r0:r1] = g[o:o + n, :r1 - r0, 0]
+    return {"status": status, "drift": f[:, 0].copy(), "diffusion": full,
+            "u": out[2 * N:2 * N + M, 0].copy(), "omega": out[2 * N + M:2 * N + 2 * M, 0].copy(),
+            "z": out[:N, 0].copy(), "e_star": out[N:2 * N, 0].copy()}
+
+
+def _kernel_model(sc: Scenario, *, noise_scale: float, mu_clip: float):
+    """The lane kernel's module for `sc` and its :class:`~fuzzybct._kernel.layout.KernelModel`."""
+    from fuzzybct._kernel import compile as kcompile
+    from fuzzybct._kernel import layout
+
+    mod, ids = kcompile.kernel_for(sc)
+    return mod, layout.pack(sc, noise_scale=noise_scale, mu_clip=mu_clip, dyn_ids=ids)
 
 
 def initial_state(scenario: Scenario) -> np.ndarray:
     """A path's initial state vector, with ``alphastar(0) = alpha(0)`` (R10)."""
     pk = pack(scenario)
-    return _initial_state(pk)
+    return _initial_state(pk, scenario)
 
 
-def _initial_state(pk: Packed) -> np.ndarray:
-    kern = get_kernel(pk.dynamics, pk.leader_fn)
-    s = pk.s0.copy()
-    seg = _fault_segment(pk, 0.0)
-    kern["init_state"](s, pk.C, pk.rho[seg], pk.nu[seg], pk.perf_kind, pk.perf_params,
-                       pk.leader_kind, pk.leader_params)
-    return s
+def _initial_state(pk: Packed, sc: Scenario) -> np.ndarray:
+    mod, m = _kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
+    s = np.ascontiguousarray(pk.s0, dtype=float).reshape(-1, 1).copy()
+    mod.init_filters(m, s)
+    return s[:, 0].copy()
 
 
 # ---------------------------------------------------------------------------
@@ -530,7 +545,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
              progress: bool | None = None, ftpf: str | None = None,
-             chunk_steps: int | None = None, jacobian_every: int = 1) -> xr.Dataset:
+             chunk_steps: int | None = None, jacobian_every: int = 1,
+             first_path: int = 0, noise: str = "pcg64") -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -540,7 +556,18 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     paths : int
         Number of independent sample paths.
     seed : int
-        Root of ``numpy.random.SeedSequence``; path ``p`` uses ``spawn(paths)[p]``.
+        Root of ``numpy.random.SeedSequence``; path ``p`` uses
+        ``SeedSequence(seed, spawn_key=(first_path + p,))``, which is
+        ``SeedSequence(seed).spawn(n)[first_path + p]`` for any ``n``.
+    noise : {"pcg64", "tree"}
+        Source of the Brownian increments (explicit schemes).  ``"pcg64"``: drawn in
+        NumPy from each path's ``PCG64`` generator (as every earlier version).
+        ``"tree"``: drawn inside the kernel from each path's virtual Brownian tree
+        (counter-based normals keyed by the path's ``SeedSequence``), the path that
+        runs at any step size or adaptive steps read; ``brownian_substeps`` must be 1.
+    first_path : int
+        Index of the first path (>= 0): a run of paths ``a .. b-1`` can be split into
+        runs with ``first_path = a, a + k, ...`` that reproduce it path by path.
     dt, horizon, noise_scale, method, record_every : optional
         Override the scenario's ``[simulation]`` values.  ``method`` is one of
         :data:`fuzzybct.integrators.METHODS`.
@@ -610,7 +637,20 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
                             value=jacobian_every)
     jac_every = int(jacobian_every)
     paths = int(paths)
+    if int(first_path) != first_path or first_path < 0:
+        raise ScenarioError("must be an integer >= 0", field="first_path", value=first_path)
+    first_path = int(first_path)
     mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
+    if noise not in ("pcg64", "tree"):
+        raise ScenarioError("must be 'pcg64' or 'tree'", field="noise", value=noise)
+    if noise == "tree" and (mid != 0 or brownian_substeps != 1):
+        raise ScenarioError("the Brownian tree needs an explicit method and "
+                            "brownian_substeps = 1", field="noise", value=noise)
+    if mid == 0:
+        return _simulate_lanes(sc, paths=paths, seed=seed, first_path=first_path, noise=noise,
+                               mu_clip=mu_clip, on_funnel_exit=on_funnel_exit,
+                               brownian_substeps=int(brownian_substeps), threads=threads,
+                               progress=progress, chunk_steps=chunk_steps)
     pk = pack(sc)
     kern = get_kernel(pk.dynamics, pk.leader_fn)
     dt = sc.dt
@@ -626,7 +666,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     out_om = np.full((paths, n_rec, M), np.nan)
     stats = np.zeros((paths, 4, N))
     stats[:, 0] = -1.0  # "no step after T_s yet": becomes NaN in the dataset
-    s_init = _initial_state(pk)
+    s_init = _initial_state(pk, sc)
     S = np.tile(s_init, (paths, 1))
     alive = np.ones(paths, dtype=np.bool_)
     exit_t = np.full(paths, np.nan)
@@ -637,8 +677,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     W = np.zeros(shape + (shape[-1],))      # LU factors of I - dt J per follower (implicit)
     Wp = np.zeros(shape, dtype=np.int64)
     Wok = np.zeros(shape[:2], dtype=np.bool_)
-    gens = [np.random.Generator(np.random.PCG64(s))
-            for s in np.random.SeedSequence(seed).spawn(paths)]
+    gens = _generators(seed, first_path, paths)
     # chunk: a multiple of the record stride, about 32 MB of increments
     per_step = paths * max(R, 1) * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
@@ -692,6 +731,151 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
                        div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
                        on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
                        brownian_substeps=brownian_substeps, jacobian_every=jac_every)
+
+
+def _generators(seed, first_path, paths):
+    """Path ``p``'s generator: ``PCG64(SeedSequence(seed, spawn_key=(first_path + p,)))``."""
+    return [np.random.Generator(np.random.PCG64(np.random.SeedSequence(
+        seed, spawn_key=(first_path + p,)))) for p in range(paths)]
+
+
+LANES_MIN, LANES_MAX = 1, 64
+"""Lanes per block of the kernel (contract section 1): the smallest power of two that
+gives every thread one block, within these bounds (64 is fastest per lane here, a few
+paths use fewer lanes rather than computing padding; results
+do not depend on it)."""
+
+
+def _lanes_for(paths: int) -> int:
+    per_thread = -(-paths // max(1, numba.get_num_threads()))
+    L = LANES_MIN
+    while L < per_thread and L < LANES_MAX:
+        L *= 2
+    return L
+
+
+def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
+                    brownian_substeps, threads, progress, chunk_steps, lanes=None,
+                    increments=None, noise="pcg64"):
+    """The driver of the lane kernel (explicit schemes of :mod:`fuzzybct._kernel`)."""
+    from fuzzybct._kernel import registry, schemes  # noqa: F401 - registers the schemes
+    from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT
+
+    scheme = registry.get_scheme(sc.method)
+    pk = pack(sc)
+    mod, m = _kernel_model(sc, noise_scale=float(sc.noise_scale), mu_clip=mu_clip)
+    dt = sc.dt
+    n_steps = int(round(sc.horizon / dt))
+    rec_stride = max(1, int(round(sc.record_every / dt)))
+    n_rec = n_steps // rec_stride + 1
+    N, M, ns, R = sc.n_agents, pk.n_act, pk.n_state, pk.n_noise
+    n_threads_before = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(int(threads))  # before the lane count, which depends on it
+    L = _lanes_for(paths) if lanes is None else int(lanes)
+    nb = -(-paths // L)
+    Pp = nb * L
+    ws_shape = scheme.workspace(ns, m.rmax, R, L, int((3 * pk.orders + 2).max()))
+    ws_rows = int(np.prod(ws_shape)) // L
+    out_s = np.full((paths, n_rec, ns), np.nan)
+    out_o = np.full((paths, n_rec, 2 * N + 2 * M), np.nan)
+    s_init = _initial_state(pk, sc)
+    S = np.ascontiguousarray(np.broadcast_to(s_init[None, :, None], (nb, ns, L)))
+    active = np.zeros((nb, L), np.int64)
+    active.reshape(-1)[:paths] = 1
+    status = np.zeros((nb, L), np.int64)
+    stop_time = np.full((nb, L), np.nan)
+    stop_agent = np.full((nb, L), -1, np.int64)
+    sat = np.zeros((nb, L), np.int64)
+    stats = np.zeros((nb, 4, N, L))
+    stats[:, 0] = -1.0  # "no step after T_s yet": becomes NaN in the dataset
+    count = np.zeros((nb, 4), np.int64)
+    tree = noise == "tree" and increments is None
+    gens = _generators(seed, first_path, paths) if (increments is None and not tree) else None
+    keys = np.zeros((Pp, 2), np.uint64)
+    if tree:
+        from fuzzybct._kernel.rng import path_keys
+        keys[:paths] = path_keys(seed, first_path, first_path + paths)
+    per_step = Pp * max(R, 1) * 8 * brownian_substeps
+    chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
+    chunk = min(chunk, max(rec_stride, 4_000_000 // (paths * N) // rec_stride * rec_stride))
+    if chunk_steps is not None:
+        chunk = max(rec_stride, int(chunk_steps) // rec_stride * rec_stride)
+    chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))
+    partial = False
+    _compile_lanes(mod, m, scheme.id, S, ws_rows)
+    t_start = _time.perf_counter()
+    bar = _Progress(n_steps, enabled=progress)
+    try:
+        k0 = 0
+        while k0 <= n_steps and active.any():
+            nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
+            dW = np.zeros((Pp if not tree else 1, nsteps, max(R, 1)))
+            if tree:
+                pass
+            elif increments is None:
+                dW[:paths] = brownian_increments(gens, nsteps, max(R, 1), dt,
+                                                 brownian_substeps)
+            else:
+                dW[:paths] = increments(k0, nsteps)
+            nrec_chunk = (nsteps - 1) // rec_stride + 1
+            rs = np.full((Pp, nrec_chunk, ns), np.nan)
+            ro = np.full((Pp, nrec_chunk, 2 * N + 2 * M), np.nan)
+            mod.run_chunk(m, scheme.id, S, active, status, stop_time, stop_agent, sat, stats,
+                          count, k0, nsteps, n_steps, dt, dW, rec_stride, rs, ro, ws_rows,
+                          1 if tree else 0, keys)
+            r0 = k0 // rec_stride
+            out_s[:, r0:r0 + nrec_chunk] = rs[:paths]
+            out_o[:, r0:r0 + nrec_chunk] = ro[:paths]
+            k0 += nsteps
+            bar.update(min(k0, n_steps))
+    except KeyboardInterrupt:
+        partial = True
+    finally:
+        bar.close()
+        if threads is not None:
+            numba.set_num_threads(n_threads_before)
+    wall = _time.perf_counter() - t_start
+    times = np.arange(n_rec) * rec_stride * dt
+    st = status.reshape(-1)[:paths]
+    tstop = stop_time.reshape(-1)[:paths]
+    exit_t = np.where(st == FUNNEL_EXIT, tstop, np.nan)
+    div_t = np.where(st == DIVERGED, tstop, np.nan)
+    stats_p = stats.transpose(0, 3, 1, 2).reshape(Pp, 4, N)[:paths]
+    ds = _to_dataset(sc, pk, times, out_s, out_o[..., :N], out_o[..., N:2 * N],
+                     out_o[..., 2 * N:2 * N + M], out_o[..., 2 * N + M:], stats_p, exit_t,
+                     div_t, sat.reshape(-1)[:paths].copy(), seed=seed, paths=paths, mid=0,
+                     partial=partial, wall=wall, on_funnel_exit=on_funnel_exit,
+                     mu_clip=mu_clip, brownian_substeps=brownian_substeps)
+    from fuzzybct._kernel.status import NAMES
+    ds["status"] = (("path",), st.copy(), {
+        "long_name": "path status (kernel contract section 2)",
+        "flag_values": np.arange(len(NAMES)), "flag_meanings": " ".join(NAMES)})
+    ds["stop_time"] = (("path",), tstop.copy(), {"long_name": "time the path stopped (NaN: never)",
+                                                "units": "s"})
+    ds["stop_agent"] = (("path",), stop_agent.reshape(-1)[:paths].copy() + 1, {
+        "long_name": "agent (1-based) concerned by the stop, 0: none"})
+    ds.attrs["method"] = scheme.name
+    ds.attrs["first_path"] = int(first_path)
+    ds.attrs["noise"] = "tree" if tree else ("external" if increments is not None else "pcg64")
+    ds.attrs["rhs_evaluations"] = int(count[:, 0].sum())
+    return ds
+
+
+def _compile_lanes(mod, m, sid, S, ws_rows):
+    """Compile (or load from the disk cache) the lane kernel with a zero-step call;
+    say so with a spinner when it is not cached yet."""
+    from fuzzybct._kernel.compile import compile_notice
+
+    nb, ns, L = 1, S.shape[1], S.shape[2]
+    N, M = m.N, m.M
+    with compile_notice(mod):
+        mod.run_chunk(m, sid, np.zeros((nb, ns, L)), np.zeros((nb, L), np.int64),
+                      np.zeros((nb, L), np.int64), np.zeros((nb, L)),
+                      np.zeros((nb, L), np.int64), np.zeros((nb, L), np.int64),
+                      np.zeros((nb, 4, N, L)), np.zeros((nb, 4), np.int64), 0, 0, 0, 1.0,
+                      np.zeros((L, 1, max(m.R, 1))), 1, np.zeros((L, 1, ns)),
+                      np.zeros((L, 1, 2 * N + 2 * M)), ws_rows, 0, np.zeros((L, 2), np.uint64))
 
 
 def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):

@@ -63,7 +63,9 @@ where there is one (``stop_agent``, -1 otherwise).
 ``rhs_network(m, t, s, f, g, out, status)`` and, for block solvers,
 ``rhs_block(m, i, t, s, fb, gb, out, status)`` (agent ``i``'s block only, the
 neighbours' rows of ``s`` read as they are).  ``out`` carries the by-products that
-are recorded (``z (N, L)``, ``e_star (N, L)``, ``u (M, L)``, ``omega (M, L)``).
+are recorded: one ``(2 N + 2 M + 2, L)`` array with rows ``z`` (N), ``e_star`` (N),
+``u`` (M), ``omega`` (M), a saturation flag and the agent of a status event.  Both
+allocate their scratch per call; the time loop calls ``rhs.rhs_eval`` with its own.
 A lane whose evaluation fails sets its ``status`` (section 2) and keeps finite
 garbage in ``f`` / ``g`` (so that masked lanes never poison the vector loop).
 
@@ -71,10 +73,12 @@ garbage in ``f`` / ``g`` (so that masked lanes never poison the vector loop).
 ---------------------------------
 A scheme is a global ``numba.njit(cache=True)`` function with the fixed signature::
 
-    step(m, t, h, s, dW, active, ws, s_new, err, info, count) -> None
+    step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count) -> None
 
-reading the state ``s`` at ``t`` (per lane) and the increments ``dW`` over
-``[t, t + h]``, writing the proposed state ``s_new``, a local error estimate per
+reading the state ``s`` at ``t`` (per lane), its drift ``f`` and diffusion ``g``
+there (evaluated once per step by the time loop, which needs them for recording,
+statistics and status; an explicit scheme uses them as its first stage) and the
+increments ``dW`` over ``[t, t + h]``, writing the proposed state ``s_new``, a local error estimate per
 lane in ``err`` (scaled so that ``err <= 1`` means accept under the
 tolerances stored in ``m``; 0 for schemes without an estimate), and per lane
 ``info``: 0 = step computed, 1 = a stage left the funnel (reject and refine),

@@ -1,0 +1,159 @@
+"""The kernel's typed view of a scenario: :class:`KernelModel` (contract section 1).
+
+Every constant the right-hand side and the schemes read travels in one
+namedtuple with named fields (numba types it as a ``NamedTuple``), built in
+Python by :func:`pack`.  Every field has one fixed numba type whatever the
+scenario (int64 / float64 scalars, C-contiguous int64 / float64 arrays), so that
+the compiled kernel is cached on disk once and reused for every scenario.
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+
+import numpy as np
+
+__all__ = ["KernelModel", "pack", "linear_problem", "PROBLEM_CLOSED_LOOP", "PROBLEM_LINEAR"]
+
+PROBLEM_CLOSED_LOOP = 0
+PROBLEM_LINEAR = 1
+
+_FIELDS = (
+    # selection and sizes
+    "problem", "N", "ns", "R", "rmax", "M", "nmax", "n_out",
+    # block offsets (per agent): state, actuators, noise, parameters, steps
+    "order", "boff", "aoff", "noff", "poff", "soff", "model",
+    # signed digraph (CSR of a_im), q_i, b_i
+    "indptr", "indices", "weights", "q", "b",
+    # design parameters per step (index soff[i] + j) and per agent
+    "k", "w", "lam", "tau", "adapt",
+    # actuators: sgn(l_ih), l_ih; dynamics parameters (flat)
+    "sgn_l", "l_gain", "pflat",
+    # fuzzy bases (eq. 8): centres, 1/(2w^2), half-grid tables
+    "c1", "c2", "inv2w2", "halfgrid", "h1", "h2", "k1tab", "k2tab", "hmax",
+    # faults (eq. 10) as piecewise-constant segments
+    "bp", "rho", "nu",
+    # performance function and leader
+    "perf_kind", "perf_params", "leader_kind", "leader_params",
+    # run options
+    "noise_scale", "mu_clip", "ts_settle", "rtol", "atol",
+    # linear test SDE dX = (A X + a) dt + sum_c (B_c X + b_c) dW_c (problem 1);
+    # lin_B (R, ns, ns), lin_b (ns, R), as fuzzybct._kernel.testproblem.LinearModel
+    "lin_A", "lin_a", "lin_B", "lin_b",
+)
+
+KernelModel = namedtuple("KernelModel", _FIELDS)
+KernelModel.__doc__ = """Constants of one kernel run (see :mod:`fuzzybct._kernel`, section 1).
+
+``out`` rows of the right-hand side (``n_out = 2 N + 2 M + 2`` rows): ``z`` (N),
+``e_star`` (N), ``u`` (M), ``omega`` (M), a saturation flag (1 where some agent's
+``|z / sigma|`` was clipped), the agent concerned by a status event (-1: none).
+"""
+
+
+def _i(a):
+    return np.ascontiguousarray(np.asarray(a, dtype=np.int64).reshape(-1))
+
+
+def _f(a, ndim=1):
+    arr = np.asarray(a, dtype=np.float64)
+    if ndim == 1:
+        arr = arr.reshape(-1)
+    return np.ascontiguousarray(arr)
+
+
+_EMPTY2 = np.zeros((1, 1))
+_EMPTY3 = np.zeros((1, 1, 1))
+
+
+def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel:
+    """Build the :class:`KernelModel` of a scenario (problem 0, the closed loop).
+
+    Parameters
+    ----------
+    sc : fuzzybct.config.Scenario
+    noise_scale : float
+        Multiplies every diffusion (``[simulation] noise_scale``).
+    mu_clip : float
+        1: no clipping of ``z / sigma`` (policy "stop"); below 1: the clip level
+        (policy "saturate").
+    dyn_ids : sequence of int, optional
+        Kernel model id of each agent (see :mod:`fuzzybct._kernel.compile`);
+        default: built-in ids only.
+
+    Returns
+    -------
+    KernelModel
+    """
+    from fuzzybct.simulation import pack as pack_flat
+
+    pk = pack_flat(sc)
+    (orders, boff, aoff, noff, poff, _model, indptr, indices, weights, qv, bv,
+     k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat,
+     c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab, hmax) = pk.C
+    if dyn_ids is None:
+        from fuzzybct._kernel.compile import builtin_id
+        dyn_ids = [builtin_id(a.dynamics) for a in sc.agents]
+    N = int(orders.shape[0])
+    rmax = int(max(1, (np.diff(noff)).max()))
+    M = int(aoff[-1])
+    ts = sc.performance.settling_time
+    tau_all = np.where(np.isnan(tau_all), 1.0, tau_all)  # the padding entry is never read
+    return KernelModel(
+        problem=PROBLEM_CLOSED_LOOP, N=N, ns=int(boff[-1]), R=int(noff[-1]), rmax=rmax, M=M,
+        nmax=int(orders.max()), n_out=2 * N + 2 * M + 2,
+        order=_i(orders), boff=_i(boff), aoff=_i(aoff), noff=_i(noff), poff=_i(poff),
+        soff=_i(soff), model=_i(dyn_ids),
+        indptr=_i(indptr), indices=_i(indices), weights=_f(weights), q=_f(qv), b=_f(bv),
+        k=_f(k_all), w=_f(eps_all, 2), lam=_f(lam_all), tau=_f(tau_all), adapt=_f(adapt, 2),
+        sgn_l=_f(sgn_l), l_gain=_f(l_all), pflat=_f(pflat),
+        c1=_f(c1), c2=_f(c2), inv2w2=float(inv2w2), halfgrid=int(bool(halfgrid)),
+        h1=_i(h1), h2=_i(h2), k1tab=_f(k1tab, 2), k2tab=_f(k2tab, 2), hmax=float(hmax),
+        bp=_f(pk.breakpoints), rho=_f(pk.rho, 2), nu=_f(pk.nu, 2),
+        perf_kind=int(pk.perf_kind), perf_params=_f(pk.perf_params),
+        leader_kind=int(pk.leader_kind), leader_params=_f(pk.leader_params),
+        noise_scale=float(noise_scale), mu_clip=float(mu_clip),
+        ts_settle=float(ts) if ts is not None else 0.0, rtol=1e-3, atol=1e-6,
+        lin_A=_EMPTY2, lin_a=np.zeros(1), lin_B=_EMPTY3, lin_b=_EMPTY2,
+    )
+
+
+def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
+                   atol: float = 1e-6) -> KernelModel:
+    """The linear test SDE ``dX = (A X + a) dt + sum_c (B_c X + b_c) dW_c`` (problem 1,
+    one block, ``R`` noise columns), for the order tests of every scheme through the
+    same time loop and step code as the closed loop.
+
+    Parameters
+    ----------
+    A : array_like, shape (d, d)
+    a : array_like, shape (d,), optional
+    B : array_like, shape (R, d, d), optional
+    b : array_like, shape (d, R), optional
+    rtol, atol : float
+        Tolerances for schemes with an error estimate.
+
+    Returns
+    -------
+    KernelModel
+    """
+    A = _f(np.atleast_2d(A), 2)
+    d = A.shape[0]
+    R = 1 if B is None and b is None else (np.shape(B)[0] if B is not None else np.shape(b)[1])
+    a = np.zeros(d) if a is None else _f(a)
+    B = np.zeros((R, d, d)) if B is None else _f(np.reshape(B, (R, d, d)), 3)
+    b = np.zeros((d, R)) if b is None else _f(np.reshape(b, (d, R)), 2)
+    z1 = np.zeros(1)
+    zi = np.zeros(1, np.int64)
+    return KernelModel(
+        problem=PROBLEM_LINEAR, N=1, ns=d, R=R, rmax=R, M=0, nmax=d, n_out=4,
+        order=_i([d]), boff=_i([0, d]), aoff=_i([0, 0]), noff=_i([0, R]), poff=_i([0, 0]),
+        soff=_i([0]), model=_i([0]), indptr=_i([0, 0]), indices=zi, weights=z1, q=z1, b=z1,
+        k=z1, w=np.zeros((1, 4)), lam=z1, tau=np.ones(1), adapt=np.zeros((1, 8)),
+        sgn_l=z1, l_gain=z1, pflat=z1, c1=z1, c2=z1, inv2w2=1.0, halfgrid=0, h1=zi, h2=zi,
+        k1tab=_EMPTY2, k2tab=_EMPTY2, hmax=0.0, bp=_f([0.0, np.inf]), rho=np.ones((1, 1)),
+        nu=np.zeros((1, 1)), perf_kind=3, perf_params=_f([1.0, 1.0, np.inf, 0.0, 0.0]),
+        leader_kind=1, leader_params=np.zeros(4), noise_scale=1.0, mu_clip=1.0,
+        ts_settle=0.0, rtol=float(rtol), atol=float(atol),
+        lin_A=A, lin_a=a, lin_B=B, lin_b=b,
+    )

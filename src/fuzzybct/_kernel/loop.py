@@ -1,0 +1,253 @@
+"""The fixed-step time loop over blocks of lanes (contract sections 1, 2, 4).
+
+``run_chunk`` advances every block of ``L`` lanes by up to ``nsteps`` steps:
+``prange`` over blocks; per step one evaluation of the right-hand side at
+``(t, s)`` (recorded by-products, running statistics, status), one call of the
+scheme's ``step`` through a fixed dispatch over registered scheme ids, the
+divergence check, and a masked commit.  A lane that stops is masked (its
+``active`` flag cleared), never branched on inside the lane loops; a block
+whose lanes have all stopped leaves the loop.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .brownian import DEPTH, increments, walker_init
+from .rhs import rhs_eval, scratch
+from .schemes.euler_maruyama import em_step
+from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET
+
+__all__ = ["run_chunk", "scheme_step", "init_filters", "rhs_once", "DIVERGENCE_LIMIT"]
+
+DIVERGENCE_LIMIT = 1e12
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def scheme_step(sid, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
+    """Fixed dispatch over the registered scheme ids (``Scheme.id``)."""
+    if sid == 0:
+        em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
+    else:
+        for l in range(info.shape[0]):
+            info[l] = INFO_STATUS_OFFSET + DIVERGED
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _block(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
+           n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys):
+    ns = s.shape[0]
+    L = s.shape[1]
+    N = m.N
+    M = m.M
+    R = max(m.R, 1)
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    out = np.zeros((m.n_out, L))
+    s_new = np.zeros((ns, L))
+    err = np.zeros(L)
+    info = np.zeros(L, np.int64)
+    st = np.zeros(L, np.int64)
+    t = np.zeros(L)
+    h = np.zeros(L)
+    dWb = np.zeros((R, L))
+    ws = np.zeros((max(ws_rows, 1), L))
+    bad = np.zeros(L)
+    tmp, xb, fb, gb = scratch(m, L)
+    tb = np.zeros(L)
+    nw = R if noise_mode == 1 else 1
+    widx = np.zeros((DEPTH + 1, nw, L), np.int64)
+    wval = np.zeros((2, DEPTH + 1, nw, L))
+    wdep = np.zeros((nw, L), np.int64)
+    kb = keys[b * L:(b + 1) * L]
+    if noise_mode == 1:
+        walker_init(kb, widx, wval, wdep)
+    _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
+             n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
+             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep)
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
+             n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
+             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep):
+    """The steps of one block (no allocation: compiled without reference counting)."""
+    ns = s.shape[0]
+    L = s.shape[1]
+    N = m.N
+    M = m.M
+    R = max(m.R, 1)
+    p0 = b * L
+    ts = m.ts_settle
+    nrec_out = 2 * N + 2 * M
+    for kk in range(nsteps):
+        nact = 0
+        for l in range(L):
+            nact += act[l]
+        if nact == 0:
+            break
+        k = k0 + kk
+        for l in range(L):
+            t[l] = k * dt
+            h[l] = dt
+            st[l] = 0
+        rhs_eval(m, t, s, f, g, out, st, tmp, xb, fb, gb)
+        count[0] += 1
+        if kk % rec_stride == 0:
+            r_i = kk // rec_stride
+            for l in range(L):
+                if act[l]:
+                    p = p0 + l
+                    for a in range(ns):
+                        rec_s[p, r_i, a] = s[a, l]
+                    for a in range(nrec_out):
+                        rec_o[p, r_i, a] = out[a, l]
+        # status from the evaluation at (t, s): the lane stops at t
+        agent_row = out[2 * N + 2 * M + 1]
+        sat_row = out[2 * N + 2 * M]
+        for l in range(L):
+            hit = act[l] == 1 and st[l] != 0
+            status[l] = st[l] if hit else status[l]
+            stop_time[l] = t[l] if hit else stop_time[l]
+            stop_agent[l] = numba.int64(agent_row[l]) if hit else stop_agent[l]
+            act[l] = 0 if hit else act[l]
+            sat[l] += 1 if (act[l] == 1 and sat_row[l] != 0.0) else 0
+        # running statistics (per agent): max|z| after T_s, max|u|, IAE on [0, T_s), max|x|
+        for i in range(N):
+            zr = out[i]
+            s0 = stats[0, i]
+            s1 = stats[1, i]
+            s2 = stats[2, i]
+            s3 = stats[3, i]
+            for l in range(L):
+                on = act[l] == 1
+                az = abs(zr[l])
+                after = t[l] >= ts
+                s0[l] = az if (on and after and az > s0[l]) else s0[l]
+                s2[l] = s2[l] + az * dt if (on and not after) else s2[l]
+            for a in range(m.aoff[i], m.aoff[i + 1]):
+                ur = out[2 * N + a]
+                for l in range(L):
+                    au = abs(ur[l])
+                    s1[l] = au if (act[l] == 1 and au > s1[l]) else s1[l]
+            o = m.boff[i]
+            for j in range(m.order[i]):
+                xr = s[o + j]
+                for l in range(L):
+                    ax = abs(xr[l])
+                    s3[l] = ax if (act[l] == 1 and ax > s3[l]) else s3[l]
+        if k >= n_total:
+            break  # the last point only records t = horizon
+        # this step's increments (lanes = paths p0 .. p0 + L - 1)
+        if noise_mode == 1:  # the paths' virtual Brownian trees, on the grid k dt
+            for l in range(L):
+                tb[l] = (k + 1) * dt
+            increments(kb, t, tb, act, widx, wval, wdep, dWb)
+        else:  # external increments
+            for l in range(L):
+                p = p0 + l
+                for r in range(R):
+                    dWb[r, l] = dW[p, kk, r]
+        scheme_step(sid, m, t, h, s, f, g, dWb, act, ws, s_new, err, info, count)
+        for l in range(L):
+            bad[l] = 0.0
+        for a in range(ns):
+            sr = s_new[a]
+            for l in range(L):
+                v = sr[l]
+                bad[l] = bad[l] if abs(v) < DIVERGENCE_LIMIT else 1.0
+        for l in range(L):
+            on = act[l] == 1
+            inf = info[l]
+            code = DIVERGED
+            code = inf - INFO_STATUS_OFFSET if inf >= INFO_STATUS_OFFSET else code
+            code = FUNNEL_EXIT if inf == INFO_FUNNEL else code
+            stop = on and (bad[l] != 0.0 or inf != 0)
+            status[l] = code if stop else status[l]
+            stop_time[l] = t[l] + h[l] if (stop and inf == 0) else (
+                t[l] if stop else stop_time[l])
+        for a in range(ns):
+            sr = s[a]
+            snr = s_new[a]
+            for l in range(L):
+                sr[l] = snr[l] if (act[l] == 1 and info[l] == 0) else sr[l]
+        for l in range(L):
+            act[l] = 0 if (act[l] == 1 and (bad[l] != 0.0 or info[l] != 0)) else act[l]
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy", nogil=True)
+def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
+              nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys):
+    """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`.
+
+    Parameters
+    ----------
+    m : KernelModel
+    sid : int
+        Registered scheme id.
+    S : ndarray (nb, ns, L)
+        States, lanes last; lane ``l`` of block ``b`` is path ``b L + l``.
+    active : ndarray (nb, L) of int64
+        1 while the lane advances.
+    status, stop_time, stop_agent, sat : ndarray (nb, L)
+        Contract section 2; ``sat`` counts steps with a clipped ratio.
+    stats : ndarray (nb, 4, N, L)
+        Running ``max|z|`` after ``T_s`` (-1: none yet), ``max|u|``, IAE on
+        ``[0, T_s)``, ``max|x|``.
+    count : ndarray (nb, 4) of int64
+        ``[rhs evaluations, jacobians, newton iterations, linear solves]``.
+    k0, nsteps, n_total : int
+        First step, steps in this call, last step index (``horizon / dt``).
+    dt : float
+    dW : ndarray (nb L, nsteps, R)
+        External Brownian increments of this chunk (``noise_mode`` 0).
+    rec_stride : int
+    rec_s, rec_o : ndarray (nb L, nrec, ns) and (nb L, nrec, 2N + 2M)
+        Recorded states and by-products (left untouched for stopped lanes).
+    ws_rows : int
+        Rows of the scheme's ``(rows, L)`` workspace.
+    noise_mode : int
+        0: increments from `dW`; 1: drawn in the kernel from each path's virtual
+        Brownian tree (:mod:`fuzzybct._kernel.brownian`, keys ``keys (nb L, 2)``
+        uint64), ``W(t_{k+1}) - W(t_k)`` on the grid ``t_k = k dt``.
+    """
+    nb = S.shape[0]
+    for b in numba.prange(nb):
+        _block(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
+               stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o,
+               ws_rows, noise_mode, keys)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def init_filters(m, s):
+    """R10: ``alphastar_j(0) = alpha_j(0)``, step by step (``alpha_j`` needs
+    ``alphastar'_{j-1}``, which is 0 once ``alphastar_{j-1}(0) = alpha_{j-1}(0)``).
+
+    ``s`` is ``(ns, L)``, updated in place.
+    """
+    ns = s.shape[0]
+    L = s.shape[1]
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    out = np.zeros((m.n_out, L))
+    st = np.zeros(L, np.int64)
+    t = np.zeros(L)
+    tmp, xb, fb, gb = scratch(m, L)
+    for j in range(m.nmax - 1):
+        rhs_eval(m, t, s, f, g, out, st, tmp, xb, fb, gb)
+        for i in range(m.N):
+            n = m.order[i]
+            if j < n - 1:
+                o = m.boff[i] + n + j
+                tj = m.tau[m.soff[i] + j]
+                for l in range(L):
+                    # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift
+                    s[o, l] = s[o, l] + tj * f[o, l]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def rhs_once(m, t, s, f, g, out, status):
+    """One evaluation of the network at lane times `t` (for tests and tools)."""
+    tmp, xb, fb, gb = scratch(m, s.shape[1])
+    rhs_eval(m, t, s, f, g, out, status, tmp, xb, fb, gb)

@@ -1,0 +1,173 @@
+"""The lane kernel (paths innermost): trajectories against an independent NumPy
+Euler-Maruyama loop on the oracle of eqs. (11)-(34), independence of lanes, blocks,
+threads and path offsets, user functions through the cached generated kernel, and the
+status codes of the kernel contract."""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fuzzybct.simulation as simmod
+from fuzzybct.config import load_scenario, parse_scenario
+from fuzzybct.integrators import brownian_increments
+from fuzzybct.simulation import initial_state, on_manifold, pack, simulate
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_controller import _mixed_scenario, oracle_network  # noqa: E402
+
+
+def _oracle_em(sc, paths, seed, n_steps, dt):
+    """Euler-Maruyama in NumPy on the oracle drift, the kernel's diffusion rows, and the
+    same increments as simulate()."""
+    pk = pack(sc)
+    s0 = initial_state(sc)
+    gens = simmod._generators(seed, 0, paths)
+    dW = brownian_increments(gens, n_steps, pk.n_noise, dt)
+    out = np.empty((paths, n_steps + 1, pk.n_state))
+    for p in range(paths):
+        s = s0.copy()
+        out[p, 0] = s
+        for k in range(n_steps):
+            t = k * dt
+            drift, _, _ = oracle_network(sc, s, t)
+            new = s + drift * dt
+            for i, a in enumerate(sc.agents):
+                o = pk.block_off[i]
+                _, g = a.drift_diffusion(s[o:o + a.order])
+                new[o:o + a.order] += sc.noise_scale * (
+                    g @ dW[p, k, pk.noise_off[i]:pk.noise_off[i + 1]])
+            s = new
+            out[p, k + 1] = s
+    return out
+
+
+# not "vehicles": there eta_1(0) = 0 exactly and the first steps leave eta_1 within 1e-20
+# of 0, so sgn(eta_1) in eq. (17) flips on a one-ulp difference of alpha_1 (DESIGN.md
+# section 4) and two correct implementations part by 1e-6 after three steps.
+@pytest.mark.parametrize("name", ["vehicles-antagonistic", "numerical", "mixed"])
+def test_lane_kernel_follows_the_numpy_oracle_em(name):
+    # the mixed network starts on the virtual-control manifold (its order-3 agents blow
+    # up from x(0) = 0 at dt = 1e-5)
+    sc = on_manifold(_mixed_scenario()) if name == "mixed" else load_scenario(name)
+    # the antagonistic vehicles need dt = 1e-7 in their first microseconds (DESIGN.md 3)
+    dt, n = (1e-7 if name == "vehicles-antagonistic" else 1e-5), 60
+    sc = sc.replace(noise_scale=0.5)
+    ds = simulate(sc, paths=2, seed=3, dt=dt, horizon=n * dt, record_every=dt, progress=False)
+    ref = _oracle_em(sc, 2, 3, n, dt)
+    pk = pack(sc)
+    for i, a in enumerate(sc.agents):
+        got = ds.x.values[:, :, i, :a.order]
+        want = ref[:, :, pk.block_off[i]:pk.block_off[i] + a.order]
+        # rounding only: the oracle and the kernel order their sums differently, and the
+        # loop is stiff (gains ~1e5), which amplifies a 1e-16 difference per step
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-11)
+    assert np.all(ds.status.values == 0)
+
+
+def test_blocks_lanes_threads_and_path_offsets_do_not_matter():
+    sc = load_scenario("vehicles")
+    kw = dict(seed=8, dt=1e-5, horizon=0.01, noise_scale=0.4, progress=False)
+    a = simulate(sc, paths=5, **kw)
+    b = simulate(sc, paths=2, first_path=3, threads=1, **kw)
+    np.testing.assert_array_equal(a.x.values[3:], b.x.values)
+    np.testing.assert_array_equal(a.max_abs_u.values[3:], b.max_abs_u.values)
+    common = dict(paths=5, seed=8, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
+                  brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
+    scr = sc.replace(dt=1e-5, horizon=0.01, noise_scale=0.4)
+    for lanes in (8, 32):
+        c = simmod._simulate_lanes(scr, lanes=lanes, **common)
+        np.testing.assert_array_equal(a.x.values, c.x.values)
+        np.testing.assert_array_equal(a.iae_transient.values, c.iae_transient.values)
+
+
+def test_first_path_is_the_spawned_child():
+    seq = np.random.SeedSequence(17)
+    kids = seq.spawn(6)
+    for p in (0, 4):
+        ours = np.random.SeedSequence(17, spawn_key=(p,))
+        np.testing.assert_array_equal(ours.generate_state(4), kids[p].generate_state(4))
+    with pytest.raises(ValueError, match="first_path"):
+        simulate("vehicles", first_path=-1, horizon=0.001)
+
+
+def _user_scenario(bad_agent=None):
+    """vehicles with both its dynamics and its leader given as user functions (one
+    generated kernel serves every run below)."""
+    d = tomllib.loads(load_scenario("vehicles").to_toml())
+    n = len(d["agents"]["x0"])
+    d["agents"]["model"] = "user_models:vehicle_copy"
+    d["agents"]["order"] = 2
+    d["agents"]["noise_dim"] = 1
+    d["agents"]["params"] = [[0.5, 0.5, 0.02, 10.0, 0.1, 1.0 if i == bad_agent else 0.0]
+                             for i in range(n)]
+    d["leader_signal"] = {"kind": "function", "function": "user_models:nan_after_20ms"}
+    return parse_scenario(d)
+
+
+def test_user_functions_run_in_the_generated_kernel_and_statuses_4_5():
+    kw = dict(paths=2, seed=2, dt=1e-5, noise_scale=0.3, progress=False)
+    # before 20 ms the user copies give the built-in trajectories (same arithmetic)
+    ref = simulate(load_scenario("vehicles"), horizon=0.015, **kw)
+    good = simulate(_user_scenario(), horizon=0.015, **kw)
+    np.testing.assert_array_equal(good.x.values, ref.x.values)
+    assert np.all(good.status.values == 0)
+    # status 5: a non-finite f of agent 3's dynamics stops the path at t = 0
+    bad = simulate(_user_scenario(bad_agent=2), horizon=0.03, **kw)
+    assert np.all(bad.status.values == 5) and np.all(bad.stop_time.values == 0.0)
+    assert np.all(bad.stop_agent.values == 3)
+    # status 4: the non-finite leader stops the path at the first step with t >= 0.02 s
+    lead = simulate(_user_scenario(), horizon=0.03, **kw)
+    assert np.all(lead.status.values == 4)
+    np.testing.assert_allclose(lead.stop_time.values, 0.02, atol=1e-12)
+    assert np.all(np.isnan(lead.funnel_exit_time.values))
+    assert np.all(np.isnan(lead.x.values[:, -1]))  # nothing recorded after the stop
+
+
+def test_fast_transcendentals_match_libm():
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from fastmath_accuracy import _eval, cases
+
+    for name, which, ref, label, x in cases(n=20_000, seed=5):
+        out = np.empty_like(x)
+        _eval(which, x, out)
+        rel = np.abs(out - ref(x)) / np.abs(ref(x))
+        # a few ulps: the polynomials are truncated near 1e-17; what is left is rounding
+        # in their evaluation (2.2e-16 is one ulp of 1)
+        assert rel.max() < 2e-15, (name, label, rel.max())
+    for fn in (1, 2, 3, 4):  # NaN stays NaN (a non-finite state must still be detected)
+        out = np.empty(1)
+        _eval(fn, np.array([np.nan]), out)
+        assert np.isnan(out[0])
+
+
+def test_in_kernel_tree_increments_are_the_trees_grid_increments():
+    from fuzzybct._kernel.brownian import grid_increments, new_walker, walker_init
+    from fuzzybct._kernel.rng import path_keys
+
+    sc = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
+    kw = dict(paths=3, seed=9, progress=False)
+    a = simulate(sc, noise="tree", **kw)
+    keys = path_keys(9, 0, 3)
+    R = pack(sc).n_noise
+
+    def tree_increments(k0, nsteps):
+        w = new_walker(R, 3)
+        walker_init(keys, *w)
+        out = np.zeros((nsteps, R, 3))
+        grid_increments(keys, k0, sc.dt, *w, out)
+        return out.transpose(2, 0, 1)
+
+    common = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
+                  brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
+    b = simmod._simulate_lanes(sc, paths=3, increments=tree_increments, **common)
+    np.testing.assert_array_equal(a.x.values, b.x.values)
+    # and they do not depend on threads, lanes, chunks or the path offset
+    c = simulate(sc, noise="tree", threads=1, chunk_steps=100, **{**kw, "paths": 2},
+                 first_path=1)
+    np.testing.assert_array_equal(a.x.values[1:], c.x.values)
+    assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
