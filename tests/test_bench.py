@@ -1,4 +1,4 @@
-"""The benchmark (``fuzzybct.bench``, ``benchmarks/peer_numpy.py``): correctness only.
+"""The benchmark (``benchmarks/bench.py``, ``benchmarks/peer_numpy.py``): correctness only.
 
 No timing is asserted anywhere: the numbers are measured and reported by
 ``fuzzybct bench``, never checked here.  What is checked: the NumPy peer
@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from fuzzybct import bench
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench  # noqa: E402  (benchmarks/bench.py: part of the repository, not the package)
 from fuzzybct.config import initial_consensus_error, load_scenario
 from fuzzybct.graph import ring_with_cuts
 from fuzzybct.simulation import simulate
@@ -28,7 +29,7 @@ from fuzzybct.simulation import simulate
 peer = bench.load_peer()
 
 # Relative tolerance of the peer-vs-kernel comparison and its reason: see
-# fuzzybct.bench.AGREEMENT_RTOL (same formulas in a different order, ~1e-16 per
+# bench.AGREEMENT_RTOL (same formulas in a different order, ~1e-16 per
 # evaluation, carried over the run by a stable loop; a real error gives >= 1e-6).
 RTOL = bench.AGREEMENT_RTOL
 DT = 1e-5

@@ -109,6 +109,8 @@ def _user_scenario(bad_agent=None):
     return parse_scenario(d)
 
 
+@pytest.mark.slow  # compiles a generated kernel (1-3 min); test_simulation's funnel-exit
+# test covers a generated kernel (a user leader) in the default suite
 def test_user_functions_run_in_the_generated_kernel_and_statuses_4_5():
     kw = dict(paths=2, seed=2, dt=1e-5, noise_scale=0.3, progress=False)
     # before 20 ms the user copies give the built-in trajectories (same arithmetic)

@@ -367,6 +367,25 @@ def sweep(
         raise typer.Exit(1)
 
 
+def _load_bench():
+    """The benchmark lives in the repository (``benchmarks/bench.py``), not in the
+    installed package: load it from the checkout this package runs from."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench.py"
+    if not path.is_file():
+        raise ScenarioError("the benchmark is part of the repository, not of the installed "
+                            "package: run it from a checkout (python benchmarks/bench.py)",
+                            field="benchmarks/bench.py")
+    if "fuzzybct_benchmarks_bench" in sys.modules:
+        return sys.modules["fuzzybct_benchmarks_bench"]
+    spec = importlib.util.spec_from_file_location("fuzzybct_benchmarks_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["fuzzybct_benchmarks_bench"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 @app.command()
 def bench(
     quick: bool = typer.Option(False, "--quick",
@@ -384,10 +403,12 @@ def bench(
     """
     from dataclasses import replace
 
-    from fuzzybct.bench import FULL, QUICK, bench_table, run_bench, write_bench_json
     from fuzzybct.io import check_output_path
 
     try:
+        bm = _load_bench()
+        FULL, QUICK, bench_table, run_bench, write_bench_json = (
+            bm.FULL, bm.QUICK, bm.bench_table, bm.run_bench, bm.write_bench_json)
         prof = QUICK if quick else FULL
         if max_agent_steps is not None:
             if not max_agent_steps > 0:

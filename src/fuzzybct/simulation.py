@@ -780,7 +780,8 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     out_s = np.full((paths, n_rec, ns), np.nan)
     out_o = np.full((paths, n_rec, 2 * N + 2 * M), np.nan)
     s_init = _initial_state(pk, sc)
-    S = np.ascontiguousarray(np.broadcast_to(s_init[None, :, None], (nb, ns, L)))
+    S = np.empty((nb, ns, L))  # writable (a broadcast view would be read-only)
+    S[:] = s_init[None, :, None]
     active = np.zeros((nb, L), np.int64)
     active.reshape(-1)[:paths] = 1
     status = np.zeros((nb, L), np.int64)

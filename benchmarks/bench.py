@@ -1,4 +1,5 @@
-"""Performance benchmark of the closed-loop kernel (``fuzzybct bench``).
+"""Performance benchmark of the closed-loop kernel (``benchmarks/bench.py``, run from a
+checkout by ``fuzzybct bench`` or ``python benchmarks/bench.py``).
 
 What is measured
 ----------------
@@ -229,7 +230,7 @@ class PeakRSS:
 
 
 def _repo_root() -> Path:
-    return Path(__file__).resolve().parents[2]
+    return Path(__file__).resolve().parents[1]
 
 
 def load_peer():
@@ -1481,3 +1482,9 @@ def bench_table(res: dict):
     for name, g in res["goals"].items():
         t.add_row(f"goal {name}", f(g["value"]), "met" if g["met"] else "NOT met")
     return t
+
+
+if __name__ == "__main__":  # python benchmarks/bench.py [--quick] [other options of fuzzybct bench]
+    from fuzzybct.cli import main
+
+    raise SystemExit(main(["bench", *sys.argv[1:]]))
