@@ -37,7 +37,7 @@ What is measured
     ``q_i^4``, DESIGN.md section 3).  The exponent ``p`` of
     ``time per step ~ (N + |E|)^p`` is fitted by least squares in log-log.
 ``roofline``
-    Work per agent-step counted from the code (:data:`WORK_TABLE`), the
+    Work per agent-step counted from the reference code (:func:`work_per_agent_step`), the
     machine's measured throughput for each kind of operation (numba
     micro-benchmarks, one thread), and the fraction of that bound the kernel
     reaches (see :func:`roofline`).
@@ -70,7 +70,7 @@ from fuzzybct.errors import ScenarioError
 __all__ = ["BenchProfile", "QUICK", "FULL", "TINY", "PeakRSS", "run_bench", "bench_table",
            "write_bench_json", "get_key", "load_peer", "peer_agreement", "throughput",
            "workload", "w2_peer", "w4", "scaling", "scaling_scenario", "accuracy_matched",
-           "roofline", "machine_throughput", "work_per_agent_step", "WORK_TABLE",
+           "roofline", "machine_throughput", "work_per_agent_step",
            "REQUIRED_KEYS"]
 
 HORIZON = 20.0
@@ -983,83 +983,84 @@ def scaling(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
 # ---------------------------------------------------------------------------
 
 OPS = ("flop", "div", "sqrt", "exp", "log", "tan", "tanh", "cbrt", "sin", "cos", "normal")
-"""Operation kinds of :data:`WORK_TABLE`.  ``flop``: add, subtract, multiply,
-negate (an FMA counts 2); divisions, square roots and the calls of libm are
-counted apart because their throughput differs by 10-100x; ``normal``: one
-standard normal variate drawn by numpy's generator."""
+"""Operation kinds of the counted work.  ``flop``: add, subtract, multiply, negate,
+absolute value; divisions, square roots and the transcendental functions are counted
+apart because their throughput differs by 10-100x; ``normal``: one standard normal."""
 
-WORK_TABLE = (
-    # (where, per, counts, what)
-    ("ftpf_eval (t < T_s)", "path-step",
-     {"flop": 12, "div": 1, "log": 4, "exp": 2},
-     "sigma, dsigma of the improved FTPF; after T_s a comparison only"),
-    ("leader_eval (sine)", "path-step", {"flop": 6, "sin": 1, "cos": 1},
-     "y_r = A sin(w t + phi) + c, ydot_r"),
-    ("agent_rhs: neighbour loop", "edge", {"flop": 4},
-     "sum_m a_im y_m, sums of x_m1 and x_m2 for the fuzzy inputs"),
-    ("consensus_error + mu", "agent-step", {"flop": 4, "div": 1}, "eq. (11), z / sigma"),
-    ("error_transformation", "agent-step", {"flop": 4, "tan": 1}, "eqs. (12), (15)"),
-    ("xi, xi q", "agent-step", {"flop": 1, "div": 1}, "xi = xi sigma / sigma"),
-    ("fuzzy_norm_pair step 1 (n12, n11)", "agent-step",
-     {"flop": 2 * 3 + 2 * 35 + 1, "div": 4, "exp": 2, "cbrt": 1},
-     "two inputs, one basis each: inv2w2 s1, exp, powers g^1..4 and 1/g, 7 rules x 4, "
-     "se2/se^2; n11^(2/3) = cbrt(n11^2)"),
-    ("virtual_control_first", "agent-step", {"flop": 42, "div": 2, "cbrt": 1}, "eq. (22)"),
-    ("command_filter", "agent-step", {"flop": 1, "div": 1}, "R10"),
-    ("compensator_first", "agent-step", {"flop": 11}, "eq. (17)"),
-    ("fuzzy_norm_pair step 2 (both bases)", "agent-step",
-     {"flop": 1 + 3 + 2 * 35 + 1, "div": 4, "exp": 1, "cbrt": 1},
-     "xbar_2 = [x_1, x_2]: one exp shared by the two bases"),
-    ("zeta, zbar step 2", "agent-step", {"flop": 2}, "eq. (16)"),
-    ("intermediate_control", "agent-step", {"flop": 33, "div": 1, "tanh": 1},
-     "eq. (31) with kappa_2 (R6, R8)"),
-    ("compensator_last", "agent-step", {"flop": 6}, "R9"),
-    ("fault_tolerant_law", "agent-step", {"flop": 11, "div": 1, "sqrt": 1}, "eq. (33)"),
-    ("actuators", "actuator", {"flop": 5}, "u = sgn(l) alphabar, eq. (10), sum l omega"),
-    ("adaptive_laws", "agent-step", {"flop": 14}, "eq. (34), dsum"),
-    ("vehicle_dynamics + chain terms", "agent-step", {"flop": 6, "div": 2},
-     "eq. (43) in state form (R14)"),
-    ("running statistics (t < T_s)", "agent-step", {"flop": 2}, "IAE += |z| dt"),
-    ("Euler-Maruyama update", "agent-step", {"flop": 24},
-     "drift *= dt (8), s += incr (8), 2 noisy rows x (g dW, scale, add)"),
-    ("Brownian increments", "agent-step", {"normal": 1, "flop": 1},
-     "one N(0,1) draw and the sqrt(dt) scaling (numpy, outside the kernel)"),
-)
-"""Work of one time step of one order-2 follower, counted by reading
-:func:`fuzzybct.controller.make_agent_rhs` (agent_rhs and the functions it
-calls), ``network_rhs`` and ``run_chunk`` of :mod:`fuzzybct.simulation` and
-:func:`fuzzybct.integrators.em_update`.  ``per``: ``agent-step`` (once per
-follower and step), ``path-step`` (once per path and step, shared by the N
-followers), ``edge`` (once per neighbour), ``actuator``.  Comparisons,
-branches and integer index arithmetic are not counted; constant products the
-compiler folds are not counted.  The counts are for the code as it is and
-are an estimate to a few percent."""
+_UFUNC_KIND = {"add": "flop", "subtract": "flop", "multiply": "flop", "negative": "flop",
+               "absolute": "flop", "square": "flop", "true_divide": "div", "divide": "div",
+               "reciprocal": "div", "sqrt": "sqrt", "exp": "exp", "log": "log", "tan": "tan",
+               "tanh": "tanh", "cbrt": "cbrt", "sin": "sin", "cos": "cos", "arctan": "tan",
+               "power": "exp"}
+"""How a NumPy ufunc of the reference implementation is counted (``power``: as an exp
+and a log would cost; ``arctan`` with the tangent; comparisons, selects and ``sign``
+are not counted)."""
 
 
-def work_per_agent_step(n_agents: int, edges: int, actuators: int) -> dict:
-    """Sum :data:`WORK_TABLE` for one follower-step of a network.
+class _Counted(np.ndarray):
+    """An array that counts the elements every ufunc applied to it produces."""
+
+    counts: dict = {}
+
+    def __array_ufunc__(self, ufunc, method, *inputs, out=None, **kw):
+        args = [np.asarray(x) if isinstance(x, _Counted) else x for x in inputs]
+        if out is not None:
+            kw["out"] = tuple(np.asarray(o) if isinstance(o, _Counted) else o for o in out)
+        res = getattr(ufunc, method)(*args, **kw)
+        first = res[0] if isinstance(res, tuple) else res
+        kind = _UFUNC_KIND.get(ufunc.__name__)
+        if kind is not None:
+            n = np.size(first)
+            if method == "reduce":  # a sum over an axis: one add per reduced element
+                n = np.size(args[0]) - np.size(first)
+            _Counted.counts[kind] = _Counted.counts.get(kind, 0) + n
+        if isinstance(res, tuple):
+            return tuple(np.asarray(r).view(_Counted) if isinstance(r, np.ndarray) else r
+                         for r in res)
+        return np.asarray(res).view(_Counted) if isinstance(res, np.ndarray) else res
+
+
+def work_per_agent_step(scenario: str = "vehicles", paths: int = 16, steps: int = 3) -> dict:
+    """Operations per agent-step, counted by running the NumPy reference implementation
+    (``benchmarks/peer_numpy.py``, eqs. (9)-(34) and the Euler-Maruyama update) on
+    arrays that count every ufunc they pass through.
+
+    The count is taken from the code each time (it cannot go stale); it is the work of
+    the closed loop as the reference evaluates it, which the compiled kernel evaluates
+    with the same formulas (its exp/tan/tanh/cbrt are polynomial code of tens of flops).
+    Per-step quantities shared by all paths and followers (the FTPF, the leader) are
+    evaluated once per step by the reference and counted so.
 
     Parameters
     ----------
-    n_agents : int
-        Followers (the path-step work is shared by them).
-    edges : int
-        Number of follower-follower edges (mean in-degree = edges / n_agents).
-    actuators : int
-        Actuators per follower.
+    scenario : str
+        A built-in scenario the peer supports (order-2 followers).
+    paths, steps : int
+        Size of the counted run (the count is divided by paths x followers x steps).
 
     Returns
     -------
     dict
-        Count per operation kind of :data:`OPS`.
+        Count per kind of :data:`OPS` (``normal``: the increments drawn per agent-step).
     """
-    tot = dict.fromkeys(OPS, 0.0)
-    mult = {"agent-step": 1.0, "path-step": 1.0 / n_agents, "edge": edges / n_agents,
-            "actuator": float(actuators)}
-    for _, per, counts, _ in WORK_TABLE:
-        for k, v in counts.items():
-            tot[k] += v * mult[per]
-    return tot
+    from fuzzybct.config import load_scenario
+
+    peer = load_peer()
+    sc = load_scenario(scenario)
+    pp = peer.NumpyPeer(sc)
+    N = pp.N
+    S = pp.initial_state(paths).view(_Counted)
+    dW = np.zeros((paths, steps, N))
+    tb = pp.tables(0, steps, 1e-5)
+    _Counted.counts = {}
+    pp.run(S, dW, 1e-5, tables=tb)
+    counts = dict(_Counted.counts)
+    per = float(paths * N * steps)
+    out = dict.fromkeys(OPS, 0.0)
+    for k, v in counts.items():
+        out[k] = v / per
+    out["normal"] = 1.0  # one noise column per follower (R12)
+    return out
 
 
 def _make_fma_kernel(chains: int):
@@ -1221,7 +1222,7 @@ def roofline(kernel_agent_steps_per_s: float, *, n_agents: int = 4, edges: int =
     -------
     dict
     """
-    work = work_per_agent_step(n_agents, edges, actuators)
+    work = work_per_agent_step("vehicles")
     mach = machine if machine is not None else machine_throughput(n, repeats)
     other = {k: work[k] / mach[k] for k in OPS if k != "flop" and work[k]}
     t_flop = work["flop"] / mach["flop"]
@@ -1230,8 +1231,8 @@ def roofline(kernel_agent_steps_per_s: float, *, n_agents: int = 4, edges: int =
     bound_scalar = t_flop_scalar + sum(other.values())
     return {
         "work_per_agent_step": work,
-        "work_table": [{"where": w, "per": p, "counts": c, "what": d}
-                       for w, p, c, d in WORK_TABLE],
+        "work_source": "counted from benchmarks/peer_numpy.py by a ufunc-counting array "
+                       "(work_per_agent_step)",
         "machine_ops_per_s": mach,
         "bound_s_per_agent_step": bound,
         "bound_seconds_by_kind": {"flop": t_flop, **other},

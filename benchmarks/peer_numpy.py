@@ -306,9 +306,14 @@ class NumpyPeer:
         dsig = float(sc.performance.derivative(0.0, 1))
         yr, ydr = (float(v) for v in sc.leader(0.0))
         rho, nu = sc.faults.rho_nu(0.0)
-        # with alphastar_1 = 0 the filter drift is (alpha_1 - 0) / tau_1
-        dS = self.drift(S, sig, dsig, yr, ydr, rho[:, :self.M], nu[:, :self.M])[0]
-        S[2] = S[2] + self.tau1 * dS[2]
+        # the filter drift is (alpha_1 - alphastar_1) / tau_1: step alphastar_1 onto
+        # alpha_1 until the drift is exactly 0 (as the kernel does; one step leaves a
+        # rounding error that would decide sgn(eta_1) after the first step)
+        for _ in range(5):
+            dS = self.drift(S, sig, dsig, yr, ydr, rho[:, :self.M], nu[:, :self.M])[0]
+            if not np.any(dS[2] != 0.0):
+                break
+            S[2] = S[2] + self.tau1 * dS[2]
         return S
 
     def run(self, S, dW, dt, *, k0: int = 0, noise_scale: float = 1.0,

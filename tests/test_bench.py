@@ -166,14 +166,13 @@ def test_accuracy_matched_without_a_validated_dt_uses_the_reference_check(tmp_pa
     assert (d["method"], d["dt"]) == ("euler-maruyama", 1e-5)
 
 
-def test_work_table_totals():
-    w4 = bench.work_per_agent_step(4, 0, 2)
-    w8 = bench.work_per_agent_step(8, 8, 2)
-    # path-step work is shared by the followers, each edge costs the neighbour loop
-    shared = sum(c.get("flop", 0) for _, per, c, _ in bench.WORK_TABLE if per == "path-step")
-    edge = sum(c.get("flop", 0) for _, per, c, _ in bench.WORK_TABLE if per == "edge")
-    assert math.isclose(w8["flop"] - w4["flop"], shared * (1 / 8 - 1 / 4) + edge * 1.0)
-    assert w4["tan"] == 1 and w4["exp"] == 3 + 2 / 4 and w4["normal"] == 1
+def test_counted_work_sees_each_equation_once_per_agent_step():
+    w = bench.work_per_agent_step("vehicles", paths=4, steps=2)
+    # one e* = tan(pi mu / 2) (eq. 12), one tanh (eq. 31) and one sqrt (eq. 33) per
+    # follower and step; hundreds of flops; nothing counted twice when paths double
+    assert w["tan"] == 1 and w["tanh"] == 1 and w["sqrt"] == 1
+    assert 100 < w["flop"] < 2000 and w["div"] >= 5 and w["exp"] >= 1
+    assert bench.work_per_agent_step("vehicles", paths=8, steps=1) == w
 
 
 def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):

@@ -2,14 +2,15 @@
 
 Contract for adding a scheme
 ----------------------------
-1. Give it a name in :data:`METHODS`; :func:`method_id` maps the name to the
-   integer the compiled kernel switches on.
-2. Implement its step inside the kernel of :mod:`fuzzybct.simulation`: it reads
-   the network's drift and diffusion from ``network_rhs`` and the Brownian
-   increments ``dW`` of the step, and writes the new state in place.
-3. State its strong and weak order and which calculus it converges to in the
-   docstring below, and add an empirical-order test (``tests/test_integrators.py``)
-   that asserts the measured order lies in a band around the stated one.
+A scheme is an njit step function of the lane kernel, registered with a
+:class:`fuzzybct._kernel.registry.Scheme` record (name, step, workspace, strong and
+weak order, calculus, implicit, embedded error estimate) and dispatched by id in
+:func:`fuzzybct._kernel.loop.scheme_step`; see the contract in
+:mod:`fuzzybct._kernel`.  Every registered scheme runs through the order tests of
+``tests/test_schemes.py`` (strong on GBM, strong and weak on OU, stability on a stiff
+linear SDE) by the same time loop as the closed loop.  ``"euler-maruyama"`` runs on
+the lane kernel; ``"implicit-em"`` still runs on the previous per-path kernel of
+:mod:`fuzzybct.simulation` until the implicit schemes of the lane kernel replace it.
 
 Schemes
 -------

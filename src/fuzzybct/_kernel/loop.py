@@ -235,15 +235,24 @@ def init_filters(m, s):
     t = np.zeros(L)
     tmp, xb, fb, gb = scratch(m, L)
     for j in range(m.nmax - 1):
-        rhs_eval(m, t, s, f, g, out, st, tmp, xb, fb, gb)
-        for i in range(m.N):
-            n = m.order[i]
-            if j < n - 1:
-                o = m.boff[i] + n + j
-                tj = m.tau[m.soff[i] + j]
-                for l in range(L):
-                    # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift
-                    s[o, l] = s[o, l] + tj * f[o, l]
+        # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift, repeated
+        # until the drift is exactly 0: one pass leaves alphastar a rounding error off
+        # alpha, and at t = 0 (eta = 0) that error alone would decide sgn(eta_1) in eq.
+        # (17) after the first step (DESIGN.md section 4); the second pass lands on alpha.
+        for _ in range(5):
+            rhs_eval(m, t, s, f, g, out, st, tmp, xb, fb, gb)
+            moved = False
+            for i in range(m.N):
+                n = m.order[i]
+                if j < n - 1:
+                    o = m.boff[i] + n + j
+                    tj = m.tau[m.soff[i] + j]
+                    for l in range(L):
+                        if f[o, l] != 0.0:
+                            moved = True
+                        s[o, l] = s[o, l] + tj * f[o, l]
+            if not moved:
+                break
 
 
 @numba.njit(cache=True, error_model="numpy")
