@@ -289,7 +289,7 @@ def test_the_summary_names_a_nonfinite_user_function():
     """Kernel statuses (fuzzybct._kernel.status): 4 nonfinite_leader, 5 nonfinite_dynamics."""
     sc = load_scenario(HOSTILE / "nan_leader.toml")  # loads; the run would be refused
     ds = _fake_result(statuses=[0, 4, 4, 1, 5], stop_time=[np.nan, 1.25, 1.0, 0.5, 0.75],
-                      stop_agent=[-1, -1, -1, 2, 1])
+                      stop_agent=[0, 0, 0, 3, 2])  # 1-based, 0: none
     lines = outcome_lines(ds, sc)
     assert lines[0] == ("paths by status: ok: 1/5, funnel_exit: 1/5, nonfinite_leader: 2/5, "
                         "nonfinite_dynamics: 1/5")
@@ -300,7 +300,7 @@ def test_the_summary_names_a_nonfinite_user_function():
 
 
 def test_run_prints_the_statuses(monkeypatch, capsys, tmp_path):
-    ds = _fake_result(statuses=[5], stop_time=[0.5], stop_agent=[3])
+    ds = _fake_result(statuses=[5], stop_time=[0.5], stop_agent=[4])
     monkeypatch.setattr(simmod, "simulate", lambda *a, **k: ds)
     rc, out, err = _cli(["run", "numerical", "--out", str(tmp_path / "r.nc")], capsys)
     assert rc == 0, err

@@ -55,6 +55,11 @@ VARIABLES: dict[str, tuple[str, str, str]] = {
                                                 "(on_funnel_exit = saturate)"),
     "status": ("1", "path status", "how the path ended: " + ", ".join(
         f"{i} {n}" for i, n in enumerate(_status.NAMES))),
+    "stop_time": ("s", "time the path stopped", "time of the event that ended the path "
+                                                "(status != 0); NaN: ran to the horizon"),
+    "stop_agent": ("1", "follower concerned by the stop",
+                   "follower (1-based) whose |z_i1| reached sigma or whose function returned "
+                   "a non-finite value; 0: none"),
     "max_abs_z_after_settling": ("OUT", "largest |z_i1| after the settling time",
                                  "max over every step t >= T_s of |z_i1| (Theorem 1: "
                                  "below sigma_inf)"),

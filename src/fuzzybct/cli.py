@@ -306,7 +306,7 @@ def outcome_lines(ds, sc=None) -> list[str]:
     """How the paths of a result ended, one line each (for ``run``'s summary).
 
     With a per-path ``status`` variable (codes of :mod:`fuzzybct._kernel.status`,
-    with ``stop_time`` and, where there is one, ``stop_agent``, 0-based, -1 for
+    with ``stop_time`` and, where there is one, ``stop_agent``, 1-based, 0 for
     none) every code that occurs is counted; a non-finite leader signal or
     dynamics is named with the first time and the function (from `sc`, the
     scenario, or the result's ``scenario_toml``).  Without it, the funnel exits
@@ -332,8 +332,8 @@ def outcome_lines(ds, sc=None) -> list[str]:
     codes = np.asarray(ds["status"].values).astype(np.int64).ravel()
     stop = (np.asarray(ds["stop_time"].values, dtype=float).ravel() if "stop_time" in ds
             else np.full(P, np.nan))
-    agent = (np.asarray(ds["stop_agent"].values).astype(np.int64).ravel()
-             if "stop_agent" in ds else np.full(P, -1))
+    agent = (np.asarray(ds["stop_agent"].values).astype(np.int64).ravel() - 1
+             if "stop_agent" in ds else np.full(P, -1))  # the file's agents count from 1
     counts = ", ".join(f"{_status_name(c)}: {int((codes == c).sum())}/{P}"
                        for c in sorted(set(codes.tolist())))
     lines = [f"paths by status: {counts}"]
@@ -846,6 +846,25 @@ def sweep_summary(
         console.print(f"wrote {f}", markup=False, highlight=False)
 
 
+def _load_bench():
+    """The benchmark lives in the repository (``benchmarks/bench.py``), not in the
+    installed package: load it from the checkout this package runs from."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench.py"
+    if not path.is_file():
+        raise ScenarioError("the benchmark is part of the repository, not of the installed "
+                            "package: run it from a checkout (python benchmarks/bench.py)",
+                            field="benchmarks/bench.py")
+    if "fuzzybct_benchmarks_bench" in sys.modules:
+        return sys.modules["fuzzybct_benchmarks_bench"]
+    spec = importlib.util.spec_from_file_location("fuzzybct_benchmarks_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["fuzzybct_benchmarks_bench"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 @app.command()
 def bench(
     quick: bool = typer.Option(False, "--quick",
@@ -863,10 +882,12 @@ def bench(
     """
     from dataclasses import replace
 
-    from fuzzybct.bench import FULL, QUICK, bench_table, run_bench, write_bench_json
     from fuzzybct.io import check_output_path
 
     try:
+        bm = _load_bench()
+        FULL, QUICK, bench_table, run_bench, write_bench_json = (
+            bm.FULL, bm.QUICK, bm.bench_table, bm.run_bench, bm.write_bench_json)
         prof = QUICK if quick else FULL
         if max_agent_steps is not None:
             if not max_agent_steps > 0:
@@ -889,6 +910,19 @@ def bench(
             console.print(f"wrote {json_out}", markup=False, highlight=False)
     except ScenarioError as err:
         _fail(err)
+
+
+@app.command()
+def warmup():
+    """Compile the kernel for the built-in models ahead (cached on disk for later runs)."""
+    import time
+
+    from fuzzybct._kernel.compile import warmup as _warmup
+
+    t0 = time.perf_counter()
+    _warmup()
+    console.print(f"kernel ready ({time.perf_counter() - t0:.1f} s)", markup=False,
+                  highlight=False)
 
 
 def main(argv: list[str] | None = None) -> int:
