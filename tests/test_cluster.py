@@ -121,6 +121,7 @@ def test_merged_blocks_are_bit_identical_to_one_call(reference_64, per_task):
                                                   "simulate": kw}], per_task=per_task)
     a, b = ref.copy(), merged.copy()
     assert a.attrs.pop("wall_time_s") > 0 and b.attrs.pop("wall_time_s") > 0
+    a.attrs.pop("rhs_evaluations", None), b.attrs.pop("rhs_evaluations", None)  # cost
     xr.testing.assert_identical(a, b)
     # the paths differ from one another (a merge that repeated a block would fail)
     z = merged.max_abs_z_after_settling.values
@@ -144,6 +145,7 @@ def test_a_noise_study_in_blocks_equals_one_block_per_scale():
     for a, b in zip(whole, split):
         a, b = a.copy(), b.copy()
         a.attrs.pop("wall_time_s"), b.attrs.pop("wall_time_s")
+        a.attrs.pop("rhs_evaluations", None), b.attrs.pop("rhs_evaluations", None)  # cost
         xr.testing.assert_identical(a, b)
     assert not np.array_equal(whole[1].y.values[0], whole[1].y.values[1])  # noisy paths differ
     with pytest.raises(ScenarioError, match="--paths-per-task"):

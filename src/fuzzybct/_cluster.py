@@ -55,9 +55,10 @@ SCHEDULER_ENV = "FUZZYBCT_SCHEDULER"
 DEFAULT_PATHS_PER_TASK = 16
 """Paths of one task unless ``--paths-per-task`` says otherwise."""
 
-_TIME_ATTRS = ("wall_time_s",)
-"""Attributes that measure time (not results): summed over blocks, ignored when
-comparing runs."""
+_TIME_ATTRS = ("wall_time_s", "rhs_evaluations")
+"""Attributes that measure cost (not results: the wall time, and the right-hand-side
+evaluations of the lane kernel, counted per block of lanes, so they depend on how
+the paths were blocked): summed over blocks, ignored when comparing runs."""
 
 
 # ---------------------------------------------------------------------------
@@ -113,7 +114,7 @@ def merge_paths(parts: Sequence[xr.Dataset]) -> xr.Dataset:
         ``0 .. P-1``), the others taken from the first block (they are the same in
         every block).  Attributes: the first block's, with ``paths = P``,
         ``wall_time_s`` summed over the blocks and ``partial`` the largest of the
-        blocks'; ``first_path`` dropped.
+        blocks'; ``first_path`` that of the first block.
 
     Raises
     ------
@@ -134,12 +135,14 @@ def merge_paths(parts: Sequence[xr.Dataset]) -> xr.Dataset:
                         compat="equals", join="exact", combine_attrs="override")
     out = out.assign_coords(path=("path", np.arange(expect), dict(parts[0]["path"].attrs)))
     attrs = dict(parts[0].attrs)
-    attrs.pop("first_path", None)
+    if "first_path" in attrs:   # the merged run starts where its first block does
+        attrs["first_path"] = int(_first(parts[0]))
     if "paths" in attrs:
         attrs["paths"] = int(expect)
     for name in _TIME_ATTRS:
         if name in attrs:
-            attrs[name] = float(sum(float(p.attrs.get(name, 0.0)) for p in parts))
+            total = sum(p.attrs.get(name, 0) for p in parts)
+            attrs[name] = float(total) if name == "wall_time_s" else int(total)
     if "partial" in attrs:
         attrs["partial"] = int(max(int(p.attrs.get("partial", 0)) for p in parts))
     out.attrs = attrs

@@ -737,10 +737,12 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
             numba.set_num_threads(n_threads_before)
     wall = _time.perf_counter() - t_start
     times = record_times(n_rec, rec_stride, dt)  # k * stride * dt from integers
-    return _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
-                       div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
-                       on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
-                       brownian_substeps=brownian_substeps, jacobian_every=jac_every)
+    ds = _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
+                     div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
+                     on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
+                     brownian_substeps=brownian_substeps, jacobian_every=jac_every)
+    ds.attrs["first_path"] = int(first_path)
+    return ds
 
 
 def _generators(seed, first_path, paths):
