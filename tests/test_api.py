@@ -29,8 +29,6 @@ KNOWN_GAPS = {
     "fuzzybct.controller.compensator_first", "fuzzybct.controller.compensator_middle",
     "fuzzybct.controller.compensator_last", "fuzzybct.controller.command_filter",
     "fuzzybct.controller.adaptive_laws", "fuzzybct.simulation.initial_state",
-    # the kernel's packed view of a scenario (an internal, listed in simulation.__all__)
-    "fuzzybct.simulation.Packed",
     # a study record whose free-form "extra" field is not described yet
     "fuzzybct.studies.topologies.TopologyResult",
 }

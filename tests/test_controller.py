@@ -17,7 +17,7 @@ import pytest
 
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.controller import block_layout
-from fuzzybct.simulation import closed_loop_rhs, pack
+from fuzzybct.simulation import closed_loop_rhs, _pack
 
 # Relative agreement required.  Both sides evaluate the same formulas in a
 # different order (the kernel factorises the Gaussian products, takes cbrt
@@ -35,7 +35,7 @@ def phi(X, centers):
 
 def oracle_network(sc, s, t):
     """Drift of every block, u and omega, written from the paper (not from the kernel)."""
-    pk = pack(sc)
+    pk = _pack(sc)
     A = sc.graph.adjacency
     bvec = sc.graph.leader
     N = sc.n_agents
@@ -186,7 +186,7 @@ SCENARIOS = {
 
 def _random_state(sc, rng):
     """A random network state that lies inside the funnel at a random time."""
-    pk = pack(sc)
+    pk = _pack(sc)
     for _ in range(1000):
         t = float(rng.uniform(0.0, 12.0))
         s = np.empty(pk.n_state)
@@ -243,7 +243,7 @@ def test_diffusion_rows_are_the_plant_g_only():
     sc = load_scenario("numerical")
     rng = np.random.default_rng(3)
     s, t, out = _random_state(sc, rng)
-    pk = pack(sc)
+    pk = _pack(sc)
     D = out["diffusion"]
     for i, a in enumerate(sc.agents):
         o = pk.block_off[i]

@@ -15,7 +15,7 @@ import pytest
 import fuzzybct.simulation as simmod
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.integrators import brownian_increments
-from fuzzybct.simulation import initial_state, on_manifold, pack, simulate
+from fuzzybct.simulation import initial_state, on_manifold, _pack, simulate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_controller import _mixed_scenario, oracle_network  # noqa: E402
@@ -24,7 +24,7 @@ from test_controller import _mixed_scenario, oracle_network  # noqa: E402
 def _oracle_em(sc, paths, seed, n_steps, dt):
     """Euler-Maruyama in NumPy on the oracle drift, the kernel's diffusion rows, and the
     same increments as simulate()."""
-    pk = pack(sc)
+    pk = _pack(sc)
     s0 = initial_state(sc)
     gens = simmod._generators(seed, 0, paths)
     dW = brownian_increments(gens, n_steps, pk.n_noise, dt)
@@ -59,7 +59,7 @@ def test_lane_kernel_follows_the_numpy_oracle_em(name):
     sc = sc.replace(noise_scale=0.5)
     ds = simulate(sc, paths=2, seed=3, dt=dt, horizon=n * dt, record_every=dt, progress=False)
     ref = _oracle_em(sc, 2, 3, n, dt)
-    pk = pack(sc)
+    pk = _pack(sc)
     for i, a in enumerate(sc.agents):
         got = ds.x.values[:, :, i, :a.order]
         want = ref[:, :, pk.block_off[i]:pk.block_off[i] + a.order]
@@ -155,7 +155,7 @@ def test_in_kernel_tree_increments_are_the_trees_grid_increments():
     kw = dict(paths=3, seed=9, progress=False)
     a = simulate(sc, noise="tree", **kw)
     keys = path_keys(9, 0, 3)
-    R = pack(sc).n_noise
+    R = _pack(sc).n_noise
 
     def tree_increments(k0, nsteps):
         w = new_walker(R, 3)

@@ -1,8 +1,9 @@
 """Checks before compiling (``fuzzybct._preflight``), output names and the run summary.
 
 Second hardening round. Every test here runs without compiling the kernel:
-``get_kernel`` is replaced by a function that fails, so a check that came too
-late would show as that failure (and would have cost minutes).
+``_get_kernel`` and ``_kernel_model`` (the old and the lane kernel) are replaced by a
+function that fails, so a check that came too late would show as that failure (and
+would have cost minutes).
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ def no_kernel(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("the kernel was compiled")
 
-    monkeypatch.setattr(simmod, "get_kernel", refuse, raising=False)
+    monkeypatch.setattr(simmod, "_get_kernel", refuse, raising=False)
+    monkeypatch.setattr(simmod, "_kernel_model", refuse)
 
 
 def _must_not_run(*a, **k):

@@ -17,7 +17,7 @@ The coupling factor into step ``j`` is ``c_2 = xi q`` and ``c_j = 1`` for
 ``j >= 3``, with ``kappa_j = (27/256) c_j^4`` (R6).
 
 Everything here is numba-compiled scalar code: the functions below are the
-building blocks of :func:`make_agent_rhs`, which assembles one follower's
+building blocks of :func:`_make_agent_rhs`, which assembles one follower's
 closed-loop right-hand side for the simulation kernel.  What a controller may
 use is exactly what its arguments are: its own state, its neighbours' states,
 ``y_r`` and ``ydot_r``, ``sigma`` and ``sigmadot``, and the signs of ``l_ih``.
@@ -54,7 +54,6 @@ __all__ = [
     "command_filter",
     "adaptive_laws",
     "young_weights",
-    "make_agent_rhs",
 ]
 
 KAPPA = 27.0 / 256.0  # 3^3 / 4^4 of Young's inequality (Lemma 6)
@@ -449,7 +448,7 @@ def fuzzy_norm_pair(s1, d, fz, want1, want2):
     return n1, n2
 
 
-def make_agent_rhs(dynamics_dispatch):
+def _make_agent_rhs(dynamics_dispatch):
     """Build the numba function that evaluates one follower's closed loop.
 
     Parameters

@@ -30,14 +30,13 @@ from fuzzybct import __version__, _preflight
 from fuzzybct._metadata import annotate
 from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario, record_times
-from fuzzybct.controller import block_layout, make_agent_rhs, young_weights
+from fuzzybct.controller import block_layout, _make_agent_rhs, young_weights
 from fuzzybct.errors import ScenarioError
 from fuzzybct.integrators import (METHODS, brownian_increments, em_update,
                                   lu_factor_in_place, lu_solve_in_place, method_id)
 from fuzzybct.performance import ftpf_eval
 
-__all__ = ["simulate", "Packed", "pack", "closed_loop_rhs", "initial_state", "on_manifold",
-           "DIVERGENCE_LIMIT"]
+__all__ = ["simulate", "closed_loop_rhs", "initial_state", "on_manifold", "DIVERGENCE_LIMIT"]
 
 DIVERGENCE_LIMIT = 1e12
 """A path whose state exceeds this magnitude (or is not finite) is stopped as diverged."""
@@ -51,7 +50,7 @@ STATUS_OK, STATUS_EXIT, STATUS_SATURATED = 0, 1, 2
 
 
 @dataclass
-class Packed:
+class _Packed:
     """A scenario as flat arrays (the kernel's view).
 
     Attributes
@@ -91,7 +90,7 @@ class Packed:
     rows: np.ndarray
 
 
-def pack(sc: Scenario) -> Packed:
+def _pack(sc: Scenario) -> _Packed:
     """Flatten a :class:`~fuzzybct.config.Scenario` for the kernel.
 
     Parameters
@@ -100,7 +99,7 @@ def pack(sc: Scenario) -> Packed:
 
     Returns
     -------
-    Packed
+    _Packed
     """
     N = sc.n_agents
     orders = np.array([a.order for a in sc.agents], dtype=np.int64)
@@ -156,7 +155,7 @@ def pack(sc: Scenario) -> Packed:
             rho_f[:, aoff[i] + h] = rho[:, i, h]
             nu_f[:, aoff[i] + h] = nu[:, i, h]
     leader_fn = sc.leader.compiled_function()
-    return Packed(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
+    return _Packed(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
                   n_act=M, n_noise=int(noff[-1]), s0=s0, dynamics=tuple(dyn), orders=orders,
                   breakpoints=np.asarray(bp, float), rho=rho_f, nu=nu_f,
                   perf_kind=int(sc.performance.kind_id),
@@ -210,7 +209,7 @@ def _make_dispatch(dynamics: tuple):
     return numba.njit(ns["dispatch"])
 
 
-def get_kernel(dynamics: tuple, leader_fn):
+def _get_kernel(dynamics: tuple, leader_fn):
     """Return the compiled kernel functions for a set of dynamics (cached per process)."""
     key = (tuple(id(d) for d in dynamics), id(leader_fn))
     with _KERNEL_LOCK:
@@ -221,7 +220,7 @@ def get_kernel(dynamics: tuple, leader_fn):
 
 def _build_kernel(dynamics, leader_fn):
     dispatch = _make_dispatch(dynamics)
-    agent_rhs = make_agent_rhs(dispatch)
+    agent_rhs = _make_agent_rhs(dispatch)
 
     @numba.njit(cache=False, error_model="numpy")
     def leader_eval(kind, lp, t):
@@ -468,7 +467,7 @@ def _build_kernel(dynamics, leader_fn):
     return {"run_chunk": run_chunk, "rhs_once": rhs_once, "init_state": init_state}
 
 
-def _fault_segment(pk: Packed, t: float) -> int:
+def _fault_segment(pk: _Packed, t: float) -> int:
     return int(np.searchsorted(pk.breakpoints, t, side="right") - 1)
 
 
@@ -491,7 +490,7 @@ def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0
         status code 4/5), ``drift`` (n_state,), ``diffusion`` (n_state, n_noise),
         ``u`` and ``omega`` (n_act,), ``z`` and ``e_star`` (N,).
     """
-    pk = pack(scenario)
+    pk = _pack(scenario)
     mod, m = _kernel_model(scenario, noise_scale=1.0, mu_clip=mu_clip)
     s = np.ascontiguousarray(state, dtype=float).reshape(-1, 1).copy()
     f = np.zeros((m.ns, 1))
@@ -524,11 +523,11 @@ def _kernel_model(sc: Scenario, *, noise_scale: float, mu_clip: float):
 
 def initial_state(scenario: Scenario) -> np.ndarray:
     """A path's initial state vector, with ``alphastar(0) = alpha(0)`` (R10)."""
-    pk = pack(scenario)
+    pk = _pack(scenario)
     return _initial_state(pk, scenario)
 
 
-def _initial_state(pk: Packed, sc: Scenario) -> np.ndarray:
+def _initial_state(pk: _Packed, sc: Scenario) -> np.ndarray:
     mod, m = _kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
     s = np.ascontiguousarray(pk.s0, dtype=float).reshape(-1, 1).copy()
     mod.init_filters(m, s)
@@ -661,8 +660,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
                                mu_clip=mu_clip, on_funnel_exit=on_funnel_exit,
                                brownian_substeps=int(brownian_substeps), threads=threads,
                                progress=progress, chunk_steps=chunk_steps)
-    pk = pack(sc)
-    kern = get_kernel(pk.dynamics, pk.leader_fn)
+    pk = _pack(sc)
+    kern = _get_kernel(pk.dynamics, pk.leader_fn)
     dt = sc.dt
     n_steps = int(round(sc.horizon / dt))
     rec_stride = max(1, int(round(sc.record_every / dt)))
@@ -774,7 +773,7 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT
 
     scheme = registry.get_scheme(sc.method)
-    pk = pack(sc)
+    pk = _pack(sc)
     mod, m = _kernel_model(sc, noise_scale=float(sc.noise_scale), mu_clip=mu_clip)
     dt = sc.dt
     n_steps = int(round(sc.horizon / dt))
@@ -1061,7 +1060,7 @@ def on_manifold(scenario: Scenario, passes: int | None = None) -> Scenario:
     sc = scenario
     for _ in range(passes or 2 * nmax):
         s = initial_state(sc)
-        pk = pack(sc)
+        pk = _pack(sc)
         for i, a in enumerate(sc.agents):
             for j in range(1, a.order):
                 x0[i][j] = float(s[pk.block_off[i] + a.order + j - 1])

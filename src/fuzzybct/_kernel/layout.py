@@ -85,7 +85,7 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel
     -------
     KernelModel
     """
-    from fuzzybct.simulation import pack as pack_flat
+    from fuzzybct.simulation import _pack as pack_flat
 
     pk = pack_flat(sc)
     (orders, boff, aoff, noff, poff, _model, indptr, indices, weights, qv, bv,
