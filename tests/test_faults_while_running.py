@@ -680,3 +680,16 @@ def test_sigterm_before_the_first_step_is_one_line_and_no_file(tmp_path):
     assert stderr.splitlines() == [f"error: interrupted by SIGTERM before the result was "
                                    f"written; nothing was written under {out}"]
     assert list(tmp_path.iterdir()) == []  # no result, no lock file
+
+
+@pytest.mark.parametrize("argv", [["sweep", "vehicles_gains", "--workers", "1"],
+                                  ["tune", "numerical", "--budget", "2"]])
+def test_sweep_and_tune_refuse_a_second_writer_at_once(tmp_path, capsys, argv):
+    """A result (and its resumable folder of points or trials) has one writer."""
+    from fuzzybct.io import output_lock
+
+    out = tmp_path / ("g.nc" if argv[0] == "sweep" else "t.toml")
+    with output_lock(out):
+        rc, _, err = _run_cli(argv + ["--out", str(out)], capsys)
+    assert "is being written by process" in _one_line_error(rc, err)
+    assert not out.exists()

@@ -735,7 +735,9 @@ def tune(
                           + (f"{best:.5g}" if best is not None else "(none feasible yet)"),
                           highlight=False)
 
-        with ex:
+        from fuzzybct.io import output_lock
+
+        with output_lock(out, field="--out"), ex:
             res = _tune(scenario, params, bounds, objective=objective, paths=paths,
                         noise_scale=noise_scale, horizon=horizon, dt=dt, method=method,
                         budget=budget, seed=seed,
@@ -790,6 +792,7 @@ def sweep(
     or Ctrl-C computes only what is missing. Exit status 1 if some point failed (the
     file is written, with the errors), 130 when interrupted.
     """
+    from fuzzybct.io import output_lock
     from fuzzybct.sweep import points_folder, run_sweep
 
     def log(line):
@@ -797,9 +800,11 @@ def sweep(
 
     stats: dict = {}
     try:
-        ds = run_sweep(sweep_file, out, workers=workers, overwrite=overwrite,
-                       scheduler=scheduler, paths_per_task=paths_per_task, log=log,
-                       stats=stats)
+        # a second sweep writing the same result (and points folder) is refused at once
+        with output_lock(out, field="--out"):
+            ds = run_sweep(sweep_file, out, workers=workers, overwrite=overwrite,
+                           scheduler=scheduler, paths_per_task=paths_per_task, log=log,
+                           stats=stats)
     except ScenarioError as err:
         _fail(err)
     except KeyboardInterrupt:
