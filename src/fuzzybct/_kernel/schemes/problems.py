@@ -1,0 +1,38 @@
+"""One right-hand side entry point for the implicit schemes, chosen by the model's type.
+
+``block_rhs(m, i, t, s, fb, gb, out, status)`` is the contract's ``rhs_block`` of the
+problem `m` describes: the closed loop (:class:`~fuzzybct._kernel.layout.KernelModel`,
+:func:`fuzzybct._kernel.rhs.rhs_block`) or the multi-block linear test SDE
+(:class:`~fuzzybct._kernel.testproblem.LinearModel`).  The choice is made at compile
+time (``numba.extending.overload`` on the model's type), so the scheme code is one
+source, compiled and cached on disk once per problem type.
+"""
+
+from __future__ import annotations
+
+from numba import types
+from numba.extending import overload
+
+__all__ = ["block_rhs"]
+
+
+def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced by numba
+    """Agent `i`'s drift and diffusion (compiled code only)."""
+    raise NotImplementedError("block_rhs is only callable from compiled code")
+
+
+@overload(block_rhs, jit_options={"cache": True, "error_model": "numpy"})
+def _block_rhs(m, i, t, s, fb, gb, out, status):
+    from fuzzybct._kernel.testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        from fuzzybct._kernel.testproblem import rhs_block as lin_block
+
+        def impl(m, i, t, s, fb, gb, out, status):
+            lin_block(m, i, t, s, fb, gb, out, status)
+        return impl
+    from fuzzybct._kernel.rhs import rhs_block as loop_block
+
+    def impl(m, i, t, s, fb, gb, out, status):
+        loop_block(m, i, t, s, fb, gb, out, status)
+    return impl

@@ -1,0 +1,318 @@
+"""Drift-implicit theta steps solved to convergence (backward Euler, trapezoidal), Ito.
+
+The step
+--------
+For each lane, with ``X_0 = s`` at ``t``, ``f_0, g_0`` the drift and diffusion there,
+``t_1 = t + h`` and ``dW`` the Brownian increments of the step::
+
+    X_1 = X_0 + h [(1 - theta) f_0 + theta f(t_1^-, X_1)] + noise_scale g_0 dW          (*)
+
+(noise on each agent's plant rows, from its own columns): ``theta = 1`` is backward
+Euler (drift-implicit Euler-Maruyama), ``theta = 1/2`` the drift-implicit trapezoidal
+rule.  The drift is implicit, the diffusion explicit at the
+left point (Ito).  The implicit stage is evaluated at ``t_1^- = t_1 (1 - 2^-52)`` (at
+least one float below ``t_1``), the left limit, so a step that ends on a breakpoint (fault onset, ``T_s``,
+a leader breakpoint) is integrated with the parameters that hold inside it.
+
+Solving (*) to convergence
+--------------------------
+(*) is solved per follower block (the rows ``boff[i]:boff[i+1]``) by Newton's method
+on the exact residual ``F_i(X_i) = X_i - c_i - theta h f_i(t_1^-, X)`` with the
+neighbours' rows of ``X`` at their latest values, and the coupling between blocks by
+block Gauss-Seidel sweeps:
+
+- Newton, block ``i``: ``(I - theta h J_i) delta = -F_i``, ``X_i += delta``, until
+  ``|delta_r| <= NEWTON_ATOL + NEWTON_RTOL |X_r|`` for every row (at most
+  ``NEWTON_MAXIT`` iterations).  ``J_i`` is the block Jacobian by forward differences
+  (step ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel),
+  kept from one iteration to the next (a chord method) and refreshed, per lane, when an
+  iteration contracts by less than a factor 2.  The iteration converges to the root of
+  the exact residual whatever the Jacobian's accuracy (so long as it contracts): the
+  Jacobian moves the number of iterations, not the converged ``X_1``.
+- Gauss-Seidel: sweeps over the blocks until a sweep in which no block's first Newton
+  correction exceeds the Newton tolerance (at most ``GS_MAXIT`` sweeps; one sweep when
+  there is one block).
+- A lane whose Newton or Gauss-Seidel iteration does not converge, or whose Newton
+  matrix is singular, gets ``info = 2`` (the time loop rejects the step); a lane whose
+  stage evaluation leaves the funnel gets ``info = 1``; a non-finite user function
+  ``info = 10 + status``.  Lanes are never coupled: every decision is per lane, so a
+  lane's result does not depend on the other lanes of its block.
+
+Error estimate (embedded)
+-------------------------
+``E = (I - theta h J)^{-1} [h/2 (f(t_1^-, X_1) - f_0) + noise_scale/2 (g(t_1^-, X_1) - g_0) dW]``
+per block (the difference between the Ito-Heun and Euler-Maruyama increments, filtered by
+the Newton matrix so that resolved stiff modes do not inflate it), scaled
+``err = sqrt(mean_r (E_r / (atol + rtol max(|X_0r|, |X_1r|)))^2)`` with ``m.rtol``,
+``m.atol``.  It needs one more evaluation of every block at ``X_1``, which also tells
+whether the accepted point is inside the funnel.  ``E`` is ``O(h^2)`` without noise and
+``O(h)`` with multiplicative noise (a first-order estimate: the trapezoidal rule's
+second deterministic order is not used by the step controller).
+
+Orders (Ito, general multiplicative noise): strong 0.5, weak 1 for both; strong 1 for
+additive noise; without noise, order 1 (backward Euler) and 2 (trapezoidal).  Cost per
+step: per block and Newton iteration one block evaluation and one ``n x n`` solve, per
+Jacobian ``n`` block evaluations and one LU, plus one evaluation of every block at the end.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ..newton import lu_factor, lu_solve
+from .problems import block_rhs
+from ..status import FUNNEL_EXIT, INFO_FUNNEL, INFO_NO_CONVERGENCE, INFO_STATUS_OFFSET
+
+__all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
+           "GS_MAXIT"]
+
+NEWTON_RTOL = 1e-10
+"""Newton stops when every correction is below ``NEWTON_ATOL + NEWTON_RTOL |x|``."""
+NEWTON_ATOL = 1e-12
+NEWTON_MAXIT = 10
+"""Newton iterations per block and sweep before the step is declared unsolved."""
+GS_MAXIT = 30
+"""Block Gauss-Seidel sweeps before the step is declared unsolved."""
+_FD = 1.4901161193847656e-08
+_EPS = 2.220446049250313e-16
+
+
+@nb.njit(cache=True)
+def theta_workspace_rows(ns, rmax, lmax, nblk):
+    """Rows of the ``(rows, L)`` float64 workspace of :func:`theta_core`."""
+    return ns + 4 * lmax + 2 * lmax * rmax + (nblk + 1) * lmax * lmax + 6
+
+
+@nb.njit(cache=True, error_model="numpy")
+def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
+    """One drift-implicit theta step of every lane (see the module docstring).
+
+    Parameters
+    ----------
+    theta : float
+        1 (backward Euler) or 0.5 (trapezoidal).
+    jfac : float
+        1 for the schemes; the Newton matrix is ``I - theta h jfac J`` (other values
+        only to test that a wrong Jacobian changes the iterations, not the solution).
+    m, t, h, s, f, g, dW, active, ws, s_new, err, info, count
+        The scheme step arguments of the kernel contract (``f``, ``g`` at ``(t, s)``).
+    """
+    ns = s.shape[0]
+    L = s.shape[1]
+    N = m.N
+    rmax = m.rmax
+    lmax = 1
+    for i in range(N):
+        lmax = max(lmax, m.boff[i + 1] - m.boff[i])
+    row = 0
+    c = ws[row:row + ns]
+    row += ns
+    fb = ws[row:row + lmax]
+    row += lmax
+    fp = ws[row:row + lmax]
+    row += lmax
+    dl = ws[row:row + lmax]
+    row += lmax
+    xs = ws[row:row + lmax]
+    row += lmax
+    gb = ws[row:row + lmax * rmax].reshape((lmax, rmax, L))
+    row += lmax * rmax
+    gj = ws[row:row + lmax * rmax].reshape((lmax, rmax, L))
+    row += lmax * rmax
+    Mt = ws[row:row + lmax * lmax].reshape((lmax, lmax, L))
+    row += lmax * lmax
+    LU = ws[row:row + N * lmax * lmax].reshape((N, lmax, lmax, L))
+    row += N * lmax * lmax
+    dn = ws[row]
+    dnp = ws[row + 1]
+    moved = ws[row + 2]
+    dpert = ws[row + 3]
+    esum = ws[row + 4]
+    ts = ws[row + 5]
+    piv = np.zeros((N, lmax, L), np.int64)
+    out = np.zeros((m.n_out, L))
+    st = np.zeros(L, np.int64)
+    alive = np.zeros(L, np.uint8)
+    done = np.zeros(L, np.uint8)
+    work = np.zeros(L, np.uint8)
+    need = np.zeros(L, np.uint8)
+    refresh = np.zeros(L, np.uint8)
+    okf = np.zeros(L, np.uint8)
+    bwd = np.zeros(L, np.uint8)
+    nsc = m.noise_scale
+    for l in range(L):
+        alive[l] = 1 if active[l] else 0
+        info[l] = 0
+        err[l] = 0.0
+        t1 = t[l] + h[l]
+        ts[l] = t1 - _EPS * abs(t1) if h[l] > _EPS * abs(t1) else t1   # t_1^-
+    # constant part c = X0 + (1 - theta) h f0 + noise ; predictor X = X0 + noise
+    for a in range(ns):
+        for l in range(L):
+            c[a, l] = s[a, l] + (1.0 - theta) * h[l] * f[a, l]
+            s_new[a, l] = s[a, l]
+    for i in range(N):
+        o = m.boff[i]
+        r0 = m.noff[i]
+        nr = m.noff[i + 1] - r0
+        for j in range(m.order[i]):
+            a = o + j
+            for rr in range(nr):
+                for l in range(L):
+                    inc = nsc * g[a, rr, l] * dW[r0 + rr, l]
+                    c[a, l] += inc
+                    s_new[a, l] += inc
+    for sweep in range(GS_MAXIT):
+        nleft = 0
+        for l in range(L):
+            moved[l] = 0.0
+            nleft += 1 if (alive[l] and not done[l]) else 0
+        if nleft == 0:
+            break
+        for i in range(N):
+            o = m.boff[i]
+            nb_ = m.boff[i + 1] - o
+            for l in range(L):
+                work[l] = 1 if (alive[l] and not done[l]) else 0
+                dnp[l] = np.inf
+            for it in range(NEWTON_MAXIT):
+                nw = 0
+                for l in range(L):
+                    nw += work[l]
+                if nw == 0:
+                    break
+                for l in range(L):
+                    st[l] = 0
+                block_rhs(m, i, ts, s_new, fb, gb, out, st)
+                count[0] += 1
+                nneed = 0
+                for l in range(L):
+                    if work[l] and st[l] != 0:
+                        info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else INFO_STATUS_OFFSET + st[l]
+                        alive[l] = 0
+                        work[l] = 0
+                    need[l] = 1 if (work[l] and ((sweep == 0 and it == 0) or refresh[l])) else 0
+                    nneed += need[l]
+                for r in range(nb_):
+                    for l in range(L):
+                        dl[r, l] = -(s_new[o + r, l] - c[o + r, l] - theta * h[l] * fb[r, l])
+                if nneed > 0:
+                    # forward-difference block Jacobian -> Newton matrix I - theta h J
+                    for q in range(nb_):
+                        for l in range(L):
+                            xs[q, l] = s_new[o + q, l]
+                            dpert[l] = _FD * max(1.0, abs(xs[q, l]))
+                            s_new[o + q, l] = xs[q, l] + dpert[l]
+                            st[l] = 0
+                        block_rhs(m, i, ts, s_new, fp, gj, out, st)
+                        count[0] += 1
+                        nb_bad = 0
+                        for l in range(L):
+                            bwd[l] = 1 if (need[l] and st[l] != 0) else 0
+                            nb_bad += bwd[l]
+                        for r in range(nb_):
+                            for l in range(L):
+                                Mt[r, q, l] = -jfac * theta * h[l] * (fp[r, l] - fb[r, l]) / dpert[l]
+                        if nb_bad > 0:
+                            for l in range(L):
+                                s_new[o + q, l] = xs[q, l] - dpert[l]
+                                st[l] = 0
+                            block_rhs(m, i, ts, s_new, fp, gj, out, st)
+                            count[0] += 1
+                            for l in range(L):
+                                if bwd[l] and st[l] != 0:
+                                    info[l] = INFO_NO_CONVERGENCE
+                                    alive[l] = 0
+                                    work[l] = 0
+                                    need[l] = 0
+                            for r in range(nb_):
+                                for l in range(L):
+                                    if bwd[l]:
+                                        Mt[r, q, l] = jfac * theta * h[l] * (fp[r, l] - fb[r, l]) / dpert[l]
+                        for l in range(L):
+                            s_new[o + q, l] = xs[q, l]
+                            Mt[q, q, l] += 1.0
+                    count[1] += 1
+                    for r in range(nb_):
+                        for q in range(nb_):
+                            for l in range(L):
+                                if need[l]:
+                                    LU[i, r, q, l] = Mt[r, q, l]
+                    lu_factor(LU[i], piv[i], okf, nb_, need)
+                    for l in range(L):
+                        if need[l]:
+                            refresh[l] = 0
+                            if not okf[l]:
+                                info[l] = INFO_NO_CONVERGENCE
+                                alive[l] = 0
+                                work[l] = 0
+                lu_solve(LU[i], piv[i], nb_, dl, work)
+                count[2] += 1
+                count[3] += 1
+                for l in range(L):
+                    dn[l] = 0.0
+                for r in range(nb_):
+                    for l in range(L):
+                        x = s_new[o + r, l]
+                        d = dl[r, l]
+                        x1 = x + d if work[l] else x
+                        s_new[o + r, l] = x1
+                        v = abs(d) / (NEWTON_ATOL + NEWTON_RTOL * max(abs(x), abs(x1)))
+                        dn[l] = v if (v > dn[l] or v != v) else dn[l]
+                for l in range(L):
+                    if work[l]:
+                        if it == 0 and dn[l] > moved[l]:
+                            moved[l] = dn[l]
+                        if not (dn[l] < np.inf):       # non-finite correction
+                            info[l] = INFO_NO_CONVERGENCE
+                            alive[l] = 0
+                            work[l] = 0
+                        elif dn[l] <= 1.0:
+                            work[l] = 0
+                        elif dn[l] > 0.5 * dnp[l]:
+                            refresh[l] = 1
+                        dnp[l] = dn[l]
+            for l in range(L):
+                if work[l]:                            # Newton did not converge
+                    info[l] = INFO_NO_CONVERGENCE
+                    alive[l] = 0
+        for l in range(L):
+            if alive[l] and not done[l] and (N == 1 or (sweep > 0 and moved[l] <= 1.0)):
+                done[l] = 1
+    for l in range(L):
+        if alive[l] and not done[l]:                   # Gauss-Seidel did not converge
+            info[l] = INFO_NO_CONVERGENCE
+            alive[l] = 0
+    # embedded error estimate and the funnel at X_1: one more evaluation of every block
+    for l in range(L):
+        esum[l] = 0.0
+    for i in range(N):
+        o = m.boff[i]
+        nb_ = m.boff[i + 1] - o
+        r0 = m.noff[i]
+        nr = m.noff[i + 1] - r0
+        for l in range(L):
+            st[l] = 0
+        block_rhs(m, i, ts, s_new, fb, gb, out, st)
+        count[0] += 1
+        for l in range(L):
+            if alive[l] and st[l] != 0:
+                info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else INFO_STATUS_OFFSET + st[l]
+                alive[l] = 0
+        for r in range(nb_):
+            for l in range(L):
+                dl[r, l] = 0.5 * h[l] * (fb[r, l] - f[o + r, l])
+        for j in range(m.order[i]):
+            for rr in range(nr):
+                for l in range(L):
+                    dl[j, l] += 0.5 * nsc * (gb[j, rr, l] - g[o + j, rr, l]) * dW[r0 + rr, l]
+        lu_solve(LU[i], piv[i], nb_, dl, alive)
+        count[3] += 1
+        for r in range(nb_):
+            for l in range(L):
+                sc = m.atol + m.rtol * max(abs(s[o + r, l]), abs(s_new[o + r, l]))
+                e = dl[r, l] / sc
+                esum[l] += e * e
+    for l in range(L):
+        err[l] = np.sqrt(esum[l] / ns) if alive[l] else 0.0
