@@ -13,7 +13,7 @@ from __future__ import annotations
 from numba import types
 from numba.extending import overload
 
-__all__ = ["block_rhs"]
+__all__ = ["block_rhs", "network_rhs"]
 
 
 def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced by numba
@@ -35,4 +35,26 @@ def _block_rhs(m, i, t, s, fb, gb, out, status):
 
     def impl(m, i, t, s, fb, gb, out, status):
         loop_block(m, i, t, s, fb, gb, out, status)
+    return impl
+
+
+def network_rhs(m, t, s, f, g, out, status):  # pragma: no cover - replaced by numba
+    """The whole network's drift and diffusion (compiled code only)."""
+    raise NotImplementedError("network_rhs is only callable from compiled code")
+
+
+@overload(network_rhs, jit_options={"cache": True, "error_model": "numpy"})
+def _network_rhs(m, t, s, f, g, out, status):
+    from fuzzybct._kernel.testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        from fuzzybct._kernel.testproblem import rhs_network as lin_net
+
+        def impl(m, t, s, f, g, out, status):
+            lin_net(m, t, s, f, g, out, status)
+        return impl
+    from fuzzybct._kernel.rhs import rhs_network as loop_net
+
+    def impl(m, t, s, f, g, out, status):
+        loop_net(m, t, s, f, g, out, status)
     return impl
