@@ -13,7 +13,7 @@ from __future__ import annotations
 from numba import types
 from numba.extending import overload
 
-__all__ = ["block_rhs", "network_rhs"]
+__all__ = ["block_rhs", "network_rhs", "sign_rows"]
 
 
 def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced by numba
@@ -57,4 +57,25 @@ def _network_rhs(m, t, s, f, g, out, status):
 
     def impl(m, t, s, f, g, out, status):
         loop_net(m, t, s, f, g, out, status)
+    return impl
+
+
+def sign_rows(m, i):  # pragma: no cover - replaced by numba
+    """``(first, count)``: block `i`'s local rows whose drift has a ``-gamma sgn(row)`` term."""
+    raise NotImplementedError("sign_rows is only callable from compiled code")
+
+
+@overload(sign_rows, jit_options={"cache": True})
+def _sign_rows(m, i):
+    from fuzzybct._kernel.testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        def impl(m, i):
+            return 0, 0
+        return impl
+
+    def impl(m, i):
+        # closed loop: eta_1 .. eta_n (eqs. 17, 23) follow x_1..x_n, alphastar_1..alphastar_{n-1}
+        n = m.order[i]
+        return 2 * n - 1, n
     return impl

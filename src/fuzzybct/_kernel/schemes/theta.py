@@ -38,6 +38,21 @@ block Gauss-Seidel sweeps:
   ``info = 10 + status``.  Lanes are never coupled: every decision is per lane, so a
   lane's result does not depend on the other lanes of its block.
 
+The ``-gamma sgn(eta)`` terms (eqs. 17, 23)
+-------------------------------------------
+The compensator rows ``eta_j`` carry ``-gamma_j sgn(eta_j)`` (``gamma_1 = lambda_1 xi q``,
+``gamma_j = lambda_j``), a jump at ``eta_j = 0`` where the implicit equation may have no
+classical root: Newton then cycles across 0 (measured on ``vehicles`` at ``t = 0``, where
+``eta(0) = 0`` exactly: the residual stalled at 7.7e-7 and every step was rejected).  The
+step is solved in the set-valued sense instead (``sgn(0)`` is ``[-1, 1]``, the implicit
+discretisation of sliding modes of Acary and Brogliato): when a Newton iterate of such a row
+straddles 0, :func:`_pin_rows` tests whether ``eta = 0`` satisfies the row's inclusion and, if
+so, pins it at 0 (the row becomes ``delta = 0``) while the other rows converge; at the end
+every pinned row is tested again at the converged point (failure: ``info = 2``).  The
+Jacobian column of such a row is differenced away from 0 (one-sided between ``+d`` and
+``+2d`` at exactly 0), so the jump never enters it.  Explicit EM instead chatters around 0
+with an amplitude of order ``h gamma``; both tend to the same (Filippov) solution as ``h -> 0``.
+
 Error estimate (embedded)
 -------------------------
 ``E = (I - theta h J)^{-1} [h/2 (f(t_1^-, X_1) - f_0) + noise_scale/2 (g(t_1^-, X_1) - g_0) dW]``
@@ -61,7 +76,7 @@ import numba as nb
 import numpy as np
 
 from ..newton import lu_factor, lu_solve
-from .problems import block_rhs
+from .problems import block_rhs, sign_rows
 from ..status import FUNNEL_EXIT, INFO_FUNNEL, INFO_NO_CONVERGENCE, INFO_STATUS_OFFSET
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
@@ -76,12 +91,46 @@ GS_MAXIT = 30
 """Block Gauss-Seidel sweeps before the step is declared unsolved."""
 _FD = 1.4901161193847656e-08
 _EPS = 2.220446049250313e-16
+_D0 = 1e-250
 
 
 @nb.njit(cache=True)
 def theta_workspace_rows(ns, rmax, lmax, nblk):
     """Rows of the ``(rows, L)`` float64 workspace of :func:`theta_core`."""
-    return ns + 4 * lmax + 2 * lmax * rmax + (nblk + 1) * lmax * lmax + 6
+    return ns + 5 * lmax + 2 * lmax * rmax + (nblk + 1) * lmax * lmax + 6
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count):
+    """Pin ``eta = X[o + r] = 0`` in the lanes of `cand` where 0 is the set-valued root.
+
+    The row's residual ``R(eta) = eta - c - theta h f_r(eta)`` jumps up by
+    ``2 theta h gamma`` at 0 (the ``-gamma sgn(eta)`` term, nondecreasing); ``eta = 0``
+    solves the inclusion ``0 in R(0)`` iff ``R(-d0) <= 0 <= R(+d0)`` (``d0 = 1e-250``, far
+    below any scale of the smooth part).  Lanes where it holds get ``pin = 1`` and
+    ``X[o + r] = 0``; the others keep their value.  Returns the number pinned.
+    """
+    L = s_new.shape[1]
+    lr = r
+    for l in range(L):
+        xs[0, l] = s_new[o + lr, l]
+        s_new[o + lr, l] = _D0 if cand[l] else xs[0, l]
+        st[l] = 0
+    block_rhs(m, i, ts, s_new, fp, gj, out, st)
+    for l in range(L):
+        s_new[o + lr, l] = -_D0 if cand[l] else xs[0, l]
+        st[l] = 0
+    block_rhs(m, i, ts, s_new, fm, gj, out, st)
+    count[0] += 2
+    npin = 0
+    for l in range(L):
+        rp = _D0 - c[o + lr, l] - theta * h[l] * fp[lr, l]
+        rm = -_D0 - c[o + lr, l] - theta * h[l] * fm[lr, l]
+        ok = cand[l] == 1 and rm <= 0.0 <= rp
+        pin[i, lr, l] = 1 if ok else pin[i, lr, l]
+        s_new[o + lr, l] = 0.0 if ok else xs[0, l]
+        npin += 1 if ok else 0
+    return npin
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -116,6 +165,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     row += lmax
     xs = ws[row:row + lmax]
     row += lmax
+    fm = ws[row:row + lmax]
+    row += lmax
     gb = ws[row:row + lmax * rmax].reshape((lmax, rmax, L))
     row += lmax * rmax
     gj = ws[row:row + lmax * rmax].reshape((lmax, rmax, L))
@@ -140,6 +191,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     refresh = np.zeros(L, np.uint8)
     okf = np.zeros(L, np.uint8)
     bwd = np.zeros(L, np.uint8)
+    cand = np.zeros(L, np.uint8)
+    pin = np.zeros((N, lmax, L), np.uint8)
     nsc = m.noise_scale
     for l in range(L):
         alive[l] = 1 if active[l] else 0
@@ -173,6 +226,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         for i in range(N):
             o = m.boff[i]
             nb_ = m.boff[i + 1] - o
+            sr0, sn = sign_rows(m, i)
             for l in range(L):
                 work[l] = 1 if (alive[l] and not done[l]) else 0
                 dnp[l] = np.inf
@@ -196,13 +250,20 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                     nneed += need[l]
                 for r in range(nb_):
                     for l in range(L):
-                        dl[r, l] = -(s_new[o + r, l] - c[o + r, l] - theta * h[l] * fb[r, l])
+                        v = -(s_new[o + r, l] - c[o + r, l] - theta * h[l] * fb[r, l])
+                        dl[r, l] = 0.0 if pin[i, r, l] else v
                 if nneed > 0:
                     # forward-difference block Jacobian -> Newton matrix I - theta h J
                     for q in range(nb_):
+                        isg = sr0 <= q < sr0 + sn
+                        nzero = 0
                         for l in range(L):
                             xs[q, l] = s_new[o + q, l]
                             dpert[l] = _FD * max(1.0, abs(xs[q, l]))
+                            if isg and xs[q, l] < 0.0:
+                                dpert[l] = -dpert[l]     # sgn rows: difference away from 0
+                            if isg and xs[q, l] == 0.0 and need[l]:
+                                nzero += 1
                             s_new[o + q, l] = xs[q, l] + dpert[l]
                             st[l] = 0
                         block_rhs(m, i, ts, s_new, fp, gj, out, st)
@@ -214,6 +275,19 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         for r in range(nb_):
                             for l in range(L):
                                 Mt[r, q, l] = -jfac * theta * h[l] * (fp[r, l] - fb[r, l]) / dpert[l]
+                        if nzero > 0:
+                            # sgn row at exactly 0: one-sided difference between +d and +2d,
+                            # so that the jump of sgn at 0 does not enter the Jacobian
+                            for l in range(L):
+                                s_new[o + q, l] = xs[q, l] + 2.0 * dpert[l]
+                                st[l] = 0
+                            block_rhs(m, i, ts, s_new, fm, gj, out, st)
+                            count[0] += 1
+                            for r in range(nb_):
+                                for l in range(L):
+                                    if xs[q, l] == 0.0:
+                                        Mt[r, q, l] = (-jfac * theta * h[l] * (fm[r, l] - fp[r, l])
+                                                       / dpert[l])
                         if nb_bad > 0:
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] - dpert[l]
@@ -238,7 +312,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         for q in range(nb_):
                             for l in range(L):
                                 if need[l]:
-                                    LU[i, r, q, l] = Mt[r, q, l]
+                                    pv = (1.0 if q == r else 0.0) if pin[i, r, l] else Mt[r, q, l]
+                                    LU[i, r, q, l] = pv
                     lu_factor(LU[i], piv[i], okf, nb_, need)
                     for l in range(L):
                         if need[l]:
@@ -273,6 +348,22 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         elif dn[l] > 0.5 * dnp[l]:
                             refresh[l] = 1
                         dnp[l] = dn[l]
+                # sgn rows straddling 0: is eta = 0 the set-valued root of the row?
+                if it >= 1:
+                    for r in range(sr0, sr0 + sn):
+                        ncand = 0
+                        for l in range(L):
+                            cd = (work[l] == 1 and pin[i, r, l] == 0
+                                  and abs(s_new[o + r, l]) <= abs(dl[r, l]))
+                            cand[l] = 1 if cd else 0
+                            ncand += cand[l]
+                        if ncand > 0:
+                            ncand = _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out,
+                                              st, cand, pin, xs, count)
+                            for l in range(L):
+                                if cand[l]:
+                                    refresh[l] = 1
+                                    dnp[l] = np.inf
             for l in range(L):
                 if work[l]:                            # Newton did not converge
                     info[l] = INFO_NO_CONVERGENCE
@@ -284,6 +375,24 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         if alive[l] and not done[l]:                   # Gauss-Seidel did not converge
             info[l] = INFO_NO_CONVERGENCE
             alive[l] = 0
+    # pinned sgn rows: eta = 0 must still be the set-valued root at the converged point
+    for i in range(N):
+        o = m.boff[i]
+        sr0, sn = sign_rows(m, i)
+        for r in range(sr0, sr0 + sn):
+            npin = 0
+            for l in range(L):
+                cand[l] = 1 if (alive[l] and pin[i, r, l]) else 0
+                npin += cand[l]
+            if npin > 0:
+                for l in range(L):
+                    pin[i, r, l] = 0
+                _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin,
+                          xs, count)
+                for l in range(L):
+                    if cand[l] and not pin[i, r, l]:
+                        info[l] = INFO_NO_CONVERGENCE
+                        alive[l] = 0
     # embedded error estimate and the funnel at X_1: one more evaluation of every block
     for l in range(L):
         esum[l] = 0.0
