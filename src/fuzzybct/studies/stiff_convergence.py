@@ -14,8 +14,8 @@ Statistics per run (over the paths)
               relative error of the same quantity on the same path.
 ``err_x``     ``E max_i |x_i1(T) - x_i1^ref(T)|``: strong error of the outputs at the horizon.
 ``steps``     accepted + rejected steps per path; ``evals``: block right-hand-side
-              evaluations per path (a network evaluation counts ``N``); ``jac``: block
-              Jacobians per path; ``wall``: seconds for all paths (this machine, one core).
+              evaluations per path (a network evaluation counts ``N``; every lane of a
+              block is evaluated, stopped ones too); ``jac``: block Jacobians per path; ``wall``: seconds for all paths (this machine, one core).
 ``status``    paths per status code (0 ok, 1 funnel exit, 2 diverged, 3 step underflow).
 
 Acceptance (as in :mod:`fuzzybct.studies.convergence`): every agent's ``zmax`` within
@@ -43,7 +43,7 @@ def _model(scenario, noise_scale):
     return m, initial_state(scenario)
 
 
-def _stats(r, ref, n_agents, paths):
+def _stats(r, ref, n_agents, paths, lanes):
     z = r["zmax"]
     zr = ref["zmax"]
     ok = (z >= 0).all(axis=0) & (zr >= 0).all(axis=0)
@@ -56,9 +56,10 @@ def _stats(r, ref, n_agents, paths):
         if ok.any() else math.nan,
         "steps": float(np.mean(r["accepted"] + r["rejected"])),
         "rejected": float(np.mean(r["rejected"])),
-        "evals": float(r["count"][0]) / paths,
-        "jac": float(r["count"][1]) / paths,
-        "newton": float(r["count"][2]) / paths,
+        # counts are per call over a block of `lanes` lanes: per path = count * lanes / paths
+        "evals": float(r["count"][0]) * lanes / paths,
+        "jac": float(r["count"][1]) * lanes / paths,
+        "newton": float(r["count"][2]) * lanes / paths,
         "wall": float(r["wall"]),
         "status": {int(k): int(v) for k, v in zip(*np.unique(r["status"], return_counts=True))},
     }
@@ -69,7 +70,7 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
                       noise_scale: float = 1.0, ref_k: int = 20, fixed_k=(12, 13, 14, 15, 16),
                       rtols=(1e-2, 1e-3, 1e-4), methods=("trapezoidal", "backward-euler"),
                       accept_rtol: float = 0.05, lanes: int = 16, em_k=(16, 17, 18),
-                      log=print) -> dict:
+                      check_ref: bool = True, ref_cache=None, log=print) -> dict:
     """Run the study (see the module docstring).
 
     Parameters
@@ -92,6 +93,11 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     lanes : int
     em_k : sequence of int
         Extra explicit EM steps ``2**-k`` (for the cost comparison).
+    check_ref : bool
+        Also run EM at ``2 ref_dt`` (the reference's own convergence check).
+    ref_cache : path, optional
+        An ``.npz`` file holding the reference run (read if it exists, else written):
+        runs are deterministic, so a study can be resumed without recomputing it.
     log : callable
 
     Returns
@@ -106,8 +112,15 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     m, x0 = _model(sc, noise_scale)
     keys = path_keys(seed, paths)
     N = int(m.N)
-    ref = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False,
-                         dt=2.0 ** -ref_k, lanes=lanes)
+    if ref_cache is not None and Path(ref_cache).exists():
+        z = np.load(ref_cache)
+        ref = {k: z[k] for k in z.files}
+        ref["wall"] = float(ref["wall"])
+    else:
+        ref = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False,
+                             dt=2.0 ** -ref_k, lanes=lanes)
+        if ref_cache is not None:
+            np.savez(ref_cache, **ref)
     log(f"reference EM 2^-{ref_k}: wall {ref['wall']:.1f} s, status {np.unique(ref['status'])}")
     zr = ref["zmax"]
     okr = (zr >= 0).all(axis=0)
@@ -115,13 +128,13 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     half = np.zeros(N)
     if n > 1:
         from scipy.stats import t as student
-        half = student.ppf(0.975, n - 1) * zr[:, okr].std(axis=0, ddof=1) / math.sqrt(n)
+        half = student.ppf(0.975, n - 1) * zr[:, okr].std(axis=1, ddof=1) / math.sqrt(n)
     zref = zr[:, okr].mean(axis=1) if n else np.full(N, np.nan)
     band = np.fmax(half, accept_rtol * np.abs(zref))
     rows = []
 
     def add(label, method, r, setting):
-        st = _stats(r, ref, N, paths)
+        st = _stats(r, ref, N, paths, lanes)
         xs = r["x"][m.boff[:-1]]
         xr = ref["x"][m.boff[:-1]]
         st["err_x"] = float(np.mean(np.max(np.abs(xs - xr), axis=0)))
@@ -137,7 +150,7 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
             f"{'ACCEPT' if st['accepted'] else 'reject'}")
 
     add("fixed", "euler-maruyama", ref, f"2^-{ref_k}")
-    for k in sorted(set(list(em_k) + [ref_k - 1]), reverse=True):
+    for k in sorted(set(list(em_k) + ([ref_k - 1] if check_ref else [])), reverse=True):
         r = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False, dt=2.0 ** -k,
                            lanes=lanes)
         add("fixed", "euler-maruyama", r, f"2^-{k}")
@@ -164,7 +177,7 @@ def to_markdown(res: dict) -> str:
              + ", ".join(f"{v:.4g}" for v in res["zmax_ref"])
              + f"; acceptance band per agent = max(MC 95 % half-width, {res['accept_rtol']:g} x ref).",
              "",
-             "| method | steps | setting | err E max|z| | pathwise err | err x(T) | steps/path "
+             "| method | kind | setting | err E max|z| | pathwise err | err x(T) | steps/path "
              "| rejected | block evals/path | Jacobians/path | wall (s) | status | accepted |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
