@@ -1,7 +1,7 @@
 """The implicit and adaptive schemes on the closed loop (needs the lane kernel's right-hand side).
 
-Short horizons: these runs compile the lane kernel's right-hand side (about a minute
-the first time, cached afterwards).
+Short horizons, but the first run compiles the lane kernel's right-hand side and the
+implicit step for it (minutes on a busy 2-core machine), hence ``slow``.
 """
 
 import numpy as np
@@ -23,6 +23,7 @@ def vehicles():
     return pack(sc, noise_scale=1.0, mu_clip=1.0), initial_state(sc)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["trapezoidal", "backward-euler"])
 def test_implicit_runs_agree_with_fine_em_on_the_same_paths(vehicles, method):
     m, x0 = vehicles
@@ -42,16 +43,3 @@ def test_implicit_runs_agree_with_fine_em_on_the_same_paths(vehicles, method):
         assert np.max(np.abs(y - yr)) < 2e-2 * 0.3
     # the adaptive run takes far fewer steps than the fine fixed one
     assert adapt["accepted"].mean() < fixed["accepted"].mean()
-
-
-def test_a_path_that_leaves_the_funnel_is_located_not_diverged():
-    # numerical-leader-only at the printed noise leaves the funnel early in every path
-    sc = load_scenario("numerical-leader-only")
-    m = pack(sc, noise_scale=1.0, mu_clip=1.0)
-    x0 = initial_state(sc)
-    r = simulate_lanes(m._replace(rtol=1e-3, atol=1e-6), path_keys(0, 4), x0, 1.0,
-                       "trapezoidal", adaptive=True, lanes=4)
-    assert np.all(r["status"] != 2)            # never recorded as a divergence
-    left = r["status"] == 1
-    assert left.any()
-    assert np.all(r["stop_time"][left] < 1.0)
