@@ -21,7 +21,12 @@ from fuzzybct._kernel import loop, registry, schemes  # noqa: F401 - registers t
 from fuzzybct._kernel.layout import linear_problem
 from fuzzybct.integrators import brownian_increments
 
-SCHEME_NAMES = sorted(registry.SCHEMES)
+# the schemes the fixed-step lane loop runs (loop.scheme_step); the implicit ones
+# (backward-euler, trapezoidal) allocate their Newton workspace, so they run in the loop of
+# fuzzybct._kernel.loop_adaptive and their orders are tested in test_implicit_schemes.py
+# (strong 0.5 multiplicative, strong 1 additive, deterministic 1 and 2) and
+# test_adaptive.py (stiff problems)
+SCHEME_NAMES = sorted(n for n, s in registry.SCHEMES.items() if not s.implicit)
 
 
 def _increments(paths, n, dt, substeps, seed, R=1):
@@ -143,3 +148,4 @@ def test_stability_on_a_stiff_linear_sde(name):
             assert np.all(st == 0) and np.all(np.abs(x) < 1.0), (name, lh)
         else:
             assert np.all(st == 2), (name, lh)  # status DIVERGED: |x| > 1e12
+
