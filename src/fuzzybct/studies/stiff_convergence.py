@@ -169,7 +169,17 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
 
 
 def to_markdown(res: dict) -> str:
-    """A markdown table of :func:`stiff_convergence`'s result."""
+    """A markdown table of :func:`stiff_convergence`'s result.
+
+    Parameters
+    ----------
+    res : dict
+        The result of :func:`stiff_convergence`.
+
+    Returns
+    -------
+    str
+    """
     lines = [f"### {res['scenario']}, noise scale {res['noise_scale']:g}, "
              f"{res['paths']} path(s), horizon {res['horizon']:g} s, seed {res['seed']}",
              "",
