@@ -492,3 +492,21 @@ def test_killing_a_worker_during_a_sweep_it_still_completes_identically(
     _wait(lambda: len(client.scheduler_info(n_workers=-1)["workers"]) == 1, 60,
           "the scheduler to drop the killed worker")
     xr.testing.assert_identical(_no_times(load_result(out)), _no_times(ref))
+
+
+def test_the_convergence_study_on_the_layer_equals_the_study_in_this_process():
+    """The convergence study runs on the execution layer too: blocks of 1 path give the
+    same table (every statistic, per path included) as the runs in this process."""
+    from fuzzybct.studies.convergence import convergence_study
+
+    kw = dict(methods=["euler-maruyama"], dts=[2e-5], ref_dt=1e-5, paths=2, horizon=0.02,
+              record_every=0.01, seed=4)
+    here = convergence_study("numerical", **kw).table
+    with _cluster.Executor(1) as ex:
+        there = convergence_study("numerical", executor=ex, paths_per_task=1, **kw).table
+    drop = [v for v in here.data_vars if "wall" in v]
+    a, b = here.drop_vars(drop), there.drop_vars(drop)
+    for t in (a, b):
+        for k in ("summary", "total_wall_time_s"):
+            t.attrs.pop(k, None)
+    xr.testing.assert_identical(a, b)

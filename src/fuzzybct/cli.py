@@ -514,6 +514,11 @@ def study_convergence(
     record_every: float = typer.Option(0.01, help="Sampling of y for the strong error [s]."),
     rtol: float = typer.Option(0.05, help="Relative floor of the reference band."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
+    workers: int = typer.Option(1, help="Worker processes of a local Dask cluster "
+                                        "(1: run in this process)."),
+    scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
+                                            help=_SCHEDULER_HELP),
+    paths_per_task: Optional[int] = typer.Option(None, help=_PPT_HELP),
     out: Path = typer.Option(Path("convergence"), help="Output folder."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
 ):
@@ -539,7 +544,8 @@ def study_convergence(
         result = convergence_study(scenario, methods=names, dts=grid, ref_dt=ref_dt,
                                    paths=paths, horizon=horizon, noise_scale=noise_scale,
                                    seed=seed, record_every=record_every, rtol=rtol,
-                                   threads=threads, on_run=on_run)
+                                   threads=threads, on_run=on_run, workers=workers,
+                                   scheduler=scheduler, paths_per_task=paths_per_task)
         files = write_convergence(result, out, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)

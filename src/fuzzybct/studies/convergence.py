@@ -67,6 +67,8 @@ the largest acceptable dt reported as *validated*.
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import math
 import time as _time
@@ -206,6 +208,11 @@ def _run(sc, *, method, dt, substeps, paths, seed, noise_scale, horizon, record_
                   progress=progress, threads=threads, on_funnel_exit=on_funnel_exit)
     if ds.attrs["partial"]:
         raise KeyboardInterrupt
+    return _numbers(ds)
+
+
+def _numbers(ds) -> dict:
+    """The per-path numbers of one run that the study needs."""
     return {"zmax": ds.max_abs_z_after_settling.values.copy(),
             "umax": ds.max_abs_u.values.copy(),
             "exit_time": ds.funnel_exit_time.values.copy(),
@@ -350,7 +357,9 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
                       on_funnel_exit: str = "stop", threads: int | None = None,
                       progress: bool | None = None,
                       on_run: Callable[[int, int, str], None] | None = None,
-                      out=None, overwrite: bool = False) -> ConvergenceResult:
+                      out=None, overwrite: bool = False, workers: int = 1,
+                      scheduler: str | None = None, paths_per_task: int | None = None,
+                      executor=None) -> ConvergenceResult:
     """Compare integrators and step sizes with a fine explicit EM reference.
 
     See the module docstring for the statistics and the acceptance rule.
@@ -391,12 +400,20 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
     progress : bool, optional
         Progress bar of each run (default: for runs longer than about 2 s).
     on_run : callable, optional
-        Called as ``on_run(index, total, label)`` before each run.
+        Called as ``on_run(index, total, label)`` before each run (in this process)
+        or as each run completes (on the execution layer).
     out : str or Path, optional
         If given, :func:`write_convergence` writes the table, markdown and
         figure into this folder.
     overwrite : bool
         Replace existing files in `out`.
+    workers, scheduler, paths_per_task, executor : optional
+        The execution layer (:mod:`fuzzybct._cluster`): with ``workers > 1``, a
+        `scheduler` address (or ``$FUZZYBCT_SCHEDULER``) or an open `executor`, the
+        runs are split into tasks of `paths_per_task` paths and run on Dask; every
+        run is bit-identical to the run in this process (each path keeps its own
+        Brownian path), so the table does not depend on where it was computed
+        (but for the wall times).
 
     Returns
     -------
@@ -471,14 +488,38 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
                   on_funnel_exit=on_funnel_exit)
     step_of = {1: ref_dt, 2: 2 * ref_dt}
     step_of.update({m: d for d, m in zip(dts, subs)})   # the grid's values, as given
-    for k, (meth, m) in enumerate(order):
+    def label(meth, m):
         what = {1: " (reference)", 2: " (reference check)"}.get(m, "") \
             if meth == "euler-maruyama" else ""
-        label = (f"{meth} dt = {step_of[m]:.3g} s, {m} Brownian sub-step(s) of "
-                 f"{ref_dt:.3g} s, {paths} paths, horizon {horizon_used:g} s{what}")
-        if on_run is not None:
-            on_run(k + 1, len(order), label)
-        cache[(meth, m)] = _run(sc, method=meth, dt=step_of[m], substeps=m, **common)
+        return (f"{meth} dt = {step_of[m]:.3g} s, {m} Brownian sub-step(s) of "
+                f"{ref_dt:.3g} s, {paths} paths, horizon {horizon_used:g} s{what}")
+
+    from fuzzybct import _cluster
+
+    if executor is None and _cluster.resolve_scheduler(scheduler) is None and workers == 1:
+        for k, (meth, m) in enumerate(order):
+            if on_run is not None:
+                on_run(k + 1, len(order), label(meth, m))
+            cache[(meth, m)] = _run(sc, method=meth, dt=step_of[m], substeps=m, **common)
+    else:
+        kw = {k: v for k, v in common.items() if k not in ("paths", "progress", "threads")}
+        runs = [{"scenario": sc, "paths": paths,
+                 "simulate": dict(kw, method=meth, dt=step_of[m], brownian_substeps=m)}
+                for meth, m in order]
+        done = [0]
+
+        def finished(r, ds):
+            done[0] += 1
+            if on_run is not None:
+                on_run(done[0], len(order), label(*order[r]) + " (done)")
+
+        ctx = (_cluster.executor(workers, scheduler) if executor is None
+               else contextlib.nullcontext(executor))
+        with ctx as ex:
+            results = _cluster.simulate_paths(ex, runs, per_task=paths_per_task,
+                                              on_done=finished, threads=threads)
+        for key, ds in zip(order, results):
+            cache[key] = _numbers(ds)
     ref_run = cache[("euler-maruyama", 1)]
     n_time = {r["n_time"] for r in cache.values()}
     if len(n_time) != 1:  # pragma: no cover - guaranteed by the common grid
