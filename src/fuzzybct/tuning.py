@@ -267,7 +267,14 @@ def evaluate(scenario: Scenario, *, objective: str = "iae", paths: int = 2, seed
     sc = scenario.replace(horizon=horizon, noise_scale=noise_scale, dt=dt, method=method)
     h = sc.horizon
     rec = sc.horizon  # one sample at t = 0 and one at the end: only statistics are used
-    ds = simulate(sc, paths=paths, seed=seed, record_every=rec, progress=False, threads=threads)
+    import warnings
+
+    from fuzzybct._preflight import PreflightWarning
+
+    with warnings.catch_warnings():  # e.g. fault windows after a shortened horizon: the
+        warnings.simplefilter("ignore", PreflightWarning)  # same for every trial
+        ds = simulate(sc, paths=paths, seed=seed, record_every=rec, progress=False,
+                      threads=threads)
     out = _outcome(ds, h)
     feasible = out["n_failed"] == 0
     if objective == "iae":
