@@ -276,3 +276,23 @@ def test_full_vehicles_study():
     assert int(imp.n_div.sum()) == 0
     e = imp.strong_error.sel(dt=[1e-4, 3e-5, 1e-5]).values
     assert np.all(np.isfinite(e)) and e[0] > e[1] > e[2] > 0
+
+
+def test_stopped_paths_are_counted_not_averaged():
+    """One rule with the stats layer (fuzzybct.stats.RULE): a path that left the funnel
+    after T_s keeps no zmax in the study's mean; it is counted in n_exit."""
+    import xarray as xr
+
+    from fuzzybct.studies.convergence import _cell_stats, _numbers
+
+    ds = xr.Dataset(
+        {"max_abs_z_after_settling": (("path", "agent"), [[1.0], [2.0], [9.0]]),
+         "max_abs_u": (("path", "agent"), [[1.0], [1.0], [50.0]]),
+         "funnel_exit_time": (("path",), [np.nan, np.nan, 1.7]),
+         "diverged_time": (("path",), [np.nan, np.nan, np.nan]),
+         "y": (("path", "time", "agent"), np.zeros((3, 2, 1)))},
+        attrs={"wall_time_s": 0.1, "settling_time": 1.5})
+    cell = _cell_stats(_numbers(ds), None)
+    assert cell["zmax_mean"][0] == pytest.approx(1.5) and cell["zmax_n"][0] == 2
+    assert cell["umax_mean"][0] == pytest.approx(1.0)
+    assert cell["n_exit"] == 1 and cell["p_exit"] == pytest.approx(1 / 3)

@@ -23,10 +23,11 @@ Statistics (per method and dt, over the ``paths`` sample paths)
 ---------------------------------------------------------------
 ``zmax``
     ``E max_{t >= T_s} |z_i1|`` per agent (eq. 11), from the kernel's running
-    maximum over every step (not only the recorded ones).  Paths that stopped
-    (funnel exit, divergence) count with their maximum up to the stop; paths
-    that stopped before ``T_s`` have no value and are left out (``zmax_n``
-    counts the paths that have one).  95 % Student-t interval over the paths:
+    maximum over every step (not only the recorded ones).  The rule of the one
+    statistics layer (:data:`fuzzybct.stats.RULE`): the mean is over the paths that
+    ran to the horizon; paths that stopped (funnel exit, divergence) are counted in
+    ``p_exit`` / ``p_div``, never averaged in (``zmax_n`` counts the paths that have
+    a value).  95 % Student-t interval over the paths (:func:`fuzzybct.stats.mean_ci`):
     ``mean +- t_{0.975, n-1} s / sqrt(n)``.
 ``umax``
     ``E max_t |u_ih|`` per agent (eq. 33), max over the agent's actuators, same
@@ -79,6 +80,8 @@ import numpy as np
 import xarray as xr
 
 from fuzzybct.config import Scenario, load_scenario
+from fuzzybct.stats import mean_ci
+from fuzzybct.stats import wilson_interval as _wilson
 from fuzzybct.errors import ScenarioError
 from fuzzybct.integrators import method_id
 
@@ -119,7 +122,11 @@ class ConvergenceResult(NamedTuple):
 
 
 def t_interval(values, axis: int = 0, level: float = 0.95):
-    """Student-t confidence interval of a mean, ignoring NaN.
+    """Student-t confidence interval of a mean, ignoring NaN, along an axis.
+
+    The interval of each column is :func:`fuzzybct.stats.mean_ci` (the one statistics
+    layer); this study adds one rule on top: a column with an infinite sample (a
+    diverged path's strong error) has an infinite mean and interval.
 
     Parameters
     ----------
@@ -137,33 +144,31 @@ def t_interval(values, axis: int = 0, level: float = 0.95):
     n : ndarray of int
         Number of samples used.
     """
-    from scipy.stats import t as student_t
-
     a = np.moveaxis(np.asarray(values, dtype=float), axis, 0)
-    n = np.sum(~np.isnan(a), axis=0)
-    has_inf = np.any(np.isinf(a), axis=0)
-    finite = np.where(np.isinf(a), np.nan, a)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        with _quiet():
-            mean = np.nanmean(finite, axis=0)
-            sd = np.nanstd(finite, axis=0, ddof=1)
-        q = student_t.ppf(0.5 + level / 2, np.maximum(n - 1, 1))
-        half = np.where(n >= 2, q * sd / np.sqrt(np.maximum(n, 1)), np.nan)
-    mean = np.where(has_inf, np.inf, mean)
-    low = np.where(has_inf, np.inf, mean - half)
-    high = np.where(has_inf, np.inf, mean + half)
-    return mean, low, high, n
+    shape = a.shape[1:]
+    cols = a.reshape(a.shape[0], -1)
+    mean, low, high = (np.empty(cols.shape[1]) for _ in range(3))
+    n = np.sum(~np.isnan(cols), axis=0)
+    for j in range(cols.shape[1]):
+        if np.isinf(cols[:, j]).any():
+            mean[j] = low[j] = high[j] = np.inf
+            continue
+        est = mean_ci(cols[:, j], confidence=level)
+        mean[j], low[j], high[j] = est.value, est.lo, est.hi
+    return mean.reshape(shape), low.reshape(shape), high.reshape(shape), n.reshape(shape)
 
 
 def wilson_interval(k, n, z: float = Z_95):
-    """Wilson score interval of a binomial proportion.
+    """Wilson score interval of a binomial proportion, element by element.
+
+    Each element is :func:`fuzzybct.stats.wilson_interval` (the one statistics layer).
 
     Parameters
     ----------
     k, n : array_like of int
         Successes and trials (``n >= 1``).
     z : float
-        Normal quantile (1.96 for 95 %).
+        Normal quantile of the two-sided level (1.96 for 95 %).
 
     Returns
     -------
@@ -171,13 +176,13 @@ def wilson_interval(k, n, z: float = Z_95):
         ``k / n`` and the interval
         ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``.
     """
-    k = np.asarray(k, dtype=float)
-    n = np.asarray(n, dtype=float)
-    p = k / n
-    den = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return p, np.maximum(centre - half, 0.0), np.minimum(centre + half, 1.0)
+    from scipy.stats import norm
+
+    level = float(2 * norm.cdf(z) - 1)
+    kk, nn = np.broadcast_arrays(np.asarray(k), np.asarray(n))
+    out = np.array([_wilson(int(a), int(b), level) for a, b in zip(kk.ravel(), nn.ravel())],
+                   dtype=float).reshape(kk.shape + (3,))
+    return out[..., 0], out[..., 1], out[..., 2]
 
 
 class _quiet:
@@ -212,9 +217,21 @@ def _run(sc, *, method, dt, substeps, paths, seed, noise_scale, horizon, record_
 
 
 def _numbers(ds) -> dict:
-    """The per-path numbers of one run that the study needs."""
-    return {"zmax": ds.max_abs_z_after_settling.values.copy(),
-            "umax": ds.max_abs_u.values.copy(),
+    """The per-path numbers of one run that the study needs.
+
+    ``zmax`` and ``umax`` follow the rule of :data:`fuzzybct.stats.RULE`: NaN for a path
+    that left the funnel or diverged (it is counted by ``n_exit`` / ``n_div``, never
+    averaged in).
+    """
+    from fuzzybct.stats import path_status
+
+    stopped = path_status(ds)["stopped"]
+    zmax = ds.max_abs_z_after_settling.transpose("path", "agent").values.copy()
+    umax = ds.max_abs_u.transpose("path", "agent").values.copy()
+    zmax[stopped] = np.nan
+    umax[stopped] = np.nan
+    return {"zmax": zmax,
+            "umax": umax,
             "exit_time": ds.funnel_exit_time.values.copy(),
             "diverged_time": ds.diverged_time.values.copy(),
             "y": ds.y.values.copy(), "wall": float(ds.attrs["wall_time_s"]),
