@@ -125,11 +125,11 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     zr = ref["zmax"]
     okr = (zr >= 0).all(axis=0)
     n = int(okr.sum())
-    half = np.zeros(N)
-    if n > 1:
-        from scipy.stats import t as student
-        half = student.ppf(0.975, n - 1) * zr[:, okr].std(axis=1, ddof=1) / math.sqrt(n)
-    zref = zr[:, okr].mean(axis=1) if n else np.full(N, np.nan)
+    from fuzzybct.stats import mean_ci  # the one statistics layer
+
+    est = [mean_ci(zr[i, okr]) for i in range(N)]
+    half = np.array([e.hi - e.value if n > 1 else 0.0 for e in est])
+    zref = np.array([e.value for e in est]) if n else np.full(N, np.nan)
     band = np.fmax(half, accept_rtol * np.abs(zref))
     rows = []
 
