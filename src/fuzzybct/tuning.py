@@ -650,7 +650,12 @@ def plot_trials(res: TuneResult, path, *, overwrite: bool = False):
         ax.plot(res.best[ranked[0].name], res.best[ranked[1].name], "o", ms=14, mfc="none",
                 mec="C3", label="best")
     ax.set_title(f"{len(res.trials)} trials, {len(feas)} kept the funnel on every path")
-    ax.legend(loc="best", fontsize=8)
+    handles, labels = [], []
+    for a in fig.axes:  # one legend for both y axes of the one-parameter figure
+        h, lab = a.get_legend_handles_labels()
+        handles += h
+        labels += lab
+    ax.legend(handles, labels, loc="best", fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
