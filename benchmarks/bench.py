@@ -3,16 +3,25 @@ checkout by ``fuzzybct bench`` or ``python benchmarks/bench.py``).
 
 What is measured
 ----------------
-``peer_numpy``, ``kernel_1thread``, ``kernel_2threads``
-    Agent-steps per second (paths x followers x steps / seconds) on the same
-    closed loop (``vehicles``, explicit Euler-Maruyama, ``dt = 1e-5``, the
-    scenario's noise), 256 paths, for the NumPy peer of
-    ``benchmarks/peer_numpy.py`` and for :func:`fuzzybct.simulation.simulate`
-    with one and two threads.  Seconds are those of the time-stepping loop,
-    drawing the Brownian increments included, compilation and result
-    assembly excluded.  Before timing, the peer and the kernel are run on the
-    same Brownian increments and their trajectories compared
-    (``peer_agreement``).
+``peer_agreement``
+    Before anything is timed, each peer (the NumPy peer of
+    ``benchmarks/peer_numpy.py`` and, where JAX is installed, the JAX peer of
+    ``benchmarks/peer_jax.py``) and the kernel are run on the same Brownian
+    increments over a short horizon and their recorded trajectories compared
+    (relative deviation, tolerance :data:`AGREEMENT_RTOL`).
+``throughput``
+    For each number of paths of the profile (256 and 1000): agent-steps per
+    second (paths x followers x steps / seconds) on the same closed loop
+    (``vehicles``, explicit Euler-Maruyama, ``dt = 1e-5``, the scenario's
+    noise) of the NumPy peer, the JAX peer (jit + lax.scan over a vmapped
+    step, float64, one XLA thread), and :func:`fuzzybct.simulation.simulate`
+    with one and two threads, timed in turn within each repeat.  Seconds are
+    those of the time-stepping loop, drawing the Brownian increments included,
+    compilation and result assembly excluded (the JAX compilation is timed
+    apart, ``compile_s``).  ``per_core`` divides by the CPU cores the call
+    kept busy (process CPU seconds / wall seconds), the figure a core of its
+    own would give on this shared machine.  Ratios (kernel / NumPy, kernel /
+    JAX, 2 threads / 1 thread) are medians of the ratios within each repeat.
 ``W1`` .. ``W4``
     The workloads of the issue, 20 s of simulated time each: ``W1``
     ``vehicles`` with 1 path, ``W2`` with 1000 paths, ``W3`` ``numerical``
@@ -36,11 +45,12 @@ What is measured
     rescaled so that ``sum_m |a_im| <= 1``: the loop's stiffness grows like
     ``q_i^4``, DESIGN.md section 3).  The exponent ``p`` of
     ``time per step ~ (N + |E|)^p`` is fitted by least squares in log-log.
-``roofline``
-    Work per agent-step counted from the reference code (:func:`work_per_agent_step`), the
-    machine's measured throughput for each kind of operation (numba
-    micro-benchmarks, one thread), and the fraction of that bound the kernel
-    reaches (see :func:`roofline`).
+``work``
+    Operations per agent-step of the reference implementation, counted by
+    running it on arrays that count every ufunc (:func:`work_per_agent_step`):
+    derived from the code on every run, never written by hand.  No roofline
+    fraction is formed from it: see :func:`work` for why such a "bound" would
+    not bound the kernel.
 
 Every timing is repeated (``repeats``, at least 3) and the median reported,
 with the individual values.  Ratios (speed-ups) come from timings taken side
@@ -70,8 +80,7 @@ from fuzzybct.errors import ScenarioError
 __all__ = ["BenchProfile", "QUICK", "FULL", "TINY", "PeakRSS", "run_bench", "bench_table",
            "write_bench_json", "get_key", "load_peer", "peer_agreement", "throughput",
            "workload", "w2_peer", "w4", "scaling", "scaling_scenario", "accuracy_matched",
-           "roofline", "machine_throughput", "work_per_agent_step",
-           "REQUIRED_KEYS"]
+           "load_jax_peer", "work", "work_per_agent_step", "PARTS", "REQUIRED_KEYS"]
 
 HORIZON = 20.0
 """Simulated seconds of the W workloads (the paper's figures)."""
@@ -115,8 +124,10 @@ class BenchProfile:
         workloads run a shorter horizon and are extrapolated.
     max_paths : int or None
         Cap on the paths of a measured W run (None: the workload's own).
-    throughput_paths, throughput_steps_kernel, throughput_steps_peer : int
-        The peer-vs-kernel throughput runs.
+    throughput_paths : tuple of int
+        Paths of the peer-vs-kernel throughput runs (one row each).
+    throughput_steps_kernel, throughput_steps_peer, throughput_steps_jax : int
+        Steps of those runs (kernel, NumPy peer, JAX peer).
     agree_seeds, agree_paths, agree_steps :
         The peer-vs-kernel trajectory comparison.
     w2_peer_steps : int
@@ -131,8 +142,6 @@ class BenchProfile:
     scaling_steps : (int, int)
         Short and long horizon (steps) of every scaling size; memory is
         measured for both, time from the long one.
-    roofline_n : int
-        Size of the micro-benchmark loops.
     """
 
     name: str
@@ -140,9 +149,10 @@ class BenchProfile:
     seed: int = 0
     max_agent_steps: float = 1e8
     max_paths: int | None = None
-    throughput_paths: int = 256
+    throughput_paths: tuple = (256, 1000)
     throughput_steps_kernel: int = 2000
     throughput_steps_peer: int = 200
+    throughput_steps_jax: int = 1000
     agree_seeds: tuple = (0, 1, 2)
     agree_paths: int = 2
     agree_steps: int = 2000
@@ -153,31 +163,34 @@ class BenchProfile:
     w4_max_agent_steps: float = 5e7
     scaling_sizes: tuple = (16, 64, 256, 1024, 4096)
     scaling_steps: tuple = (200, 1000)
-    roofline_n: int = 2_000_000
 
 
 FULL = BenchProfile(name="full", max_agent_steps=math.inf, max_paths=None)
 """The workloads exactly as defined (hours on two cores: W2 alone is 8e9 agent-steps)."""
 
 QUICK = BenchProfile(name="quick", max_agent_steps=1e6, max_paths=None,
-                     throughput_steps_kernel=400, throughput_steps_peer=40,
+                     throughput_paths=(256,), throughput_steps_kernel=400,
+                     throughput_steps_peer=40, throughput_steps_jax=200,
                      agree_seeds=(0,), agree_steps=2000, w2_peer_steps=20,
                      w4_candidates=(("euler-maruyama", 1e-5), ("euler-maruyama", 1e-6),
                                     ("euler-maruyama", 1e-7), ("implicit-em", 1e-3)),
                      w4_probe_paths=2, w4_max_agent_steps=5e5,
-                     scaling_sizes=(16, 64, 256, 512), scaling_steps=(50, 200),
-                     roofline_n=300_000)
+                     scaling_sizes=(16, 64, 256, 512), scaling_steps=(50, 200))
 """CI profile: about a minute and a half on two cores, compilation included."""
 
 TINY = BenchProfile(name="tiny", repeats=1, max_agent_steps=2e4, max_paths=4,
-                    throughput_paths=4, throughput_steps_kernel=20, throughput_steps_peer=5,
-                    agree_seeds=(0,), agree_paths=1, agree_steps=50, w2_peer_steps=3,
+                    throughput_paths=(4,), throughput_steps_kernel=20, throughput_steps_peer=5,
+                    throughput_steps_jax=10, agree_seeds=(0,), agree_paths=1, agree_steps=50,
+                    w2_peer_steps=3,
                     w4_candidates=(("euler-maruyama", 1e-5), ("implicit-em", 1e-3)),
                     w4_probe_paths=1, w4_max_agent_steps=2e3, scaling_sizes=(8, 16, 32),
-                    scaling_steps=(10, 20), roofline_n=20_000)
+                    scaling_steps=(10, 20))
 """For the tests only: every code path, tiny sizes, one repeat (timings meaningless)."""
 
 PROFILES = {"quick": QUICK, "full": FULL, "tiny": TINY}
+
+PARTS = ("agreement", "throughput", "W1", "W2", "W2_peer", "W3", "W4", "scaling", "work")
+"""The parts of :func:`run_bench`, in the order they run (``W2_peer`` needs ``W2``)."""
 
 
 # ---------------------------------------------------------------------------
@@ -261,6 +274,42 @@ def load_peer():
     return mod
 
 
+def load_jax_peer():
+    """Import the JAX peer (``benchmarks/peer_jax.py``), or say why it is unavailable.
+
+    Returns
+    -------
+    (module or None, str or None)
+        The module, or None and the reason (JAX not installed: the optional
+        ``bench`` extra, ``pip install 'fuzzybct[bench]'``).
+
+    Raises
+    ------
+    ScenarioError
+        If the file is not there (no repository checkout).
+    """
+    path = _repo_root() / "benchmarks" / "peer_jax.py"
+    if not path.is_file():
+        raise ScenarioError("the JAX peer is part of the repository, not of the installed "
+                            "package: run the benchmark from a checkout",
+                            field="benchmarks/peer_jax.py")
+    if importlib.util.find_spec("jax") is None:
+        return None, "jax is not installed (optional extra: pip install 'fuzzybct[bench]')"
+    name = "fuzzybct_bench_peer_jax"
+    if name in sys.modules:
+        return sys.modules[name], None
+    load_peer()  # the JAX peer reuses the NumPy peer's set-up (same module object)
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except ImportError as err:  # jax present but broken (e.g. jaxlib missing)
+        del sys.modules[name]
+        return None, f"jax could not be imported: {err}"
+    return mod, None
+
+
 def _kernel_state(ds) -> np.ndarray:
     """The kernel's per-agent state blocks, shape (paths, time, N, 3n+2), for n = 2."""
     return np.concatenate([ds.x.values, ds.alpha_star.values, ds.eta.values,
@@ -278,11 +327,24 @@ def _finite(v) -> float | None:
 # ---------------------------------------------------------------------------
 
 
-def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2), *,
-                   paths: int = 2, nsteps: int = 2000, dt: float = 1e-5) -> dict:
-    """Run the NumPy peer and the kernel on the same Brownian increments and compare.
+def _run_peer(which: str, sc, *, paths, seed, nsteps, dt, noise, dW=None):
+    """One recorded peer run (every step), as a PeerResult."""
+    if which == "numpy":
+        return load_peer().simulate_peer(sc, paths=paths, seed=seed, nsteps=nsteps, dt=dt,
+                                         noise_scale=noise, dW=dW)
+    mod, why = load_jax_peer()
+    if mod is None:
+        raise ScenarioError(why, field="peer", value="jax")
+    return mod.simulate_peer_jax(sc, paths=paths, seed=seed, nsteps=nsteps, dt=dt,
+                                 noise_scale=noise, record=True, chunk_steps=nsteps, dW=dW)
 
-    Both draw path ``p``'s increments from ``SeedSequence(seed).spawn(paths)[p]``
+
+def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2), *,
+                   paths: int = 2, nsteps: int = 2000, dt: float = 1e-5,
+                   peers=("numpy", "jax")) -> dict:
+    """Run each peer and the kernel on the same Brownian increments and compare.
+
+    All draw path ``p``'s increments from ``SeedSequence(seed).spawn(paths)[p]``
     with :func:`fuzzybct.integrators.brownian_increments` (one column per
     follower).  The kernel records every step (``record_every = dt``).
 
@@ -293,33 +355,45 @@ def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2
     seeds : sequence of int
     paths, nsteps : int
     dt : float
+    peers : sequence of str
+        ``"numpy"``, ``"jax"`` (skipped, with the reason, where JAX is absent).
 
     Returns
     -------
     dict
-        ``max_rel_dev`` (the largest, over cases, seeds, paths, steps, agents
-        and state components, of ``|kernel - peer|`` divided by that
-        component's largest ``|kernel|`` along the run), ``max_rel_dev_u``
-        (the same for the commanded inputs), ``rtol`` (:data:`AGREEMENT_RTOL`)
-        and its reason, ``agree`` (both below ``rtol`` and no path stopped on
-        one side only), and the per-case values.
+        Per peer (``numpy``, ``jax``): ``max_rel_dev`` (the largest, over cases,
+        seeds, paths, steps, agents and state components, of ``|kernel - peer|``
+        divided by that component's largest ``|kernel|`` along the run),
+        ``max_rel_dev_u`` (the same for the commanded inputs), ``agree`` (both
+        below ``rtol`` and no path stopped on one side only) and the per-case
+        values, or ``available: false`` and ``reason``.  At the top: ``rtol``
+        (:data:`AGREEMENT_RTOL`) and its reason, and, for compatibility, the
+        NumPy peer's ``max_rel_dev``, ``max_rel_dev_u`` and ``agree``.
     """
     from fuzzybct.config import load_scenario
     from fuzzybct.simulation import simulate
 
-    peer = load_peer()
-    per_case = []
-    worst = 0.0
-    worst_u = 0.0
-    same_stops = True
+    out = {"rtol": AGREEMENT_RTOL, "rtol_reason": AGREEMENT_RTOL_REASON, "paths": paths,
+           "steps": nsteps, "dt": dt}
+    runs = {}
     for name, noise in cases:
         sc = load_scenario(name)
         for seed in seeds:
             ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt,
                           record_every=dt, noise_scale=noise, progress=False)
+            runs[(name, noise, seed)] = (sc, ds)
+    for which in peers:
+        if which == "jax":
+            mod, why = load_jax_peer()
+            if mod is None:
+                out["jax"] = {"available": False, "reason": why, "agree": None}
+                continue
+        per_case = []
+        worst = worst_u = 0.0
+        same_stops = True
+        for (name, noise, seed), (sc, ds) in runs.items():
             k = _kernel_state(ds)
-            r = peer.simulate_peer(sc, paths=paths, seed=seed, nsteps=nsteps, dt=dt,
-                                   noise_scale=noise)
+            r = _run_peer(which, sc, paths=paths, seed=seed, nsteps=nsteps, dt=dt, noise=noise)
             dev = _rel_dev(k, r.state, axes=(1,))
             dev_u = _rel_dev(ds.u.values, r.u, axes=(1,))
             stops_k = (np.isfinite(ds.funnel_exit_time.values)
@@ -333,10 +407,15 @@ def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2
                              "max_rel_dev": dev, "max_rel_dev_u": dev_u,
                              "stopped_kernel": int(stops_k.sum()),
                              "stopped_peer": int(stops_p.sum()), "same_stops": same})
-    return {"max_rel_dev": worst, "max_rel_dev_u": worst_u, "rtol": AGREEMENT_RTOL,
-            "rtol_reason": AGREEMENT_RTOL_REASON, "paths": paths, "steps": nsteps, "dt": dt,
-            "agree": bool(worst < AGREEMENT_RTOL and worst_u < AGREEMENT_RTOL and same_stops),
-            "cases": per_case}
+        out[which] = {"available": True, "max_rel_dev": worst, "max_rel_dev_u": worst_u,
+                      "agree": bool(worst < AGREEMENT_RTOL and worst_u < AGREEMENT_RTOL
+                                    and same_stops),
+                      "cases": per_case}
+    if "numpy" in out:
+        for key in ("max_rel_dev", "max_rel_dev_u", "agree"):
+            out[key] = out["numpy"][key]
+    return out
+
 
 
 AGREEMENT_RTOL_REASON = (
@@ -387,11 +466,13 @@ def _cpu_s() -> float:
 
 
 def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
-    """Agent-steps per second of the peer and of the kernel (1 and 2 threads).
+    """Agent-steps per second of the peers and of the kernel (1 and 2 threads).
 
     ``vehicles``, explicit EM, ``dt = 1e-5``, noise scale 1 (the scenario's),
-    ``profile.throughput_paths`` paths.  The three are timed in turn within one
-    repetition, so that a change of the machine's load affects them alike.
+    for each of ``profile.throughput_paths``.  Within one repetition the NumPy
+    peer, the JAX peer, the kernel with one thread and with two are timed in
+    turn, so that a change of the machine's load affects them alike.  The JAX
+    chunk is compiled ahead (``compile_s``, not part of the timings).
 
     Parameters
     ----------
@@ -402,56 +483,100 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
     Returns
     -------
     dict
-        ``peer_numpy``, ``kernel_1thread``, ``kernel_2threads``, each with
-        ``agent_steps_per_s`` (median), the repeats, paths and steps.
+        ``paths`` (the list) and ``by_paths[str(P)]`` with ``peer_numpy``,
+        ``peer_jax``, ``kernel_1thread``, ``kernel_2threads`` (each with
+        ``agent_steps_per_s``, the median over the repeats, ``per_core``,
+        ``cpu_cores_used``, the repeats, paths and steps; ``peer_jax`` is
+        ``available: false`` with the reason where JAX is absent) and
+        ``ratios`` (medians of the per-repeat ratios).
     """
     import numba
 
     from fuzzybct.config import load_scenario
 
     peer = load_peer()
+    jmod, jax_why = load_jax_peer()
     sc = load_scenario("vehicles")
     N = sc.n_agents
-    P = profile.throughput_paths
     dt = 1e-5
     two = min(2, numba.config.NUMBA_NUM_THREADS)
-    rates = {"peer_numpy": [], "kernel_1thread": [], "kernel_2threads": []}
-    cpu_share = {k: [] for k in rates}
     pp = peer.NumpyPeer(sc)
-    for rep in range(profile.repeats):
-        c0, t0 = _cpu_s(), time.perf_counter()
-        r = peer.simulate_peer(pp, paths=P, seed=profile.seed,
-                               nsteps=profile.throughput_steps_peer, dt=dt, noise_scale=1.0,
-                               record_every=profile.throughput_steps_peer)
-        cpu_share["peer_numpy"].append((_cpu_s() - c0) / (time.perf_counter() - t0))
-        rates["peer_numpy"].append(P * N * profile.throughput_steps_peer / r.wall_s)
-        for key, th in (("kernel_1thread", 1), ("kernel_2threads", two)):
-            t0 = time.perf_counter()
-            loop, _, ds = _kernel_run(sc, paths=P, nsteps=profile.throughput_steps_kernel, dt=dt,
-                                      threads=th, noise_scale=1.0, seed=profile.seed)
-            cpu_share[key].append(ds.attrs["bench_cpu_s"] / (time.perf_counter() - t0))
-            rates[key].append(P * N * profile.throughput_steps_kernel / loop)
-        log(f"  throughput repeat {rep + 1}/{profile.repeats}: peer "
-            f"{rates['peer_numpy'][-1]:.3g}, kernel 1 thread {rates['kernel_1thread'][-1]:.3g}, "
-            f"{two} threads {rates['kernel_2threads'][-1]:.3g} agent-steps/s")
-    out = {}
-    for key, vals in rates.items():
-        steps = (profile.throughput_steps_peer if key == "peer_numpy"
-                 else profile.throughput_steps_kernel)
-        out[key] = {"agent_steps_per_s": _median(vals), "repeats": vals,
-                    "cpu_cores_used": _median(cpu_share[key]),
-                    "cpu_cores_used_note": "process CPU seconds / wall seconds of the call: "
-                                           "below the thread count when the machine's other "
-                                           "work holds the cores",
-                    "paths": P,
-                    "agents": N, "steps": steps, "dt": dt, "scenario": "vehicles",
-                    "method": "euler-maruyama", "noise_scale": 1.0,
-                    "threads": 1 if key != "kernel_2threads" else two}
-    out["kernel_2threads"]["speedup_vs_peer"] = (out["kernel_2threads"]["agent_steps_per_s"]
-                                                 / out["peer_numpy"]["agent_steps_per_s"])
-    out["kernel_1thread"]["speedup_vs_peer"] = (out["kernel_1thread"]["agent_steps_per_s"]
-                                                / out["peer_numpy"]["agent_steps_per_s"])
-    return out
+    jp = jmod.JaxPeer(sc) if jmod is not None else None
+    steps = {"peer_numpy": profile.throughput_steps_peer, "peer_jax": profile.throughput_steps_jax,
+             "kernel_1thread": profile.throughput_steps_kernel,
+             "kernel_2threads": profile.throughput_steps_kernel}
+    threads = {"peer_numpy": 1, "peer_jax": 1, "kernel_1thread": 1, "kernel_2threads": two}
+    by_paths = {}
+    for P in profile.throughput_paths:
+        keys = ["peer_numpy"] + (["peer_jax"] if jp is not None else []) + [
+            "kernel_1thread", "kernel_2threads"]
+        rates = {k: [] for k in keys}
+        cores = {k: [] for k in keys}
+        compile_s = None
+        if jp is not None:
+            log(f"  compiling the JAX peer for {P} paths x {steps['peer_jax']} steps ...")
+            compile_s = jp.compile(P, steps["peer_jax"], dt, record=False)
+            log(f"    compiled in {compile_s:.2f} s")
+        for rep in range(profile.repeats):
+            c0, t0 = _cpu_s(), time.perf_counter()
+            r = peer.simulate_peer(pp, paths=P, seed=profile.seed, nsteps=steps["peer_numpy"],
+                                   dt=dt, noise_scale=1.0, record_every=steps["peer_numpy"])
+            cores["peer_numpy"].append((_cpu_s() - c0) / (time.perf_counter() - t0))
+            rates["peer_numpy"].append(P * N * steps["peer_numpy"] / r.wall_s)
+            if jp is not None:
+                c0, t0 = _cpu_s(), time.perf_counter()
+                r = jmod.simulate_peer_jax(jp, paths=P, seed=profile.seed,
+                                           nsteps=steps["peer_jax"], dt=dt, noise_scale=1.0,
+                                           record=False, chunk_steps=steps["peer_jax"])
+                cores["peer_jax"].append((_cpu_s() - c0) / (time.perf_counter() - t0))
+                rates["peer_jax"].append(P * N * steps["peer_jax"] / r.wall_s)
+            for key in ("kernel_1thread", "kernel_2threads"):
+                t0 = time.perf_counter()
+                loop, _, ds = _kernel_run(sc, paths=P, nsteps=steps[key], dt=dt,
+                                          threads=threads[key], noise_scale=1.0,
+                                          seed=profile.seed)
+                cores[key].append(ds.attrs["bench_cpu_s"] / (time.perf_counter() - t0))
+                rates[key].append(P * N * steps[key] / loop)
+            log(f"  {P} paths, repeat {rep + 1}/{profile.repeats}: "
+                + ", ".join(f"{k} {rates[k][-1]:.3g}" for k in keys) + " agent-steps/s")
+        row = {}
+        for key in keys:
+            per_core = [r / max(c, 1e-9) for r, c in zip(rates[key], cores[key])]
+            row[key] = {"agent_steps_per_s": _median(rates[key]), "repeats": rates[key],
+                        "per_core": _median(per_core), "per_core_repeats": per_core,
+                        "cpu_cores_used": _median(cores[key]),
+                        "paths": P, "agents": N, "steps": steps[key], "dt": dt,
+                        "scenario": "vehicles", "method": "euler-maruyama",
+                        "noise_scale": 1.0, "threads": threads[key]}
+        if jp is None:
+            row["peer_jax"] = {"available": False, "reason": jax_why}
+        else:
+            row["peer_jax"]["compile_s"] = compile_s
+            row["peer_jax"]["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+
+        def ratio(a, b, field):
+            if b not in rates:
+                return None
+            return _median([x / y for x, y in zip(row[a][field], row[b][field])])
+
+        row["ratios"] = {
+            "kernel_1thread_over_numpy_per_core": ratio("kernel_1thread", "peer_numpy",
+                                                        "per_core_repeats"),
+            "kernel_1thread_over_jax_per_core": ratio("kernel_1thread", "peer_jax",
+                                                      "per_core_repeats"),
+            "kernel_1thread_over_numpy_wall": ratio("kernel_1thread", "peer_numpy", "repeats"),
+            "kernel_1thread_over_jax_wall": ratio("kernel_1thread", "peer_jax", "repeats"),
+            "jax_over_numpy_per_core": ratio("peer_jax", "peer_numpy", "per_core_repeats"),
+            "kernel_2threads_over_1thread_wall": ratio("kernel_2threads", "kernel_1thread",
+                                                       "repeats"),
+            "definition": "median over the repeats of the ratio of the two rates measured "
+                          "in the same repeat; per_core = agent-steps/s divided by the CPU "
+                          "cores the call kept busy (process CPU s / wall s)"}
+        by_paths[str(P)] = row
+    return {"paths": list(profile.throughput_paths), "by_paths": by_paths,
+            "cpu_cores_used_note": "process CPU seconds / wall seconds of the call: below "
+                                   "the thread count when the machine's other work holds "
+                                   "the cores"}
 
 
 # ---------------------------------------------------------------------------
@@ -979,7 +1104,7 @@ def scaling(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
 
 
 # ---------------------------------------------------------------------------
-# Roofline
+# Work per agent-step (counted from the reference implementation)
 # ---------------------------------------------------------------------------
 
 OPS = ("flop", "div", "sqrt", "exp", "log", "tan", "tanh", "cbrt", "sin", "cos", "normal")
@@ -991,10 +1116,22 @@ _UFUNC_KIND = {"add": "flop", "subtract": "flop", "multiply": "flop", "negative"
                "absolute": "flop", "square": "flop", "true_divide": "div", "divide": "div",
                "reciprocal": "div", "sqrt": "sqrt", "exp": "exp", "log": "log", "tan": "tan",
                "tanh": "tanh", "cbrt": "cbrt", "sin": "sin", "cos": "cos", "arctan": "tan",
-               "power": "exp"}
+               "power": "exp", "matmul": "flop"}
 """How a NumPy ufunc of the reference implementation is counted (``power``: as an exp
-and a log would cost; ``arctan`` with the tangent; comparisons, selects and ``sign``
-are not counted)."""
+and a log would cost; ``arctan`` with the tangent; ``matmul``: a multiply and an add per
+nonzero of the constant matrix, the sums over the neighbours that a sparse loop does;
+comparisons, selects and ``sign`` are not counted)."""
+
+
+def _matmul_ops(a, b) -> int:
+    """Multiply-adds of ``a @ b`` counted on the nonzeros of the 2-D (constant) operand."""
+    a = np.asarray(a)
+    b = np.asarray(b)
+    if b.ndim == 2:
+        return 2 * int(np.count_nonzero(b)) * (a.size // max(a.shape[-1], 1))
+    if a.ndim == 2:
+        return 2 * int(np.count_nonzero(a)) * (b.size // max(b.shape[0], 1))
+    return 2 * a.size
 
 
 class _Counted(np.ndarray):
@@ -1011,7 +1148,9 @@ class _Counted(np.ndarray):
         kind = _UFUNC_KIND.get(ufunc.__name__)
         if kind is not None:
             n = np.size(first)
-            if method == "reduce":  # a sum over an axis: one add per reduced element
+            if ufunc.__name__ == "matmul":
+                n = _matmul_ops(*args[:2])
+            elif method == "reduce":  # a sum over an axis: one add per reduced element
                 n = np.size(args[0]) - np.size(first)
             _Counted.counts[kind] = _Counted.counts.get(kind, 0) + n
         if isinstance(res, tuple):
@@ -1025,16 +1164,16 @@ def work_per_agent_step(scenario: str = "vehicles", paths: int = 16, steps: int 
     (``benchmarks/peer_numpy.py``, eqs. (9)-(34) and the Euler-Maruyama update) on
     arrays that count every ufunc they pass through.
 
-    The count is taken from the code each time (it cannot go stale); it is the work of
-    the closed loop as the reference evaluates it, which the compiled kernel evaluates
-    with the same formulas (its exp/tan/tanh/cbrt are polynomial code of tens of flops).
-    Per-step quantities shared by all paths and followers (the FTPF, the leader) are
-    evaluated once per step by the reference and counted so.
+    The count is taken from the code each time (it cannot go stale: change a formula
+    of the peer and the count changes with it); it is the work of the closed loop as
+    the reference evaluates it.  Per-step quantities shared by all paths and
+    followers (the FTPF, the leader) are evaluated once per step by the reference and
+    counted so.
 
     Parameters
     ----------
-    scenario : str
-        A built-in scenario the peer supports (order-2 followers).
+    scenario : str or Scenario
+        A scenario the peer supports (order-2 followers, a built-in model).
     paths, steps : int
         Size of the counted run (the count is divided by paths x followers x steps).
 
@@ -1046,7 +1185,7 @@ def work_per_agent_step(scenario: str = "vehicles", paths: int = 16, steps: int 
     from fuzzybct.config import load_scenario
 
     peer = load_peer()
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     pp = peer.NumpyPeer(sc)
     N = pp.N
     S = pp.initial_state(paths).view(_Counted)
@@ -1063,192 +1202,36 @@ def work_per_agent_step(scenario: str = "vehicles", paths: int = 16, steps: int 
     return out
 
 
-def _make_fma_kernel(chains: int):
-    """A numba loop of `chains` independent FMA chains kept in registers."""
-    import numba
-
-    names = [f"x{c}" for c in range(chains)]
-    lines = ["def fma(n, a, b):"]
-    lines += [f"    {v} = 1.0 + {c} * 1e-3" for c, v in enumerate(names)]
-    lines.append("    for _ in range(n):")
-    lines += [f"        {v} = {v} * a + b" for v in names]
-    lines.append("    return " + " + ".join(names))
-    ns: dict = {}
-    exec("\n".join(lines), ns)  # noqa: S102 - generated from our own template
-    return numba.njit(fastmath=True)(ns["fma"])
+WHY_NO_ROOFLINE = (
+    "no roofline fraction: the counted work is the reference's, and the kernel does "
+    "less of it (one exp per fuzzy basis through the half-grid table of powers where "
+    "the reference takes one exp per rule, cbrt(x*x) where it takes a power), so "
+    "charging that work at any measured rate gives a time the kernel can beat: such a "
+    "'bound' bounds nothing (an earlier version also charged each transcendental at "
+    "the scalar libm rate, whereas the kernel's polynomial transcendentals vectorise, "
+    "and reported a kernel at 1.95 of its 'bound').  A true bound needs the kernel's "
+    "own operation count, which is not derived from its code yet")
 
 
-def _make_op_loops():
-    import math as _m
+def work(scenario: str = "vehicles") -> dict:
+    """The counted work per agent-step of the reference, without a roofline fraction.
 
-    import numba
-
-    @numba.njit(fastmath=True)
-    def fma_array(x, a, b, reps):
-        for _ in range(reps):
-            for i in range(x.shape[0]):
-                x[i] = x[i] * a + b
-        return x[0]
-
-    def loop(fn):
-        @numba.njit
-        def run(x, reps):
-            acc = 0.0
-            for _ in range(reps):
-                for i in range(x.shape[0]):
-                    acc += fn(x[i])
-            return acc
-        return run
-
-    fns = {
-        "exp": numba.njit(lambda v: _m.exp(v)),
-        "log": numba.njit(lambda v: _m.log(v)),
-        "tan": numba.njit(lambda v: _m.tan(v)),
-        "tanh": numba.njit(lambda v: _m.tanh(v)),
-        "cbrt": numba.njit(lambda v: np.cbrt(v)),
-        "sin": numba.njit(lambda v: _m.sin(v)),
-        "cos": numba.njit(lambda v: _m.cos(v)),
-        "sqrt": numba.njit(lambda v: _m.sqrt(v)),
-        "div": numba.njit(lambda v: 1.0 / v),
-    }
-    return fma_array, {k: loop(f) for k, f in fns.items()}
-
-
-_OP_INPUT = {"exp": (-5.0, 5.0), "log": (0.1, 10.0), "tan": (-1.4, 1.4), "tanh": (-3.0, 3.0),
-             "cbrt": (1e-3, 1e3), "sin": (-3.0, 3.0), "cos": (-3.0, 3.0), "sqrt": (0.1, 100.0),
-             "div": (0.5, 2.0)}
-
-
-def machine_throughput(n: int = 2_000_000, repeats: int = 3) -> dict:
-    """Measure this machine's throughput per operation kind, one thread.
-
-    ``flop``: the better of two FMA loops compiled with fastmath (32
-    independent chains in registers; an L1-resident array updated in place),
-    counting 2 flops per FMA: the SIMD peak the compiler reaches.
-    ``flop_scalar``: the same 32 chains without fastmath (no FMA contraction,
-    mul + add).  ``exp``, ``log``, ``tan``, ``tanh``, ``cbrt``, ``sin``,
-    ``cos``, ``sqrt``, ``div``: calls per second of a loop over 4096
-    L1-resident arguments in a typical range, results summed.  ``normal``:
-    variates per second of ``Generator.standard_normal`` in bulk.
+    See :data:`WHY_NO_ROOFLINE` for why no fraction of a bound is reported.
 
     Parameters
     ----------
-    n : int
-        Operations per timed loop (about).
-    repeats : int
+    scenario : str
 
     Returns
     -------
     dict
-        Operations per second (medians) and the repeats.
+        ``work_per_agent_step`` (:func:`work_per_agent_step`), ``work_source``,
+        ``no_roofline_reason``.
     """
-    import numba
-
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        fma_regs = _make_fma_kernel(32)
-        fma_plain = numba.njit(fastmath=False)(fma_regs.py_func)
-        fma_array, loops = _make_op_loops()
-        res = {}
-        reps_regs = max(1, n // 32)
-        a, b = 0.999999, 1e-7
-        fma_regs(2, a, b)
-        fma_plain(2, a, b)
-        x = np.ones(512)
-        fma_array(x, a, b, 1)
-
-        def timed(fn, *args):
-            vals = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                fn(*args)
-                vals.append(time.perf_counter() - t0)
-            return _median(vals), vals
-
-        t_r, _ = timed(fma_regs, reps_regs, a, b)
-        t_a, _ = timed(fma_array, x, a, b, max(1, n // 512))
-        t_p, _ = timed(fma_plain, reps_regs, a, b)
-        res["flop"] = max(2 * 32 * reps_regs / t_r, 2 * 512 * max(1, n // 512) / t_a)
-        res["flop_scalar"] = 2 * 32 * reps_regs / t_p
-        rng = np.random.default_rng(0)
-        m = 4096
-        for k, fn in loops.items():
-            lo, hi = _OP_INPUT[k]
-            arg = rng.uniform(lo, hi, m)
-            fn(arg[:8], 1)
-            reps = max(1, n // (4 * m))
-            t, _ = timed(fn, arg, reps)
-            res[k] = m * reps / t
-        g = np.random.Generator(np.random.PCG64(0))
-        t, _ = timed(lambda: g.standard_normal(n))
-        res["normal"] = n / t
-    finally:
-        numba.set_num_threads(before)
-    return res
-
-
-def roofline(kernel_agent_steps_per_s: float, *, n_agents: int = 4, edges: int = 0,
-             actuators: int = 2, machine: dict | None = None, n: int = 2_000_000,
-             repeats: int = 3) -> dict:
-    """Counted work, machine throughput and the fraction of the bound the kernel reaches.
-
-    Definitions (one thread):
-
-    * ``work``: operations per agent-step, :func:`work_per_agent_step`.
-    * ``bound_s_per_agent_step = flop / flop_peak + sum_k work_k / rate_k``
-      over the other kinds ``k`` (div, sqrt, libm calls, normal draws): the
-      time the counted work takes at the machine's measured throughput if
-      nothing else costs anything (a compute roofline; memory traffic is
-      small, one path's state fits in L1).
-    * ``fraction = bound_s_per_agent_step * kernel_agent_steps_per_s``: the
-      share of that bound the kernel reaches (1 = at the bound).
-    * ``fraction_flops_only = (flop / flop_peak) * kernel_agent_steps_per_s``:
-      the classical flop roofline; ``fraction_scalar`` uses the scalar
-      (non-SIMD) flop rate instead of the SIMD peak.
-
-    Parameters
-    ----------
-    kernel_agent_steps_per_s : float
-        Measured, one thread (``kernel_1thread``).
-    n_agents, edges, actuators : int
-        The measured network (``vehicles``: 4, 0, 2).
-    machine : dict, optional
-        From :func:`machine_throughput` (measured here if omitted).
-    n, repeats : int
-        Passed to :func:`machine_throughput` when `machine` is omitted.
-
-    Returns
-    -------
-    dict
-    """
-    work = work_per_agent_step("vehicles")
-    mach = machine if machine is not None else machine_throughput(n, repeats)
-    other = {k: work[k] / mach[k] for k in OPS if k != "flop" and work[k]}
-    t_flop = work["flop"] / mach["flop"]
-    t_flop_scalar = work["flop"] / mach["flop_scalar"]
-    bound = t_flop + sum(other.values())
-    bound_scalar = t_flop_scalar + sum(other.values())
-    return {
-        "work_per_agent_step": work,
-        "work_source": "counted from benchmarks/peer_numpy.py by a ufunc-counting array "
-                       "(work_per_agent_step)",
-        "machine_ops_per_s": mach,
-        "bound_s_per_agent_step": bound,
-        "bound_seconds_by_kind": {"flop": t_flop, **other},
-        "kernel_agent_steps_per_s_1thread": kernel_agent_steps_per_s,
-        "kernel_s_per_agent_step": 1.0 / kernel_agent_steps_per_s,
-        "fraction": bound * kernel_agent_steps_per_s,
-        "fraction_scalar": bound_scalar * kernel_agent_steps_per_s,
-        "fraction_flops_only": t_flop * kernel_agent_steps_per_s,
-        "achieved_gflops": work["flop"] * kernel_agent_steps_per_s / 1e9,
-        "definition": ("fraction = (flop/flop_peak + sum_k n_k/rate_k) x measured agent-steps/s "
-                       "(one thread): the counted work's time at the machine's measured "
-                       "throughput over the kernel's time per agent-step; flop_peak from a "
-                       "vectorised FMA loop, rate_k from loops of each libm call, division, "
-                       "sqrt and numpy's normal draws"),
-        "scenario": f"vehicles: {n_agents} followers, {edges} edges, {actuators} actuators",
-    }
+    return {"scenario": scenario, "work_per_agent_step": work_per_agent_step(scenario),
+            "work_source": "counted from benchmarks/peer_numpy.py by a ufunc-counting array "
+                           "on every run (work_per_agent_step)",
+            "no_roofline_reason": WHY_NO_ROOFLINE}
 
 
 # ---------------------------------------------------------------------------
@@ -1256,14 +1239,13 @@ def roofline(kernel_agent_steps_per_s: float, *, n_agents: int = 4, edges: int =
 # ---------------------------------------------------------------------------
 
 REQUIRED_KEYS = (
-    "peer_numpy.agent_steps_per_s", "kernel_1thread.agent_steps_per_s",
-    "kernel_2threads.agent_steps_per_s", "W1.wall_s", "W2.wall_s", "W2.paths", "W2.method",
+    "throughput.by_paths", "W1.wall_s", "W2.wall_s", "W2.paths", "W2.method",
     "W2.dt", "W2.peak_rss_mb", "W2_peer.wall_s_estimated", "W2.speedup_vs_peer",
-    "W3.wall_s", "W4.holds", "W4.candidates", "scaling.exponent", "roofline.fraction",
-    "roofline.work_per_agent_step", "roofline.machine_ops_per_s", "peer_agreement.max_rel_dev",
+    "W3.wall_s", "W4.holds", "W4.candidates", "scaling.exponent",
+    "work.work_per_agent_step", "peer_agreement.numpy.max_rel_dev",
 )
-"""Dotted keys every result of :func:`run_bench` has (W4.wall_s/dt may be null if no
-candidate held)."""
+"""Dotted keys every complete result of :func:`run_bench` has (W4.wall_s/dt may be null if
+no candidate held)."""
 
 
 def _machine_info() -> dict:
@@ -1284,8 +1266,9 @@ def _machine_info() -> dict:
     return info
 
 
-def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print) -> dict:
-    """Run every part of the benchmark and return the result as a JSON-ready dict.
+def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print,
+              parts=PARTS) -> dict:
+    """Run the parts of the benchmark and return the result as a JSON-ready dict.
 
     Parameters
     ----------
@@ -1294,21 +1277,36 @@ def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print)
         variant (``dataclasses.replace(FULL, max_agent_steps=...)``).
     log : callable
         Receives one line per finished measurement.
+    parts : sequence of str
+        Which of :data:`PARTS` to run (all by default; ``W2_peer`` needs ``W2``).
 
     Returns
     -------
     dict
-        Keys ``peer_agreement``, ``peer_numpy``, ``kernel_1thread``,
-        ``kernel_2threads``, ``W1``, ``W2``, ``W2_peer``, ``W3``, ``W4``,
-        ``scaling``, ``roofline``, ``machine``, ``profile``, ``goals``,
-        ``total_s``; see the module docstring.
+        Keys ``peer_agreement``, ``throughput``, ``W1``, ``W2``, ``W2_peer``,
+        ``W3``, ``W4``, ``scaling``, ``work`` (those run), ``machine``,
+        ``profile``, ``parts``, ``goals``, ``total_s``; see the module docstring.
+
+    Raises
+    ------
+    ScenarioError
+        For repeats < 1, an unknown part, or W2_peer without W2.
     """
     if profile.repeats < 1:
         raise ScenarioError("must be >= 1", field="repeats", value=profile.repeats)
+    parts = tuple(parts)
+    for p in parts:
+        if p not in PARTS:
+            raise ScenarioError(f"must be one of {', '.join(PARTS)}", field="parts", value=p)
+    if "W2_peer" in parts and "W2" not in parts:
+        raise ScenarioError("W2_peer needs W2 (its paths and the speed-up)", field="parts",
+                            value=",".join(parts))
     from fuzzybct.simulation import simulate
 
     t_start = time.perf_counter()
-    res: dict = {"fuzzybct_bench": 1, "profile": asdict(profile), "machine": _machine_info()}
+    res: dict = {"fuzzybct_bench": 2, "profile": asdict(profile), "machine": _machine_info(),
+                 "parts": [p for p in PARTS if p in parts],
+                 "kernel_note": "the kernel of the checkout this benchmark runs from"}
     log("compiling the kernel ...")
     t0 = time.perf_counter()
     simulate("vehicles", paths=1, horizon=1e-4, dt=1e-5, record_every=1e-4, progress=False)
@@ -1317,30 +1315,38 @@ def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print)
     sections = {}
 
     def part(label, fn):
+        if label not in parts:
+            return
         log(f"{label} ...")
         t = time.perf_counter()
-        value = fn()
+        res[label if label != "agreement" else "peer_agreement"] = fn()
         sections[label] = time.perf_counter() - t
-        return value
 
-    res["peer_agreement"] = part("peer_agreement", lambda: peer_agreement(
+    part("agreement", lambda: peer_agreement(
         seeds=profile.agree_seeds, paths=profile.agree_paths, nsteps=profile.agree_steps))
-    log(f"  max relative deviation {res['peer_agreement']['max_rel_dev']:.3g} "
-        f"(inputs {res['peer_agreement']['max_rel_dev_u']:.3g}), tolerance {AGREEMENT_RTOL:g}")
-    res.update(part("throughput", lambda: throughput(profile, log)))
-    res["W1"] = part("W1", lambda: workload("W1", "vehicles", paths=1, noise_scale=None,
-                                            profile=profile, log=log))
-    res["W2"] = part("W2", lambda: workload("W2", "vehicles", paths=1000, noise_scale=None,
-                                            profile=profile, memory=True, log=log))
-    res["W2_peer"] = part("W2_peer", lambda: w2_peer(profile, res["W2"], log))
-    res["W2"]["speedup_vs_peer"] = res["W2_peer"]["wall_s_estimated"] / res["W2"]["wall_s"]
-    res["W3"] = part("W3", lambda: workload("W3", "numerical", paths=256, noise_scale=0.01,
-                                            profile=profile, log=log))
-    res["W4"] = part("W4", lambda: w4(profile, log))
-    res["scaling"] = part("scaling", lambda: scaling(profile, log))
-    res["roofline"] = part("roofline", lambda: roofline(
-        res["kernel_1thread"]["agent_steps_per_s"], n=profile.roofline_n,
-        repeats=1 if profile.name == "tiny" else max(3, profile.repeats)))
+    if "peer_agreement" in res:
+        pa = res["peer_agreement"]
+        for which in ("numpy", "jax"):
+            d = pa[which]
+            if not d.get("available"):
+                log(f"  {which} peer: not run ({d['reason']})")
+            else:
+                log(f"  {which} peer: max relative deviation {d['max_rel_dev']:.3g} (inputs "
+                    f"{d['max_rel_dev_u']:.3g}), tolerance {AGREEMENT_RTOL:g}: "
+                    + ("agrees" if d["agree"] else "DISAGREES"))
+    part("throughput", lambda: throughput(profile, log))
+    part("W1", lambda: workload("W1", "vehicles", paths=1, noise_scale=None, profile=profile,
+                                log=log))
+    part("W2", lambda: workload("W2", "vehicles", paths=1000, noise_scale=None,
+                                profile=profile, memory=True, log=log))
+    part("W2_peer", lambda: w2_peer(profile, res["W2"], log))
+    if "W2_peer" in res:
+        res["W2"]["speedup_vs_peer"] = res["W2_peer"]["wall_s_estimated"] / res["W2"]["wall_s"]
+    part("W3", lambda: workload("W3", "numerical", paths=256, noise_scale=0.01,
+                                profile=profile, log=log))
+    part("W4", lambda: w4(profile, log))
+    part("scaling", lambda: scaling(profile, log))
+    part("work", lambda: work("vehicles"))
     res["section_s"] = sections
     res["goals"] = _goals(res)
     res["total_s"] = time.perf_counter() - t_start
@@ -1348,17 +1354,34 @@ def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print)
 
 
 def _goals(res: dict) -> dict:
-    w2 = res["W2"]
-    return {
-        "W2_wall_s_le_60": {"target": 60.0, "value": w2["wall_s"], "met": w2["wall_s"] <= 60.0,
-                            "extrapolated": w2["extrapolated"]},
-        "speedup_vs_peer_ge_100": {"target": 100.0, "value": w2["speedup_vs_peer"],
-                                   "met": w2["speedup_vs_peer"] >= 100.0},
-        "roofline_fraction_ge_0.2": {"target": 0.2, "value": res["roofline"]["fraction"],
-                                     "met": res["roofline"]["fraction"] >= 0.2},
-        "scaling_exponent_le_1.1": {"target": 1.1, "value": res["scaling"]["exponent"],
-                                    "met": res["scaling"]["exponent"] <= 1.1},
-    }
+    """The issue's goals that the parts run can decide (met or not, with the value)."""
+    goals = {}
+    tp = res.get("throughput", {}).get("by_paths", {})
+    for P, row in tp.items():
+        r = row["ratios"]
+        v = r["kernel_1thread_over_numpy_per_core"]
+        goals[f"kernel_ge_10x_numpy_per_core_{P}_paths"] = {"target": 10.0, "value": v,
+                                                           "met": v >= 10.0}
+        v = r["kernel_1thread_over_jax_per_core"]
+        if v is not None:
+            goals[f"kernel_ge_5x_jax_per_core_{P}_paths"] = {"target": 5.0, "value": v,
+                                                            "met": v >= 5.0}
+    if "1000" in tp:
+        v = tp["1000"]["ratios"]["kernel_2threads_over_1thread_wall"]
+        goals["2threads_ge_1.8x_1thread_1000_paths"] = {"target": 1.8, "value": v,
+                                                        "met": v >= 1.8}
+    if "W2" in res:
+        w2 = res["W2"]
+        goals["W2_wall_s_le_60"] = {"target": 60.0, "value": w2["wall_s"],
+                                    "met": w2["wall_s"] <= 60.0,
+                                    "extrapolated": w2["extrapolated"]}
+    if "W2_peer" in res:
+        v = res["W2"]["speedup_vs_peer"]
+        goals["speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v, "met": v >= 100.0}
+    if "scaling" in res:
+        v = res["scaling"]["exponent"]
+        goals["scaling_exponent_le_1.05"] = {"target": 1.05, "value": v, "met": v <= 1.05}
+    return goals
 
 
 def _jsonable(obj):
@@ -1446,43 +1469,78 @@ def bench_table(res: dict):
     t.add_column("measurement")
     t.add_column("value", justify="right")
     t.add_column("conditions")
-    pa = res["peer_agreement"]
-    t.add_row("peer vs kernel, max rel. deviation", f(pa["max_rel_dev"]),
-              f"{pa['steps']} steps, tolerance {pa['rtol']:g}: "
-              + ("agree" if pa["agree"] else "DISAGREE"))
-    for key in ("peer_numpy", "kernel_1thread", "kernel_2threads"):
-        d = res[key]
-        t.add_row(f"{key} agent-steps/s", f(d["agent_steps_per_s"]),
-                  f"vehicles, EM dt=1e-5, {d['paths']} paths, {d['threads']} thread(s) "
-                  f"({f(d.get('cpu_cores_used'), digits=2)} cores busy), "
-                  f"median of {len(d['repeats'])}")
+    pa = res.get("peer_agreement")
+    if pa is not None:
+        for which in ("numpy", "jax"):
+            d = pa[which]
+            if not d.get("available"):
+                t.add_row(f"{which} peer vs kernel", "not run", d["reason"])
+                continue
+            t.add_row(f"{which} peer vs kernel, max rel. deviation",
+                      f(d["max_rel_dev"]) + " / " + f(d["max_rel_dev_u"]),
+                      f"state / inputs; {pa['steps']} steps, same increments, tolerance "
+                      f"{pa['rtol']:g}: " + ("agree" if d["agree"] else "DISAGREE"))
+    tp = res.get("throughput")
+    if tp is not None:
+        names = {"peer_numpy": "NumPy peer", "peer_jax": "JAX peer",
+                 "kernel_1thread": "kernel, 1 thread", "kernel_2threads": "kernel, 2 threads"}
+        for P, row in tp["by_paths"].items():
+            for key, label in names.items():
+                d = row[key]
+                if not d.get("available", True):
+                    t.add_row(f"{label}, {P} paths", "not run", d["reason"])
+                    continue
+                extra = (f"; compile {d['compile_s']:.2f} s (apart)"
+                         if d.get("compile_s") is not None else "")
+                t.add_row(f"{label}, {P} paths: agent-steps/s (per core)",
+                          f"{f(d['agent_steps_per_s'])} ({f(d['per_core'])})",
+                          f"vehicles, EM dt=1e-5, {d['steps']} steps, "
+                          f"{f(d['cpu_cores_used'], digits=2)} cores busy, median of "
+                          f"{len(d['repeats'])}{extra}")
+            r = row["ratios"]
+            t.add_row(f"ratios, {P} paths",
+                      f"{f(r['kernel_1thread_over_numpy_per_core'])} / "
+                      f"{f(r['kernel_1thread_over_jax_per_core'])} / "
+                      f"{f(r['kernel_2threads_over_1thread_wall'])}",
+                      "kernel/NumPy, kernel/JAX (1 thread, per core), 2 threads/1 thread "
+                      "(wall); medians of same-repeat ratios")
     for key in ("W1", "W2", "W3"):
+        if key not in res:
+            continue
         d = res[key]
         t.add_row(f"{key} wall", f(d["wall_s"], " s") + ex(d),
                   f"{d['scenario']}, {d['paths']} paths, 20 s, {d['method']} dt={d['dt']:g}, "
                   f"noise {d['noise_scale']:g}")
-    t.add_row("W2 peak RSS", f(res["W2"]["peak_rss_mb"], " MB"), "process, during simulate()")
-    t.add_row("W2_peer wall (estimated)", f(res["W2_peer"]["wall_s_estimated"], " s"),
-              "NumPy peer, EM dt=1e-5, from a measured shorter run")
-    t.add_row("W2 speed-up vs peer", f(res["W2"]["speedup_vs_peer"], "x"), "side by side")
-    w = res["W4"]
-    t.add_row("W4 holds / dt / wall",
-              f"{f(w['holds'])} / {f(w['dt'])} / {f(w['wall_s'], ' s')}" + ex(w),
-              "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em held the "
-              "funnel at dt " + (", ".join(f"{v:g}" for v in w["implicit_em_held_at"])
-                                 or "none"))
-    sc = res["scaling"]
-    t.add_row("scaling exponent", f(sc["exponent"]),
-              "time/step ~ (N+|E|)^p, "
-              + ", ".join(f"{k}: {v['exponent']:.3g}" for k, v in sc["kinds"].items()))
-    ro = res["roofline"]
-    t.add_row("roofline fraction", f(ro["fraction"]),
-              f"{ro['work_per_agent_step']['flop']:.0f} flop + "
-              f"{sum(v for k, v in ro['work_per_agent_step'].items() if k != 'flop'):.0f} "
-              f"special ops / agent-step; flop-only {f(ro['fraction_flops_only'])}")
+    if "W2" in res:
+        t.add_row("W2 peak RSS", f(res["W2"]["peak_rss_mb"], " MB"), "process, during simulate()")
+    if "W2_peer" in res:
+        t.add_row("W2_peer wall (estimated)", f(res["W2_peer"]["wall_s_estimated"], " s"),
+                  "NumPy peer, EM dt=1e-5, from a measured shorter run")
+        t.add_row("W2 speed-up vs peer", f(res["W2"]["speedup_vs_peer"], "x"), "side by side")
+    if "W4" in res:
+        w = res["W4"]
+        t.add_row("W4 holds / dt / wall",
+                  f"{f(w['holds'])} / {f(w['dt'])} / {f(w['wall_s'], ' s')}" + ex(w),
+                  "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em held the "
+                  "funnel at dt " + (", ".join(f"{v:g}" for v in w["implicit_em_held_at"])
+                                     or "none"))
+    if "scaling" in res:
+        sc = res["scaling"]
+        t.add_row("scaling exponent", f(sc["exponent"]),
+                  "time/step ~ (N+|E|)^p, "
+                  + ", ".join(f"{k}: {v['exponent']:.3g}" for k, v in sc["kinds"].items()))
+    if "work" in res:
+        w = res["work"]["work_per_agent_step"]
+        t.add_row("reference work / agent-step",
+                  f"{w['flop']:.0f} flop + "
+                  f"{sum(v for k, v in w.items() if k not in ('flop', 'normal')):.0f} other",
+                  "counted from peer_numpy.py on this run; "
+                  + ", ".join(f"{k} {v:.3g}" for k, v in w.items() if k != "flop" and v)
+                  + "; no roofline fraction (see benchmarks/README.md)")
     for name, g in res["goals"].items():
         t.add_row(f"goal {name}", f(g["value"]), "met" if g["met"] else "NOT met")
     return t
+
 
 
 if __name__ == "__main__":  # python benchmarks/bench.py [--quick] [other options of fuzzybct bench]

@@ -84,9 +84,11 @@ def test_peer_with_the_wrong_agents_increments_disagrees():
 
 
 def test_peer_agreement_report():
-    rep = bench.peer_agreement(cases=(("numerical", 0.01),), seeds=(1,), paths=1, nsteps=300)
+    rep = bench.peer_agreement(cases=(("numerical", 0.01),), seeds=(1,), paths=1, nsteps=300,
+                               peers=("numpy",))
     assert rep["agree"] and rep["max_rel_dev"] < RTOL
-    assert rep["cases"][0]["same_stops"] and rep["rtol"] == RTOL
+    assert rep["numpy"]["cases"][0]["same_stops"] and rep["rtol"] == RTOL
+    assert "jax" not in rep
 
 
 def test_peer_refuses_what_it_does_not_implement():
@@ -173,6 +175,36 @@ def test_counted_work_sees_each_equation_once_per_agent_step():
     assert w["tan"] == 1 and w["tanh"] == 1 and w["sqrt"] == 1
     assert 100 < w["flop"] < 2000 and w["div"] >= 5 and w["exp"] >= 1
     assert bench.work_per_agent_step("vehicles", paths=8, steps=1) == w
+    # four fuzzy bases (eq. 8) of one exp per rule each, as the reference writes them
+    P = len(load_scenario("vehicles").drift_basis.centers)
+    assert w["exp"] == 4 * P
+
+
+def test_counted_work_follows_the_code_not_a_table():
+    """The count is the reference's own: edit a formula and the count moves with it; the
+    sums over neighbours are counted on the graph's nonzeros (2 flops per edge per sum)."""
+    w = bench.work_per_agent_step("vehicles", paths=2, steps=1)
+    P = len(load_scenario("vehicles").drift_basis.centers)
+    orig = peer.NumpyPeer._norm_sq
+
+    def slower(self, sqdist):
+        return orig(self, sqdist) * 1.0 + 0.0   # two more flops per basis and agent
+
+    peer.NumpyPeer._norm_sq = slower
+    try:
+        w2 = bench.work_per_agent_step("vehicles", paths=2, steps=1)
+    finally:
+        peer.NumpyPeer._norm_sq = orig
+    assert w2["flop"] == w["flop"] + 2 * 4 and w2["exp"] == w["exp"]
+    # a ring of 8 followers: each follower has one neighbour (|E| = 8); the sums over
+    # neighbours in eq. (11) (1 sum) and in the fuzzy inputs of eq. (22) (2 sums over P
+    # rules) then cost 2 flops per edge each
+    g = ring_with_cuts(8, cuts=(2, 6), leader_weight=1.0, leaders=(0,))
+    sc = bench.scaling_scenario(g, horizon=1e-4)
+    assert g.num_edges == 8
+    wr = bench.work_per_agent_step(sc, paths=2, steps=1)
+    per_agent_edges = g.num_edges / g.n
+    assert wr["flop"] - w["flop"] == pytest.approx(2 * per_agent_edges * (1 + 2 * P))
 
 
 def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
@@ -187,8 +219,16 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
             assert math.isfinite(v), key
         else:
             assert v, key
+    row = data["throughput"]["by_paths"][str(bench.TINY.throughput_paths[0])]
     for key in ("peer_numpy", "kernel_1thread", "kernel_2threads"):
-        assert data[key]["agent_steps_per_s"] > 0
+        assert row[key]["agent_steps_per_s"] > 0 and row[key]["per_core"] > 0
+    if row["peer_jax"].get("available", True):
+        assert row["peer_jax"]["agent_steps_per_s"] > 0 and row["peer_jax"]["compile_s"] > 0
+        assert row["ratios"]["kernel_1thread_over_jax_per_core"] > 0
+    else:
+        assert "jax" in row["peer_jax"]["reason"]
+        assert row["ratios"]["kernel_1thread_over_jax_per_core"] is None
+    assert row["ratios"]["kernel_1thread_over_numpy_per_core"] > 0
     for key in ("W1", "W2", "W3"):
         d = data[key]
         assert d["wall_s"] > 0 and d["horizon"] == 20.0
@@ -202,12 +242,37 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
         rows = data["scaling"]["kinds"][kind]["rows"]
         assert [r["N"] for r in rows] == list(bench.TINY.scaling_sizes)
         assert all(r["held"] for r in rows)
-    ro = data["roofline"]
-    assert set(ro["machine_ops_per_s"]) >= set(bench.OPS)
-    assert all(v > 0 for v in ro["machine_ops_per_s"].values())
-    assert 0 < ro["fraction"]
-    assert set(data["goals"]) == {"W2_wall_s_le_60", "speedup_vs_peer_ge_100",
-                                  "roofline_fraction_ge_0.2", "scaling_exponent_le_1.1"}
+    assert set(data["work"]["work_per_agent_step"]) == set(bench.OPS)
+    assert "roofline" not in data and "no roofline" in data["work"]["no_roofline_reason"]
+    P = bench.TINY.throughput_paths[0]
+    expected = {f"kernel_ge_10x_numpy_per_core_{P}_paths", "W2_wall_s_le_60",
+                "speedup_vs_peer_ge_100", "scaling_exponent_le_1.05"}
+    if row["peer_jax"].get("available", True):
+        expected.add(f"kernel_ge_5x_jax_per_core_{P}_paths")
+    assert set(data["goals"]) == expected
+
+
+def test_bench_runs_only_the_parts_asked_for():
+    res = bench.run_bench(bench.TINY, log=lambda line: None, parts=("work",))
+    assert res["parts"] == ["work"] and "throughput" not in res and "W2" not in res
+    assert res["goals"] == {}
+    with pytest.raises(bench.ScenarioError, match="W2_peer needs W2"):
+        bench.run_bench(bench.TINY, log=lambda line: None, parts=("W2_peer",))
+
+
+def test_without_jax_the_jax_peer_is_skipped_with_the_reason(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a, **k: None if name == "jax" else real(name, *a, **k))
+    monkeypatch.delitem(sys.modules, "fuzzybct_bench_peer_jax", raising=False)
+    mod, why = bench.load_jax_peer()
+    assert mod is None and "fuzzybct[bench]" in why
+    rep = bench.peer_agreement(cases=(("vehicles", 1.0),), seeds=(1,), paths=1, nsteps=20,
+                               peers=("numpy", "jax"))
+    assert rep["jax"] == {"available": False, "reason": why, "agree": None}
+    assert rep["numpy"]["agree"]
 
 
 def test_json_writes_non_finite_as_null(tmp_path):
@@ -223,3 +288,15 @@ def test_cli_refuses_too_few_repeats(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1
     assert err[0].startswith("error: --repeats = 2: must be >= 3")
+
+
+@pytest.mark.parametrize("args, start", [
+    (["--only", "W9"], "error: --only = W9: must be one of agreement"),
+    (["--paths", "256,x"], "error: --paths = 256,x: must be comma-separated positive"),
+])
+def test_cli_refuses_unknown_parts_and_bad_paths(capsys, args, start):
+    from fuzzybct.cli import main
+
+    rc = main(["bench", "--quick", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith(start)

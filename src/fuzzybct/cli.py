@@ -885,11 +885,17 @@ def bench(
         None, help="Largest paths x agents x steps of one timed run; longer workloads run a "
                    "shorter horizon and are extrapolated (default: quick 1e6, full unlimited)."),
     repeats: Optional[int] = typer.Option(None, help="Repetitions of every timing (>= 3)."),
+    only: Optional[str] = typer.Option(
+        None, "--only", help="Comma-separated parts to run (agreement, throughput, W1, W2, "
+                             "W2_peer, W3, W4, scaling, work); default all."),
+    paths: Optional[str] = typer.Option(
+        None, "--paths", help="Comma-separated path counts of the throughput rows "
+                              "(default: full 256,1000; quick 256)."),
 ):
-    """Benchmark the kernel: NumPy peer, workloads W1-W4, scaling in N, roofline.
+    """Benchmark the kernel: NumPy and JAX peers, workloads W1-W4, scaling in N, work.
 
     Without --quick the workloads run as defined (hours on two cores); see
-    benchmarks/README.md.
+    benchmarks/README.md.  The JAX peer needs the optional extra ``bench``.
     """
     from dataclasses import replace
 
@@ -911,10 +917,26 @@ def bench(
                 raise ScenarioError("must be >= 3 (every timing is a median of repeats)",
                                     field="--repeats", value=repeats)
             prof = replace(prof, repeats=int(repeats))
+        parts = bm.PARTS
+        if only is not None:
+            parts = tuple(p.strip() for p in only.split(",") if p.strip())
+            for p in parts:
+                if p not in bm.PARTS:
+                    raise ScenarioError(f"must be one of {', '.join(bm.PARTS)}",
+                                        field="--only", value=p)
+        if paths is not None:
+            try:
+                counts = tuple(int(v) for v in paths.split(","))
+            except ValueError:
+                counts = ()
+            if not counts or min(counts) < 1:
+                raise ScenarioError("must be comma-separated positive integers",
+                                    field="--paths", value=paths)
+            prof = replace(prof, throughput_paths=counts)
         if json_out is not None:
             check_output_path(json_out, overwrite=True, field="--json")
         res = run_bench(prof, log=lambda line: console.print(line, markup=False,
-                                                             highlight=False))
+                                                             highlight=False), parts=parts)
         console.print(bench_table(res))
         if json_out is not None:
             write_bench_json(res, json_out)
