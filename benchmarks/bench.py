@@ -1204,8 +1204,8 @@ def work_per_agent_step(scenario: str = "vehicles", paths: int = 16, steps: int 
 
 WHY_NO_ROOFLINE = (
     "no roofline fraction: the counted work is the reference's, and the kernel does "
-    "less of it (one exp per fuzzy basis through the half-grid table of powers where "
-    "the reference takes one exp per rule, cbrt(x*x) where it takes a power), so "
+    "less of it (one exp per fuzzy input, the rules read from a table of its powers, "
+    "where the reference takes one exp per rule and basis), so "
     "charging that work at any measured rate gives a time the kernel can beat: such a "
     "'bound' bounds nothing (an earlier version also charged each transcendental at "
     "the scalar libm rate, whereas the kernel's polynomial transcendentals vectorise, "

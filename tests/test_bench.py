@@ -291,8 +291,8 @@ def test_cli_refuses_too_few_repeats(capsys):
 
 
 @pytest.mark.parametrize("args, start", [
-    (["--only", "W9"], "error: --only = W9: must be one of agreement"),
-    (["--paths", "256,x"], "error: --paths = 256,x: must be comma-separated positive"),
+    (["--only", "W9"], "error: --only = 'W9': must be one of agreement"),
+    (["--paths", "256,x"], "error: --paths = '256,x': must be comma-separated positive"),
 ])
 def test_cli_refuses_unknown_parts_and_bad_paths(capsys, args, start):
     from fuzzybct.cli import main
