@@ -555,7 +555,7 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
             row["peer_jax"]["xla_flags"] = os.environ.get("XLA_FLAGS", "")
 
         def ratio(a, b, field):
-            if b not in rates:
+            if a not in rates or b not in rates:  # a peer not run (JAX absent)
                 return None
             return _median([x / y for x, y in zip(row[a][field], row[b][field])])
 
