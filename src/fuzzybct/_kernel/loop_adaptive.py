@@ -56,7 +56,7 @@ from .schemes.theta import theta_core, theta_workspace_rows
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STEP_UNDERFLOW
 from .stepsize import FMAX, breakpoints, pi_factor, reject_factor
 
-__all__ = ["METHOD_IDS", "run_lanes", "simulate_lanes", "DIVERGENCE_LIMIT"]
+__all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_LIMIT"]
 
 METHOD_IDS = {"euler-maruyama": 0, "backward-euler": 1, "trapezoidal": 2}
 DIVERGENCE_LIMIT = 1e12
@@ -81,46 +81,23 @@ def _em(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def run_lanes(sid, m, keys, s, t_end, bps, adaptive, reject_on_err, dt, h0, dt_min, dt_max, k_err,
-              ts_settle, zmax, status, stop_time, count, nacc, nrej):
-    """Advance the lanes of one block from ``t = 0`` to `t_end` (see the module docstring).
+def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_stop, bps, rec_t,
+                adaptive, reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M,
+                status, stop_time, stop_agent, sat, stats, rec_s, rec_o, p0, count, nacc, nrej):
+    """Advance one block of lanes until each reaches `t_stop` or stops (module docstring).
 
-    Parameters
-    ----------
-    sid : int
-        :data:`METHOD_IDS`.
-    m : KernelModel or LinearModel
-    keys : ndarray of uint64, shape (L, 2)
-        The lanes' path keys.
-    s : ndarray, shape (ns, L)
-        Initial state, advanced in place (the state at the lane's stop time).
-    t_end : float
-    bps : ndarray
-        :func:`~fuzzybct._kernel.stepsize.breakpoints` (sorted, ending ``t_end, inf``).
-    adaptive : bool
-    reject_on_err : bool
-        Adaptive runs: whether ``err > 1`` rejects the step (only without noise, see the
-        module docstring); otherwise ``err`` sets the next step only.
-    dt : float
-        Fixed step (``adaptive`` false).
-    h0, dt_min, dt_max : float
-        First adaptive step, bounds.
-    k_err : float
-        Order in ``h`` of the error estimate (the controller's exponent).
-    ts_settle : float
-        ``T_s``: ``zmax`` is taken over ``t >= T_s``.
-    zmax : ndarray, shape (N, L)
-        Running ``max |z_i1|`` (start at -1).
-    status, stop_time : ndarray, shape (L,)
-    count : ndarray of int64, shape (4,)
-        ``[block rhs evaluations, jacobians, newton iterations, linear solves]`` (a
-        network evaluation counts ``N`` block evaluations).
-    nacc, nrej : ndarray of int64, shape (L,)
-        Accepted and rejected steps per lane.
+    Every per-lane array is the block's slice (lanes last) and carries the loop's state
+    from one call to the next (``t``, ``h``, ``errp``, ``grow``, ``act``, ``bpi``, ``kg``,
+    ``ri``, ``fresh``), so that a run split at breakpoints into several calls takes the
+    same steps as one call.
     """
     ns, L = s.shape
     N = m.N
     R = max(m.R, 1)
+    nrec = rec_t.shape[0]
+    nro = 2 * N + 2 * M
+    sat_row = nro
+    agent_row = nro + 1
     lmax = 1
     for i in range(N):
         lmax = max(lmax, m.boff[i + 1] - m.boff[i])
@@ -137,39 +114,64 @@ def run_lanes(sid, m, keys, s, t_end, bps, adaptive, reject_on_err, dt, h0, dt_m
     err = np.zeros(L)
     info = np.zeros(L, np.int64)
     st = np.zeros(L, np.int64)
-    t = np.zeros(L)
     tb = np.zeros(L)
     hs = np.zeros(L)
-    h = np.full(L, dt if not adaptive else h0)
-    errp = np.ones(L)
-    grow = np.ones(L, np.uint8)
-    act = np.ones(L, np.uint8)
-    bpi = np.zeros(L, np.int64)
-    kg = np.ones(L, np.int64)          # fixed runs: index of the next grid time
+    run = np.zeros(L, np.uint8)
     while True:
         for l in range(L):
             st[l] = 0
         network_rhs(m, t, s, f, g, out, st)
         count[0] += N
-        nact = 0
+        # the accepted state at t: record, status, saturation count (as the EM loop)
         for l in range(L):
-            if act[l] and st[l] != 0:
-                status[l] = st[l]
+            run[l] = 0
+            if not act[l]:
+                continue
+            while ri[l] < nrec and rec_t[ri[l]] < t[l]:
+                ri[l] += 1           # never happens: record times are breakpoints
+            if ri[l] < nrec and rec_t[ri[l]] == t[l]:
+                p = p0 + l
+                r_i = ri[l]
+                for a in range(ns):
+                    rec_s[p, r_i, a] = s[a, l]
+                for a in range(nro):
+                    rec_o[p, r_i, a] = out[a, l]
+                ri[l] += 1
+            if st[l] != 0 or fresh[l] == 2:
+                # fresh == 2: the explicit last step of a located funnel crossing that
+                # did not cross after all: the crossing could not be resolved
+                status[l] = st[l] if st[l] != 0 else STEP_UNDERFLOW
                 stop_time[l] = t[l]
+                stop_agent[l] = np.int64(out[agent_row, l]) if st[l] != 0 else -1
                 act[l] = 0
+                continue
+            if fresh[l]:
+                sat[l] += 1 if out[sat_row, l] != 0.0 else 0
+                fresh[l] = 0
+            run[l] = 1 if t[l] < t_stop else 0
+        # running statistics over the accepted states: max|z| after T_s, max|u|, max|x|
         for i in range(N):
             for l in range(L):
-                az = abs(out[i, l])
-                if act[l] and t[l] >= ts_settle and az > zmax[i, l]:
-                    zmax[i, l] = az
+                if act[l]:
+                    az = abs(out[i, l])
+                    if t[l] >= ts_settle and az > stats[0, i, l]:
+                        stats[0, i, l] = az
+                    for a in range(aoff[i], aoff[i + 1]):
+                        au = abs(out[2 * N + a, l])
+                        if au > stats[1, i, l]:
+                            stats[1, i, l] = au
+                    o = m.boff[i]
+                    for j in range(m.order[i]):
+                        ax = abs(s[o + j, l])
+                        if ax > stats[3, i, l]:
+                            stats[3, i, l] = ax
+        nrun = 0
         for l in range(L):
-            if act[l] and t[l] >= t_end:
-                act[l] = 0
-            nact += act[l]
-        if nact == 0:
+            nrun += run[l]
+        if nrun == 0:
             break
         for l in range(L):
-            if not act[l]:
+            if not run[l]:
                 tb[l] = t[l]
                 hs[l] = 0.0
                 continue
@@ -189,20 +191,22 @@ def run_lanes(sid, m, keys, s, t_end, bps, adaptive, reject_on_err, dt, h0, dt_m
                     end = tg
             tb[l] = end
             hs[l] = end - t[l]
-        increments(keys, t, tb, act, widx, wval, wdep, dW)
+        increments(keys, t, tb, run, widx, wval, wdep, dW)
         if sid == 0:
-            _em(m, t, hs, s, f, g, dW, act, ws, s_new, err, info, count)
-            count[0] += 0
+            _em(m, t, hs, s, f, g, dW, run, ws, s_new, err, info, count)
         elif sid == 1:
-            theta_core(1.0, 1.0, m, t, hs, s, f, g, dW, act, ws, s_new, err, info, count)
+            theta_core(1.0, 1.0, m, t, hs, s, f, g, dW, run, ws, s_new, err, info, count)
         else:
-            theta_core(0.5, 1.0, m, t, hs, s, f, g, dW, act, ws, s_new, err, info, count)
+            theta_core(0.5, 1.0, m, t, hs, s, f, g, dW, run, ws, s_new, err, info, count)
         for l in range(L):
-            if not act[l]:
+            if not run[l]:
                 continue
             inf = info[l]
             e = err[l]
             if inf == 0 and ((not reject_on_err) or e <= 1.0):
+                if t[l] < ts_settle:  # IAE on [0, T_s): left point times the accepted step
+                    for i in range(N):
+                        stats[2, i, l] += abs(out[i, l]) * hs[l]
                 bad = False
                 for a in range(ns):
                     v = s_new[a, l]
@@ -211,6 +215,7 @@ def run_lanes(sid, m, keys, s, t_end, bps, adaptive, reject_on_err, dt, h0, dt_m
                     s[a, l] = v
                 t[l] = tb[l]
                 nacc[l] += 1
+                fresh[l] = 1
                 if bad:
                     status[l] = DIVERGED
                     stop_time[l] = t[l]
@@ -237,10 +242,200 @@ def run_lanes(sid, m, keys, s, t_end, bps, adaptive, reject_on_err, dt, h0, dt_m
                     hn = hs[l] * reject_factor(e, k_err)
                 grow[l] = 0
                 h[l] = hn
-                if hn < dt_min:
-                    status[l] = FUNNEL_EXIT if inf == INFO_FUNNEL else STEP_UNDERFLOW
-                    stop_time[l] = tb[l] if inf == INFO_FUNNEL else t[l]
+                if hn < dt_min and inf == INFO_FUNNEL:
+                    # located to within 4 dt_min: one explicit step over [t, t + hs] ends
+                    # the path beyond the edge, and the next evaluation sees |z| >= sigma
+                    # there (status FUNNEL_EXIT at t + hs, as the EM loop's exit)
+                    for a in range(ns):
+                        s[a, l] += hs[l] * f[a, l]
+                    for i in range(N):
+                        o = m.boff[i]
+                        r0 = m.noff[i]
+                        for j in range(m.order[i]):
+                            for rr in range(m.noff[i + 1] - r0):
+                                s[o + j, l] += m.noise_scale * g[o + j, rr, l] * dW[r0 + rr, l]
+                    t[l] = tb[l]
+                    fresh[l] = 2
+                elif hn < dt_min:
+                    status[l] = STEP_UNDERFLOW
+                    stop_time[l] = t[l]
                     act[l] = 0
+
+
+@nb.njit(cache=True, parallel=True, error_model="numpy", nogil=True)
+def run_blocks(sid, m, keys, S, T, H, ERRP, GROW, ACT, BPI, KG, RI, FRESH, t_stop, bps, rec_t,
+               adaptive, reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M,
+               status, stop_time, stop_agent, sat, stats, rec_s, rec_o, count, nacc, nrej):
+    """Advance every block of lanes until `t_stop` (``prange`` over blocks).
+
+    Parameters
+    ----------
+    sid : int
+        :data:`METHOD_IDS`.
+    m : KernelModel or LinearModel
+    keys : ndarray of uint64, shape (nb L, 2)
+        The lanes' path keys (lane ``l`` of block ``b`` is path ``b L + l``).
+    S : ndarray, shape (nb, ns, L)
+        States, advanced in place (a stopped lane keeps its state at the stop).
+    T, H, ERRP, GROW, ACT, BPI, KG, RI, FRESH : ndarray, shape (nb, L)
+        The loop's per-lane state: time, proposed step, previous scaled error, growth
+        allowed, active, next breakpoint, next grid index (fixed runs), next record,
+        ``fresh`` (1: the state at ``T`` is new since the last evaluation).  Start with
+        ``T = 0``, ``H = h0`` (or ``dt``), ``ERRP = GROW = KG = 1``, ``ACT = 1`` for real
+        paths, ``BPI = RI = FRESH = 0`` (``FRESH = 1`` to count the first saturation).
+    t_stop : float
+        End of this call: a breakpoint (a record time or the horizon).
+    bps : ndarray
+        Every time a step must end on, sorted, ending ``horizon, inf``: the breakpoints of
+        :func:`~fuzzybct._kernel.stepsize.breakpoints` and the record times.
+    rec_t : ndarray
+        Record times (``rec_s``/``rec_o`` get the accepted state when a lane's time equals
+        one); empty for no recording.
+    adaptive, reject_on_err : bool
+    dt, dt_min, dt_max, k_err : float
+    ts_settle : float
+        ``T_s``.
+    aoff : ndarray of int64, shape (N + 1,)
+        Actuator offsets per agent (zeros for a problem without actuators).
+    M : int
+        Number of actuators.
+    status, stop_time, stop_agent, sat : ndarray, shape (nb, L)
+        Contract section 2; ``sat`` counts accepted states with a clipped ratio.
+    stats : ndarray, shape (nb, 4, N, L)
+        Running ``max|z|`` after ``T_s`` (start at -1), ``max|u|``, IAE on ``[0, T_s)``
+        (left point times the accepted step), ``max|x|``.
+    rec_s, rec_o : ndarray, shape (nb L, nrec, ns) and (nb L, nrec, 2N + 2M)
+    count : ndarray of int64, shape (nb, 4)
+        ``[block rhs evaluations, jacobians, newton iterations, linear solves]`` (a
+        network evaluation counts ``N`` block evaluations).
+    nacc, nrej : ndarray of int64, shape (nb, L)
+        Accepted and rejected steps per lane.
+    """
+    nblk = S.shape[0]
+    L = S.shape[2]
+    for b in nb.prange(nblk):
+        _lane_block(sid, m, keys[b * L:(b + 1) * L], S[b], T[b], H[b], ERRP[b], GROW[b],
+                    ACT[b], BPI[b], KG[b], RI[b], FRESH[b], t_stop, bps, rec_t, adaptive,
+                    reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M, status[b],
+                    stop_time[b], stop_agent[b], sat[b], stats[b], rec_s, rec_o, b * L,
+                    count[b], nacc[b], nrej[b])
+
+
+class LaneRun:
+    """The per-lane state of :func:`run_blocks` for `P` paths in blocks of `L` lanes.
+
+    Parameters
+    ----------
+    m : KernelModel or LinearModel
+    keys : ndarray of uint64, shape (P, 2)
+    x0 : ndarray, shape (ns,) or (ns, P)
+    horizon : float
+    method : str
+    adaptive : bool
+    dt, h0, dt_min, dt_max : float
+    lanes : int
+    rec_t : ndarray, optional
+        Record times (each is made a breakpoint).
+    aoff, M : optional
+        Actuator offsets and count (default: ``m.aoff``, ``m.M`` when `m` has them).
+    """
+
+    def __init__(self, m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6,
+                 dt_min=1e-10, dt_max=None, lanes=16, rec_t=None, aoff=None, M=None):
+        if method not in METHOD_IDS:
+            raise ValueError(f"method = {method!r}: choose one of {list(METHOD_IDS)}")
+        if not 0.0 < horizon <= T_TREE:
+            raise ValueError(f"horizon = {horizon}: must lie in (0, {T_TREE}]")
+        if not adaptive and not (dt and dt > 0):
+            raise ValueError(f"dt = {dt}: a fixed-step run needs dt > 0")
+        if adaptive and method == "euler-maruyama":
+            raise ValueError("method = 'euler-maruyama': has no error estimate; run it with "
+                             "fixed steps")
+        self.m = m
+        self.sid = METHOD_IDS[method]
+        P = keys.shape[0]
+        L = int(lanes)
+        nb_ = -(-P // L)
+        Pp = nb_ * L
+        self.P, self.L, self.nb = P, L, nb_
+        ns = int(m.boff[-1])
+        N = int(m.N)
+        self.aoff = (np.ascontiguousarray(m.aoff, dtype=np.int64) if aoff is None and
+                     hasattr(m, "aoff") else np.zeros(N + 1, np.int64) if aoff is None
+                     else np.ascontiguousarray(aoff, dtype=np.int64))
+        self.M = int(getattr(m, "M", 0) if M is None else M)
+        X = np.array(x0, dtype=float)
+        if X.ndim == 1:
+            X = np.repeat(X[:, None], P, axis=1)
+        S = np.zeros((Pp, ns))
+        S[:P] = X.T
+        self.S = np.ascontiguousarray(S.reshape(nb_, L, ns).transpose(0, 2, 1))
+        self.keys = np.zeros((Pp, 2), np.uint64)
+        self.keys[:P] = keys
+        self.rec_t = np.zeros(0) if rec_t is None else np.asarray(rec_t, dtype=float)
+        bp = breakpoints(m, horizon)
+        inner = set(float(v) for v in bp[:-2])
+        inner |= {float(v) for v in self.rec_t if 0.0 < v < horizon}
+        self.bps = np.array(sorted(inner) + [float(horizon), np.inf])
+        self.horizon = float(horizon)
+        self.adaptive = bool(adaptive)
+        self.reject_on_err = bool(adaptive and m.noise_scale == 0.0)
+        self.dt = float(dt or 0.0)
+        self.dt_min = float(dt_min)
+        self.dt_max = float(dt_max or horizon)
+        self.k_err = 2.0 if m.noise_scale == 0.0 else 1.0
+        self.ts = float(getattr(m, "ts_settle", 0.0))
+        shape = (nb_, L)
+        self.T = np.zeros(shape)
+        self.H = np.full(shape, self.dt if not adaptive else float(h0))
+        self.ERRP = np.ones(shape)
+        self.GROW = np.ones(shape, np.uint8)
+        self.ACT = np.zeros(shape, np.uint8)
+        self.ACT.reshape(-1)[:P] = 1
+        self.BPI = np.zeros(shape, np.int64)
+        self.KG = np.ones(shape, np.int64)
+        self.RI = np.zeros(shape, np.int64)
+        self.FRESH = np.ones(shape, np.int64)
+        self.status = np.zeros(shape, np.int64)
+        self.stop_time = np.full(shape, np.nan)
+        self.stop_agent = np.full(shape, -1, np.int64)
+        self.sat = np.zeros(shape, np.int64)
+        self.stats = np.zeros((nb_, 4, N, L))
+        self.stats[:, 0] = -1.0
+        nrec = self.rec_t.shape[0]
+        self.rec_s = np.full((Pp if nrec else 0, nrec, ns), np.nan)
+        self.rec_o = np.full((Pp if nrec else 0, nrec, 2 * N + 2 * self.M), np.nan)
+        self.count = np.zeros((nb_, 4), np.int64)
+        self.nacc = np.zeros(shape, np.int64)
+        self.nrej = np.zeros(shape, np.int64)
+
+    def advance(self, t_stop: float) -> None:
+        """Run every lane to `t_stop` (a breakpoint: a record time or the horizon)."""
+        run_blocks(self.sid, self.m, self.keys, self.S, self.T, self.H, self.ERRP, self.GROW,
+                   self.ACT, self.BPI, self.KG, self.RI, self.FRESH, float(t_stop), self.bps,
+                   self.rec_t, self.adaptive, self.reject_on_err, self.dt, self.dt_min,
+                   self.dt_max, self.k_err, self.ts, self.aoff, self.M, self.status,
+                   self.stop_time, self.stop_agent, self.sat, self.stats, self.rec_s,
+                   self.rec_o, self.count, self.nacc, self.nrej)
+
+    def lanes_min_time(self) -> float:
+        """The earliest time of a lane still running (the horizon when none is)."""
+        t = self.T.reshape(-1)[:self.P]
+        a = self.ACT.reshape(-1)[:self.P] == 1
+        return float(t[a].min()) if a.any() else self.horizon
+
+    def per_path(self, name):
+        """A ``(nb, L)`` array as ``(P,)``."""
+        return getattr(self, name).reshape(-1)[:self.P].copy()
+
+    def state(self):
+        """Final (or stop) states, ``(ns, P)``."""
+        return self.S.transpose(1, 0, 2).reshape(self.S.shape[1], -1)[:, :self.P].copy()
+
+    def stats_per_path(self):
+        """``(P, 4, N)`` running statistics (``max|z|`` after ``T_s`` is -1 where none)."""
+        nb_, k, N, L = self.stats.shape
+        return self.stats.transpose(0, 3, 1, 2).reshape(nb_ * L, k, N)[:self.P].copy()
 
 
 def simulate_lanes(m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6, dt_min=1e-10,
@@ -270,42 +465,12 @@ def simulate_lanes(m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6, 
         ``zmax (N, P)``, ``status (P,)``, ``stop_time (P,)``, ``x (ns, P)`` final state,
         ``count (4,)``, ``accepted``, ``rejected`` (P,), ``wall`` (s).
     """
-    if method not in METHOD_IDS:
-        raise ValueError(f"method = {method!r}: choose one of {list(METHOD_IDS)}")
-    if not 0.0 < horizon <= T_TREE:
-        raise ValueError(f"horizon = {horizon}: must lie in (0, {T_TREE}]")
-    if not adaptive and not (dt and dt > 0):
-        raise ValueError(f"dt = {dt}: a fixed-step run needs dt > 0")
-    if adaptive and method == "euler-maruyama":
-        raise ValueError("method = 'euler-maruyama': has no error estimate; run it with fixed steps")
-    sid = METHOD_IDS[method]
-    P = keys.shape[0]
-    ns = int(m.boff[-1])
-    X = np.array(x0, dtype=float)
-    if X.ndim == 1:
-        X = np.repeat(X[:, None], P, axis=1)
-    bps = breakpoints(m, horizon)
-    k_err = 2.0 if m.noise_scale == 0.0 else 1.0
-    ts = float(getattr(m, "ts_settle", 0.0))
-    N = int(m.N)
-    zmax = -np.ones((N, P))
-    status = np.zeros(P, np.int64)
-    stop = np.full(P, np.nan)
-    count = np.zeros(4, np.int64)
-    nacc = np.zeros(P, np.int64)
-    nrej = np.zeros(P, np.int64)
     t0 = time.perf_counter()
-    for b0 in range(0, P, lanes):
-        b1 = min(P, b0 + lanes)
-        s = np.ascontiguousarray(X[:, b0:b1])
-        z = np.ascontiguousarray(zmax[:, b0:b1])
-        stb, spb = status[b0:b1].copy(), stop[b0:b1].copy()
-        na, nr = nacc[b0:b1].copy(), nrej[b0:b1].copy()
-        run_lanes(sid, m, np.ascontiguousarray(keys[b0:b1]), s, float(horizon), bps,
-                  bool(adaptive), bool(adaptive and m.noise_scale == 0.0), float(dt or 0.0), float(h0), float(dt_min),
-                  float(dt_max or horizon), k_err, ts, z, stb, spb, count, na, nr)
-        X[:, b0:b1] = s
-        zmax[:, b0:b1] = z
-        status[b0:b1], stop[b0:b1], nacc[b0:b1], nrej[b0:b1] = stb, spb, na, nr
-    return {"zmax": zmax, "status": status, "stop_time": stop, "x": X, "count": count,
-            "accepted": nacc, "rejected": nrej, "wall": time.perf_counter() - t0}
+    run = LaneRun(m, keys, x0, horizon, method, adaptive=adaptive, dt=dt, h0=h0, dt_min=dt_min,
+                  dt_max=dt_max, lanes=lanes)
+    run.advance(horizon)
+    st = run.stats_per_path()
+    return {"zmax": st[:, 0].T.copy(), "status": run.per_path("status"),
+            "stop_time": run.per_path("stop_time"), "x": run.state(),
+            "count": run.count.sum(axis=0), "accepted": run.per_path("nacc"),
+            "rejected": run.per_path("nrej"), "wall": time.perf_counter() - t0}

@@ -23,15 +23,15 @@ def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced b
 
 @overload(block_rhs, jit_options={"cache": True, "error_model": "numpy"})
 def _block_rhs(m, i, t, s, fb, gb, out, status):
-    from fuzzybct._kernel.testproblem import LinearModel
+    from ..testproblem import LinearModel
 
     if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
-        from fuzzybct._kernel.testproblem import rhs_block as lin_block
+        from ..testproblem import rhs_block as lin_block
 
         def impl(m, i, t, s, fb, gb, out, status):
             lin_block(m, i, t, s, fb, gb, out, status)
         return impl
-    from fuzzybct._kernel.rhs import rhs_block as loop_block
+    from ..rhs import rhs_block as loop_block
 
     def impl(m, i, t, s, fb, gb, out, status):
         loop_block(m, i, t, s, fb, gb, out, status)
@@ -45,15 +45,15 @@ def network_rhs(m, t, s, f, g, out, status):  # pragma: no cover - replaced by n
 
 @overload(network_rhs, jit_options={"cache": True, "error_model": "numpy"})
 def _network_rhs(m, t, s, f, g, out, status):
-    from fuzzybct._kernel.testproblem import LinearModel
+    from ..testproblem import LinearModel
 
     if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
-        from fuzzybct._kernel.testproblem import rhs_network as lin_net
+        from ..testproblem import rhs_network as lin_net
 
         def impl(m, t, s, f, g, out, status):
             lin_net(m, t, s, f, g, out, status)
         return impl
-    from fuzzybct._kernel.rhs import rhs_network as loop_net
+    from ..rhs import rhs_network as loop_net
 
     def impl(m, t, s, f, g, out, status):
         loop_net(m, t, s, f, g, out, status)
@@ -67,7 +67,7 @@ def sign_rows(m, i):  # pragma: no cover - replaced by numba
 
 @overload(sign_rows, jit_options={"cache": True})
 def _sign_rows(m, i):
-    from fuzzybct._kernel.testproblem import LinearModel
+    from ..testproblem import LinearModel
 
     if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
         def impl(m, i):
