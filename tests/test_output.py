@@ -76,7 +76,7 @@ def test_every_path_failing_warns_and_strict_exits_3(tmp_path):
     assert res.exit_code == 0
     text = " ".join(res.output.split())
     assert "warning: no path ran to the horizon" in text
-    assert "smaller --dt" in text and "--method implicit-em" in text
+    assert "smaller --dt" in text and "--method trapezoidal" in text
     assert "study convergence" in text
     res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "b.nc"), "--strict"])
     assert res.exit_code == 3

@@ -308,9 +308,9 @@ def test_the_base_scenario_file_is_found_next_to_the_sweep_file(tmp_path, monkey
 def test_grid_values_that_are_lists_or_strings_get_text_coordinates():
     sw = parse_sweep({"scenario": "vehicles",
                       "grid": {"controller.k": [5, [3, 3, 8, 8]],
-                               "simulation.method": ["euler-maruyama", "implicit-em"]}})
+                               "simulation.method": ["euler-maruyama", "trapezoidal"]}})
     assert sw.coords[0].tolist() == ["5", "[3, 3, 8, 8]"]
-    assert sw.coords[1].tolist() == ["euler-maruyama", "implicit-em"]
+    assert sw.coords[1].tolist() == ["euler-maruyama", "trapezoidal"]
     assert sw.points[2].scenario["controller"]["k"] == [3, 3, 8, 8]
     # the default sampling interval of a sweep is coarse (summaries use every step)
     assert sw.points[0].scenario["simulation"]["record_every"] == 0.01

@@ -51,6 +51,12 @@ VARIABLES: dict[str, tuple[str, str, str]] = {
                          "first step with |z_i1| >= sigma for some i; NaN: never"),
     "diverged_time": ("s", "time the path diverged",
                       "first step with a non-finite state or |state| > 1e12; NaN: never"),
+    "step_underflow_time": ("s", "time the step fell below dt_min",
+                            "implicit methods: the step a path needed fell below dt_min "
+                            "(status step_underflow); NaN: never"),
+    "accepted_steps": ("1", "accepted steps", "implicit methods: steps accepted on the path"),
+    "rejected_steps": ("1", "rejected steps", "implicit methods: steps rejected (error "
+                                              "estimate, funnel edge, unsolved Newton)"),
     "saturation_events": ("1", "clipped steps", "steps with |z / sigma| clipped "
                                                 "(on_funnel_exit = saturate)"),
     "status": ("1", "path status", "how the path ended: " + ", ".join(

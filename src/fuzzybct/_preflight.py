@@ -332,17 +332,7 @@ def check_scenario(sc) -> list[str]:
     _check_hbar(sc)
     _check_leader(sc)
     _check_dynamics(sc)
-    return _fault_warnings(sc) + _method_warnings(sc)
-
-
-def _method_warnings(sc) -> list[str]:
-    """A warning for a scheme that the convergence study found inaccurate."""
-    if sc.method != "implicit-em":
-        return []
-    return [f"warning: {sc.source}: simulation.method = implicit-em linearises the drift "
-            "once a step and is 52-224 % off in E max|z| after T_s at 6e-5 .. 2.4e-4 s on "
-            "vehicles (docs/results/stiff_convergence.md); prefer euler-maruyama at a step "
-            "the convergence study accepts"]
+    return _fault_warnings(sc)
 
 
 def _check_hbar(sc) -> None:

@@ -68,6 +68,14 @@ def _fmt_set(idx) -> str:
 
 @app.command()
 def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
+          method: Optional[str] = typer.Option(None, help="Integration scheme to check "
+                                                          "(as `run --method`)."),
+          rtol: Optional[float] = typer.Option(None, help="As `run --rtol`."),
+          atol: Optional[float] = typer.Option(None, help="As `run --atol`."),
+          dt_min: Optional[float] = typer.Option(None, help="As `run --dt-min` [s]."),
+          dt_max: Optional[float] = typer.Option(None, help="As `run --dt-max` [s]."),
+          fixed_step: bool = typer.Option(False, "--fixed-step",
+                                          help="As `run --fixed-step`."),
           diagnose: bool = typer.Option(True, "--diagnose/--no-diagnose",
                                         help="Stiffness and feasibility diagnosis "
                                              "(compiles the kernel)."),
@@ -84,7 +92,9 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
     from fuzzybct.config import initial_consensus_error, load_scenario
 
     try:
-        sc = load_scenario(scenario)
+        sc = load_scenario(scenario).replace(method=method, rtol=rtol, atol=atol,
+                                             dt_min=dt_min, dt_max=dt_max,
+                                             adaptive=False if fixed_step else None)
         notes = check_scenario(sc)  # the same checks as `run` (hbar, user functions)
         z0 = initial_consensus_error(sc)
         bound = sc.graph.bound(sc.performance.sigma_inf)
@@ -192,8 +202,21 @@ def run(
                                               "or classic (the comparison FTPF, "
                                               "docs/errata.md item 2)."),
     method: Optional[str] = typer.Option(None, help="Integration scheme: euler-maruyama "
-                                                    "(explicit) or implicit-em (drift-"
-                                                    "implicit) (default: the scenario's)."),
+                                                    "(explicit, fixed dt), trapezoidal or "
+                                                    "backward-euler (implicit, adaptive) "
+                                                    "(default: the scenario's)."),
+    rtol: Optional[float] = typer.Option(None, help="Implicit methods: relative tolerance "
+                                                    "of the adaptive steps [1]."),
+    atol: Optional[float] = typer.Option(None, help="Implicit methods: absolute tolerance "
+                                                    "of the adaptive steps."),
+    dt_min: Optional[float] = typer.Option(None, help="Implicit methods: smallest step [s] "
+                                                      "(below it a path stops: "
+                                                      "step_underflow)."),
+    dt_max: Optional[float] = typer.Option(None, help="Implicit methods: largest adaptive "
+                                                      "step [s]."),
+    fixed_step: bool = typer.Option(False, "--fixed-step",
+                                    help="Implicit methods: fixed steps of --dt instead of "
+                                         "adaptive ones."),
     record_every: Optional[float] = typer.Option(None, help="Sampling interval [s], a whole "
                                                             "multiple of dt."),
     on_funnel_exit: str = typer.Option("stop", help="stop (a path ends when |z_i1| >= "
@@ -239,7 +262,9 @@ def run(
         check_outputs(out, mat=mat, inputs=inputs, overwrite=overwrite)
         sc = load_scenario(scenario).replace(dt=dt, horizon=horizon, noise_scale=noise_scale,
                                              method=method, record_every=record_every,
-                                             ftpf=ftpf)
+                                             ftpf=ftpf, rtol=rtol, atol=atol, dt_min=dt_min,
+                                             dt_max=dt_max,
+                                             adaptive=False if fixed_step else None)
         if max_steps is not None and not max_steps > 0:
             raise ScenarioError("must be > 0 (agent-steps per path)", field="--max-steps",
                                 value=max_steps)
@@ -451,6 +476,12 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
     say(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g} s, method = "
         f"{ds.attrs['method']}, horizon {ds.attrs['horizon']:g} s, wall "
         f"{ds.attrs['wall_time_s']:.1f} s")
+    if "accepted_steps" in ds.attrs:
+        mode = (f"adaptive (rtol {ds.attrs['rtol']:g}, atol {ds.attrs['atol']:g})"
+                if ds.attrs.get("adaptive") else f"fixed dt {ds.attrs['dt']:g} s")
+        say(f"implicit steps, {mode}: {ds.attrs['accepted_steps']} accepted, "
+            f"{ds.attrs['rejected_steps']} rejected, {ds.attrs['rhs_evaluations']} rhs "
+            f"and {ds.attrs['jacobian_evaluations']} Jacobian evaluations")
     say(f"left the funnel: {st['n_exited']}/{st['n']}, diverged: {st['n_diverged']}/{st['n']}")
     for line in outcome_lines(ds, sc)[1:] if "status" in ds else []:
         say(line)  # the status counts and the non-finite user functions, named
@@ -472,7 +503,7 @@ def _all_stopped_hint(ds, st) -> str:
     what = (f"{st['n_exited']} left the funnel, {st['n_diverged']} diverged"
             if st["n_exited"] and st["n_diverged"] else
             "every path left the funnel" if st["n_exited"] else "every path diverged")
-    other = "implicit-em" if method != "implicit-em" else "euler-maruyama"
+    other = "trapezoidal" if method != "trapezoidal" else "euler-maruyama"
     return (f"warning: no path ran to the horizon ({what}). Likely causes: a time step too "
             f"large for this stiff loop (dt = {dt:g} s, method = {method}), gains or "
             "filter constants that make the loop unstable, or noise that pushes z out of "

@@ -254,6 +254,19 @@ class SimulationCfg(_Base):
                            range="a whole multiple of dt")
     method: str = _f("euler-maruyama", d="integration scheme: one of fuzzybct.METHODS",
                      units="choice")
+    adaptive: bool = _f(True, d="implicit methods: adaptive steps (PI controller on the "
+                                "embedded error estimate); false: fixed steps of dt",
+                        units="switch")
+    rtol: Num = _f(1e-3, d="implicit methods, adaptive: relative tolerance of the local "
+                           "error estimate", range="> 0")
+    atol: Num = _f(1e-6, d="implicit methods, adaptive: absolute tolerance of the local "
+                           "error estimate", range="> 0")
+    dt_min: Num = _f(1e-10, d="implicit methods: smallest step; a path whose step must fall "
+                              "below it stops (status step_underflow, or funnel_exit at a "
+                              "located crossing)", units=_S, range="> 0, < dt_max")
+    dt_max: Num | None = _f(None, d="implicit methods, adaptive: largest step (default: "
+                                    "no bound below the horizon)", units=_S,
+                            range="> dt_min")
 
 
 class ScenarioCfg(_Base):
@@ -518,6 +531,12 @@ class Scenario:
         Multiplies every diffusion term (1 = the scenario's noise).
     method : str
         Integration scheme (:data:`fuzzybct.METHODS`).
+    adaptive : bool
+        Implicit methods: adaptive steps (else fixed steps of ``dt``).
+    rtol, atol : float
+        Tolerances of the adaptive steps.
+    dt_min, dt_max : float
+        Step bounds of the implicit methods (``dt_max`` None: the horizon).
     raw : dict
         The scenario as a TOML-ready dict (with every override applied).
     source : str
@@ -542,6 +561,11 @@ class Scenario:
     method: str
     raw: dict
     source: str
+    adaptive: bool = True
+    rtol: float = 1e-3
+    atol: float = 1e-6
+    dt_min: float = 1e-10
+    dt_max: float | None = None
 
     @property
     def n_agents(self) -> int:
@@ -560,13 +584,16 @@ class Scenario:
         return tomli_w.dumps(self.raw)
 
     def replace(self, *, dt=None, horizon=None, noise_scale=None, record_every=None,
-                method=None, ftpf: str | None = None) -> "Scenario":
+                method=None, ftpf: str | None = None, rtol=None, atol=None, dt_min=None,
+                dt_max=None, adaptive=None) -> "Scenario":
         """Return a copy with simulation settings or the funnel changed.
 
         Parameters
         ----------
         dt, horizon, noise_scale, record_every : float, optional
         method : str, optional
+        rtol, atol, dt_min, dt_max : float, optional
+        adaptive : bool, optional
         ftpf : {"improved", "classic"}, optional
             ``"classic"`` makes the comparison FTPF (R2) the controller's funnel.
 
@@ -579,7 +606,9 @@ class Scenario:
         raw = copy.deepcopy(self.raw)
         sim = raw.setdefault("simulation", {})
         for key, val in (("dt", dt), ("horizon", horizon), ("noise_scale", noise_scale),
-                         ("record_every", record_every), ("method", method)):
+                         ("record_every", record_every), ("method", method),
+                         ("rtol", rtol), ("atol", atol), ("dt_min", dt_min),
+                         ("dt_max", dt_max), ("adaptive", adaptive)):
             if val is not None:
                 sim[key] = val
         if ftpf is not None:
@@ -783,6 +812,18 @@ def _parse(data: dict, source: str) -> Scenario:
         method_id(sim.method)
     except ScenarioError as err:
         raise ScenarioError(err.rule, field="simulation.method", value=sim.method) from None
+    for key in ("rtol", "atol", "dt_min"):
+        val = getattr(sim, key)
+        if not (math.isfinite(val) and val > 0):
+            raise ScenarioError("must be a finite number > 0", field=f"simulation.{key}",
+                                value=val)
+    if sim.dt_max is not None:
+        if not (math.isfinite(sim.dt_max) and sim.dt_max > 0):
+            raise ScenarioError("must be a finite number > 0", field="simulation.dt_max",
+                                value=sim.dt_max)
+        if sim.dt_min >= sim.dt_max:
+            raise ScenarioError(f"must exceed simulation.dt_min = {sim.dt_min:g}",
+                                field="simulation.dt_max", value=sim.dt_max)
 
     # faults -----------------------------------------------------------------
     n_act = [a.n_actuators for a in agents]
@@ -830,7 +871,9 @@ def _parse(data: dict, source: str) -> Scenario:
         controller=tuple(controller), drift_basis=drift_basis,
         diffusion_basis=diffusion_basis, faults=faults, horizon=horizon, dt=dt,
         noise_scale=float(sim.noise_scale), record_every=float(sim.record_every),
-        method=sim.method, raw=copy.deepcopy(data), source=source)
+        method=sim.method, raw=copy.deepcopy(data), source=source,
+        adaptive=bool(sim.adaptive), rtol=float(sim.rtol), atol=float(sim.atol),
+        dt_min=float(sim.dt_min), dt_max=None if sim.dt_max is None else float(sim.dt_max))
     _check_initial_funnel(scenario)
     return scenario
 

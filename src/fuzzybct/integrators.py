@@ -9,8 +9,9 @@ weak order, calculus, implicit, embedded error estimate) and dispatched by id in
 :mod:`fuzzybct._kernel`.  Every registered scheme runs through the order tests of
 ``tests/test_schemes.py`` (strong on GBM, strong and weak on OU, stability on a stiff
 linear SDE) by the same time loop as the closed loop.  ``"euler-maruyama"`` runs on
-the lane kernel; ``"implicit-em"`` still runs on the previous per-path kernel of
-:mod:`fuzzybct.simulation` until the implicit schemes of the lane kernel replace it.
+the fixed-step lane loop (:mod:`fuzzybct._kernel.loop`); ``"backward-euler"`` and
+``"trapezoidal"`` run on the adaptive/fixed-step lane loop
+(:mod:`fuzzybct._kernel.loop_adaptive`) on each path's virtual Brownian tree.
 
 Schemes
 -------
@@ -21,36 +22,44 @@ Schemes
     ``dt`` below about ``2 / |lambda_max|`` of the closed loop's Jacobian,
     which here means ``dt`` of 1e-5 .. 3e-5 on the paper's scenarios.
 
-``"implicit-em"``
-    Linearly drift-implicit Euler-Maruyama on each follower's block
-    (a Rosenbrock-Euler step, block Jacobi over the network)::
+``"trapezoidal"``, ``"backward-euler"``
+    Drift-implicit theta steps solved to convergence (Newton per follower block, block
+    Gauss-Seidel over the network; :mod:`fuzzybct._kernel.schemes.theta`), diffusion
+    explicit (Ito): ``X_1 = X_0 + h [(1 - theta) f(X_0) + theta f(X_1)] + g(X_0) dW``
+    with ``theta = 1/2`` (trapezoidal) or 1 (backward Euler).  Strong order 0.5, weak
+    order 1 for multiplicative noise; without noise order 2 (trapezoidal) and 1.
+    Adaptive steps (``rtol``, ``atol``, ``dt_min``, ``dt_max``: a PI controller on the
+    embedded error estimate) or fixed steps of ``dt`` (``adaptive = false``); steps end
+    exactly on fault onsets, ``T_s`` and the record times.  Validated against fine EM on
+    the same Brownian paths in ``docs/results/stiff_convergence.md``.
 
-        X_{k+1} = X_k + (I - dt J_i)^{-1} f(X_k, t_k) dt + g(X_k, t_k) dW_k
-
-    where ``J_i`` is the Jacobian of follower ``i``'s block drift (plant,
-    filters, compensators, adaptive laws: ``3 n_i + 2`` states) with respect to
-    its own block, from forward directional differences (step
-    ``1.5e-8 max(1, |x|)``), the neighbours' states frozen at ``t_k``; with
-    ``jacobian_every = m`` the Jacobian (and the LU factors of ``I - dt J_i``)
-    is recomputed every ``m`` steps only (a W-method, still first order).  The
-    drift is treated linearly implicitly, the diffusion explicitly.  Converges
-    to the Ito solution with strong order 0.5 (1 for additive noise) and weak
-    order 1, like explicit EM, but is stable for stiff linear(ised) drift at
-    any ``dt``.  Cost per step: ``3 n_i + 3`` block evaluations and one small
-    dense solve per follower.  Stability is not accuracy: an implicit scheme
-    can damp a real instability of the loop (DESIGN.md section 3), so every
-    large-step result must be checked by ``fuzzybct study convergence``
-    against a fine explicit reference.
+``"implicit-em"`` (retired)
+    The linearly drift-implicit Euler step (one Jacobian, no Newton iteration) was
+    52-224 % off fine EM in ``max |z|`` after ``T_s`` at the steps where it was meant
+    to help (``docs/results/stiff_convergence.md``): it splits the near-cancelling
+    filter/compensator pair.  A scenario or flag that names it is refused with
+    ``trapezoidal`` as the replacement.
 """
 
 from __future__ import annotations
 
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["METHODS", "method_id"]
+__all__ = ["METHODS", "IMPLICIT_METHODS", "method_id"]
 
-METHODS: tuple[str, ...] = ("euler-maruyama", "implicit-em")
-"""Names of the available schemes, in kernel order."""
+METHODS: tuple[str, ...] = ("euler-maruyama", "backward-euler", "trapezoidal")
+"""Names of the available schemes, in kernel order (the ids of
+:mod:`fuzzybct._kernel.registry` and :data:`fuzzybct._kernel.loop_adaptive.METHOD_IDS`)."""
+
+IMPLICIT_METHODS: tuple[str, ...] = ("backward-euler", "trapezoidal")
+"""The schemes run by the adaptive/fixed-step implicit loop."""
+
+RETIRED: dict[str, str] = {
+    "implicit-em": ("was retired: the linearly implicit step was 52-224 % off fine EM in "
+                    "max |z| after T_s (docs/results/stiff_convergence.md); use "
+                    "'trapezoidal' (solved to convergence, adaptive steps)"),
+}
+"""Retired scheme names and why (the one-line refusal)."""
 
 
 def method_id(name: str) -> int:
@@ -70,9 +79,11 @@ def method_id(name: str) -> int:
     ScenarioError
         For an unknown name.
     """
+    if name in RETIRED:
+        raise ScenarioError(RETIRED[name], field="method", value=name)
     try:
         return METHODS.index(name)
-    except ValueError:
+    except (ValueError, TypeError):
         raise ScenarioError(f"unknown integration method; choose one of {list(METHODS)}",
                             field="method", value=name) from None
 

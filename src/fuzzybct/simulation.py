@@ -17,8 +17,6 @@ of steps.
 
 from __future__ import annotations
 
-import math
-import threading
 import time as _time
 from dataclasses import dataclass
 
@@ -30,11 +28,9 @@ from fuzzybct import __version__, _preflight
 from fuzzybct._metadata import annotate
 from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario, record_times
-from fuzzybct.controller import block_layout, _make_agent_rhs, young_weights
+from fuzzybct.controller import block_layout, young_weights
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import (METHODS, brownian_increments, em_update,
-                                  lu_factor_in_place, lu_solve_in_place, method_id)
-from fuzzybct.performance import ftpf_eval
+from fuzzybct.integrators import brownian_increments, method_id
 
 __all__ = ["simulate", "closed_loop_rhs", "initial_state", "on_manifold", "DIVERGENCE_LIMIT"]
 
@@ -184,293 +180,6 @@ def _pack_fuzzy(sc: Scenario, dmax: int) -> tuple:
             np.round(h2).astype(np.int64), k1, k2, hmax)
 
 
-# ---------------------------------------------------------------------------
-# Kernel factory
-# ---------------------------------------------------------------------------
-
-_KERNELS: dict = {}
-_KERNEL_LOCK = threading.Lock()
-
-
-@numba.njit(cache=True)
-def _no_leader_fn(t):
-    return 0.0, 0.0
-
-
-def _make_dispatch(dynamics: tuple):
-    """Generate ``dispatch(model_id, x, p, f, g)`` calling one of `dynamics`."""
-    names = {f"_d{k}": fn for k, fn in enumerate(dynamics)}
-    lines = ["def dispatch(mid, x, p, f, g):"]
-    for k in range(len(dynamics)):
-        kw = "if" if k == 0 else "elif"
-        lines.append(f"    {kw} mid == {k}:\n        _d{k}(x, p, f, g)")
-    ns = dict(names)
-    exec("\n".join(lines), ns)  # noqa: S102 - generated from our own template
-    return numba.njit(ns["dispatch"])
-
-
-def _get_kernel(dynamics: tuple, leader_fn):
-    """Return the compiled kernel functions for a set of dynamics (cached per process)."""
-    key = (tuple(id(d) for d in dynamics), id(leader_fn))
-    with _KERNEL_LOCK:
-        if key not in _KERNELS:
-            _KERNELS[key] = _build_kernel(dynamics, leader_fn or _no_leader_fn)
-        return _KERNELS[key]
-
-
-def _build_kernel(dynamics, leader_fn):
-    dispatch = _make_dispatch(dynamics)
-    agent_rhs = _make_agent_rhs(dispatch)
-
-    @numba.njit(cache=False, error_model="numpy")
-    def leader_eval(kind, lp, t):
-        if kind == 0:
-            arg = lp[1] * t + lp[2]
-            return lp[0] * math.sin(arg) + lp[3], lp[0] * lp[1] * math.cos(arg)
-        if kind == 1:
-            return lp[0], 0.0
-        return leader_fn(t)
-
-    @numba.njit(cache=False, error_model="numpy")
-    def network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z, es,
-                    fbuf, gbuf):
-        """Drift and diffusion of the whole network at (s, t); returns the status."""
-        orders = C[0]
-        boff = C[1]
-        aoff = C[2]
-        noff = C[3]
-        sigma, dsigma = ftpf_eval(pk, pp, t)
-        y_r, ydot_r = leader_eval(lk, lp, t)
-        status = 0
-        for i in range(orders.shape[0]):
-            st, zi, ei = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
-                                   drift[boff[i]:boff[i + 1]],
-                                   diff[boff[i]:boff[i] + orders[i], :noff[i + 1] - noff[i]],
-                                   u[aoff[i]:aoff[i + 1]], omega[aoff[i]:aoff[i + 1]],
-                                   fbuf, gbuf)
-            z[i] = zi
-            es[i] = ei
-            if st == 1:
-                return 1
-            if st == 2:
-                status = 2
-        return status
-
-    @numba.njit(cache=False, error_model="numpy")
-    def init_filters(s, C, rho, nu, pk, pp, lk, lp, drift, diff, u, omega, z, es, fbuf, gbuf):
-        """R10: alphastar_j(0) = alpha_j(0), evaluated step by step (alpha_j needs
-        alphastar'_{j-1}, which is 0 once alphastar_{j-1}(0) = alpha_{j-1}(0))."""
-        orders = C[0]
-        boff = C[1]
-        nmax = 0
-        for i in range(orders.shape[0]):
-            nmax = max(nmax, orders[i])
-        for j in range(nmax - 1):
-            network_rhs(s, 0.0, C, rho, nu, pk, pp, lk, lp, 1.0, drift, diff, u, omega, z, es,
-                        fbuf, gbuf)
-            tau_all = C[14]
-            soff = C[15]
-            for i in range(orders.shape[0]):
-                n = orders[i]
-                if j < n - 1:
-                    o = boff[i] + n + j
-                    # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift
-                    s[o] = s[o] + tau_all[soff[i] + j] * drift[boff[i] + n + j]
-
-    @numba.njit(cache=False, error_model="numpy")
-    def implicit_increment(s, t, drift, dt, C, rho, nu, pk, pp, lk, lp, mu_clip, jac, dpert,
-                           diffp, up, omp, fbuf, gbuf, incr, wstore, pstore, okstore, refresh):
-        """Linearly drift-implicit increment (I - dt J_i)^{-1} f_i dt per follower block.
-
-        ``W_i = I - dt J_i`` is recomputed and LU-factorised when `refresh` is
-        true; its factors are kept in ``wstore[i]``, ``pstore[i]`` and reused
-        otherwise (a W-method with a frozen Jacobian).  A singular ``W_i`` gives
-        the explicit increment."""
-        orders = C[0]
-        boff = C[1]
-        aoff = C[2]
-        noff = C[3]
-        sigma, dsigma = ftpf_eval(pk, pp, t)
-        y_r, ydot_r = leader_eval(lk, lp, t)
-        for i in range(orders.shape[0]):
-            o = boff[i]
-            L = boff[i + 1] - o
-            n = orders[i]
-            if not refresh:
-                for r in range(L):
-                    incr[o + r] = drift[o + r] * dt
-                if okstore[i]:
-                    lu_solve_in_place(wstore[i, :L, :L], pstore[i, :L], incr[o:o + L])
-                continue
-            for c in range(L):
-                old = s[o + c]
-                h = 1.4901161193847656e-08 * max(1.0, abs(old))
-                s[o + c] = old + h
-                st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu, mu_clip,
-                                     dpert[:L], diffp[o:o + n, :noff[i + 1] - noff[i]],
-                                     up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
-                                     fbuf, gbuf)
-                if st == 1:  # the forward point left the funnel: difference backwards
-                    h = -h
-                    s[o + c] = old + h
-                    st, _, _ = agent_rhs(i, s, sigma, dsigma, y_r, ydot_r, C, rho, nu,
-                                         mu_clip, dpert[:L],
-                                         diffp[o:o + n, :noff[i + 1] - noff[i]],
-                                         up[aoff[i]:aoff[i + 1]], omp[aoff[i]:aoff[i + 1]],
-                                         fbuf, gbuf)
-                s[o + c] = old
-                for r in range(L):
-                    jac[r, c] = 0.0 if st == 1 else (dpert[r] - drift[o + r]) / h
-            for r in range(L):
-                for c in range(L):
-                    wstore[i, r, c] = (1.0 if r == c else 0.0) - dt * jac[r, c]
-                incr[o + r] = drift[o + r] * dt
-            okstore[i] = lu_factor_in_place(wstore[i, :L, :L], pstore[i, :L])
-            if okstore[i]:
-                lu_solve_in_place(wstore[i, :L, :L], pstore[i, :L], incr[o:o + L])
-
-    @numba.njit(cache=False, parallel=True, error_model="numpy", nogil=True)
-    def run_chunk(S, alive, exit_t, div_t, sat_count, k0, nsteps, dt, dW, rec_stride,
-                  rec_s, rec_z, rec_es, rec_u, rec_om, stats, C, bp, rho_all, nu_all, pk, pp,
-                  lk, lp, noise_scale, mu_clip, method, ts_settle, rows, W, Wp, Wok,
-                  jac_every):
-        P = S.shape[0]
-        ns = S.shape[1]
-        N = C[0].shape[0]
-        M = rho_all.shape[1]
-        R = dW.shape[2]
-        boff = C[1]
-        aoff = C[2]
-        noff = C[3]
-        orders = C[0]
-        for p in numba.prange(P):
-            if not alive[p]:
-                continue
-            s = S[p]
-            drift = np.zeros(ns)
-            rmax = 1  # diffusion rows hold each agent's own noise columns only
-            for i in range(N):
-                rmax = max(rmax, noff[i + 1] - noff[i])
-            diff = np.zeros((ns, rmax))
-            u = np.zeros(max(M, 1))
-            omega = np.zeros(max(M, 1))
-            z = np.zeros(N)
-            es = np.zeros(N)
-            fbuf = np.zeros(ns)
-            gbuf = np.zeros((ns, rmax))
-            lmax = 0
-            for i in range(N):
-                lmax = max(lmax, boff[i + 1] - boff[i])
-            jac = np.zeros((lmax, lmax))
-            dpert = np.zeros(lmax)
-            diffp = np.zeros((ns, rmax))
-            up = np.zeros(max(M, 1))
-            omp = np.zeros(max(M, 1))
-            incr = np.zeros(ns)
-            seg = 0
-            t = k0 * dt
-            while bp[seg + 1] <= t:
-                seg += 1
-            for kk in range(nsteps):
-                k = k0 + kk
-                t = k * dt
-                while bp[seg + 1] <= t:
-                    seg += 1
-                st = network_rhs(s, t, C, rho_all[seg], nu_all[seg], pk, pp, lk, lp, mu_clip,
-                                 drift, diff, u, omega, z, es, fbuf, gbuf)
-                if kk % rec_stride == 0:
-                    r_i = kk // rec_stride
-                    for a in range(ns):
-                        rec_s[p, r_i, a] = s[a]
-                    for a in range(N):
-                        rec_z[p, r_i, a] = z[a]
-                        rec_es[p, r_i, a] = es[a]
-                    for a in range(M):
-                        rec_u[p, r_i, a] = u[a]
-                        rec_om[p, r_i, a] = omega[a]
-                if st == 1:
-                    alive[p] = False
-                    exit_t[p] = t
-                    break
-                if st == 2:
-                    sat_count[p] += 1
-                # running statistics (per agent): max|z| after T_s, max|u|, IAE on [0, T_s]
-                for i in range(N):
-                    az = abs(z[i])
-                    if t >= ts_settle:
-                        if az > stats[p, 0, i]:
-                            stats[p, 0, i] = az
-                    else:
-                        stats[p, 2, i] += az * dt
-                    for h in range(aoff[i], aoff[i + 1]):
-                        if abs(u[h]) > stats[p, 1, i]:
-                            stats[p, 1, i] = abs(u[h])
-                    for j in range(orders[i]):
-                        ax = abs(s[boff[i] + j])
-                        if ax > stats[p, 3, i]:
-                            stats[p, 3, i] = ax
-                # one step of the chosen scheme (noise only on the plant rows)
-                if method == 0:
-                    for a in range(ns):
-                        drift[a] *= dt
-                else:
-                    implicit_increment(s, t, drift, dt, C, rho_all[seg], nu_all[seg], pk, pp,
-                                       lk, lp, mu_clip, jac, dpert, diffp, up, omp, fbuf, gbuf,
-                                       incr, W[p], Wp[p], Wok[p], k % jac_every == 0)
-                    for a in range(ns):
-                        drift[a] = incr[a]
-                em_update(s, drift, diff, dW[p, kk], noise_scale, rows, noff)
-                bad = False
-                for a in range(ns):
-                    v = s[a]
-                    if not (abs(v) < DIVERGENCE_LIMIT):
-                        bad = True
-                if bad:
-                    alive[p] = False
-                    div_t[p] = t + dt
-                    break
-
-    @numba.njit(cache=False, error_model="numpy")
-    def rhs_once(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip):
-        ns = s.shape[0]
-        N = C[0].shape[0]
-        R = C[3][-1]
-        M = rho.shape[0]
-        drift = np.zeros(ns)
-        rmax = 1
-        for i in range(N):
-            rmax = max(rmax, C[3][i + 1] - C[3][i])
-        diff = np.zeros((ns, rmax))
-        u = np.zeros(max(M, 1))
-        omega = np.zeros(max(M, 1))
-        z = np.zeros(N)
-        es = np.zeros(N)
-        fbuf = np.zeros(ns)
-        gbuf = np.zeros((ns, rmax))
-        st = network_rhs(s, t, C, rho, nu, pk, pp, lk, lp, mu_clip, drift, diff, u, omega, z,
-                         es, fbuf, gbuf)
-        return st, drift, diff, u[:M], omega[:M], z, es
-
-    @numba.njit(cache=False, error_model="numpy")
-    def init_state(s, C, rho, nu, pk, pp, lk, lp):
-        ns = s.shape[0]
-        N = C[0].shape[0]
-        R = C[3][-1]
-        M = rho.shape[0]
-        rmax = 1
-        for i in range(N):
-            rmax = max(rmax, C[3][i + 1] - C[3][i])
-        init_filters(s, C, rho, nu, pk, pp, lk, lp, np.zeros(ns), np.zeros((ns, rmax)),
-                     np.zeros(max(M, 1)), np.zeros(max(M, 1)), np.zeros(N), np.zeros(N),
-                     np.zeros(ns), np.zeros((ns, rmax)))
-
-    return {"run_chunk": run_chunk, "rhs_once": rhs_once, "init_state": init_state}
-
-
-def _fault_segment(pk: _Packed, t: float) -> int:
-    return int(np.searchsorted(pk.breakpoints, t, side="right") - 1)
-
-
 def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0):
     """Evaluate the closed loop's drift and diffusion at one state (for tests).
 
@@ -545,7 +254,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              on_funnel_exit: str = "stop", saturation_margin: float = 1e-6,
              brownian_substeps: int = 1, threads: int | None = None,
              progress: bool | None = None, ftpf: str | None = None,
-             chunk_steps: int | None = None, jacobian_every: int = 1,
+             chunk_steps: int | None = None, rtol: float | None = None,
+             atol: float | None = None, dt_min: float | None = None,
+             dt_max: float | None = None, adaptive: bool | None = None,
              max_steps: float | None = None, first_path: int = 0,
              noise: str = "pcg64") -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
@@ -590,11 +301,17 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         about two seconds.
     ftpf : {"improved", "classic"}, optional
         Swap the funnel for the comparison FTPF (R2).
-    jacobian_every : int
-        For ``method="implicit-em"``: recompute each follower's block Jacobian
-        every this many steps (at steps ``k`` with ``k % jacobian_every == 0``)
-        and reuse it in between (a W-method; still first order).  1 (default)
-        recomputes it at every step.
+    rtol, atol, dt_min, dt_max, adaptive : optional
+        The implicit methods (``"trapezoidal"``, ``"backward-euler"``): override the
+        scenario's ``[simulation]`` tolerances of the local error estimate, step bounds
+        and whether steps are adaptive (else fixed steps of ``dt``).  Their steps end
+        exactly on the record times, fault onsets and ``T_s``; every path reads its own
+        virtual Brownian tree (keys of ``SeedSequence(seed, spawn_key=(first_path + p,))``),
+        so results do not depend on chunking, threads or ``first_path`` splits.  The
+        dataset adds ``step_underflow_time``, ``accepted_steps``, ``rejected_steps`` per
+        path and the attributes ``adaptive``, ``rtol``, ``atol``, ``dt_min``,
+        ``dt_max``, ``accepted_steps``, ``rejected_steps``, ``rhs_evaluations``,
+        ``jacobian_evaluations``, ``newton_iterations`` (totals).
     chunk_steps : int, optional
         Steps per kernel call (rounded to a multiple of the record stride);
         default: about 32 MB of Brownian increments.  Results do not depend on it.
@@ -624,9 +341,11 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         functions on the record grid or at x0).
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    if any(v is not None for v in (dt, horizon, noise_scale, method, record_every, ftpf)):
+    if any(v is not None for v in (dt, horizon, noise_scale, method, record_every, ftpf,
+                                   rtol, atol, dt_min, dt_max, adaptive)):
         sc = sc.replace(dt=dt, horizon=horizon, noise_scale=noise_scale, method=method,
-                        record_every=record_every, ftpf=ftpf)
+                        record_every=record_every, ftpf=ftpf, rtol=rtol, atol=atol,
+                        dt_min=dt_min, dt_max=dt_max, adaptive=adaptive)
     if int(paths) != paths or paths < 1:
         raise ScenarioError("must be an integer >= 1", field="paths", value=paths)
     if on_funnel_exit not in ("stop", "saturate"):
@@ -639,10 +358,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         raise ScenarioError("must be an integer >= 1", field="brownian_substeps",
                             value=brownian_substeps)
     mid = method_id(sc.method)
-    if int(jacobian_every) != jacobian_every or jacobian_every < 1:
-        raise ScenarioError("must be an integer >= 1", field="jacobian_every",
-                            value=jacobian_every)
-    jac_every = int(jacobian_every)
+    if mid != 0 and brownian_substeps != 1:
+        raise ScenarioError(f"the implicit method {sc.method!r} reads each path's Brownian "
+                            "tree; brownian_substeps must be 1", field="brownian_substeps",
+                            value=brownian_substeps)
     _preflight.preflight(sc, paths=paths, seed=seed, max_steps=max_steps,
                          brownian_substeps=brownian_substeps, warn=True)
     paths = int(paths)
@@ -652,96 +371,17 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
     if noise not in ("pcg64", "tree"):
         raise ScenarioError("must be 'pcg64' or 'tree'", field="noise", value=noise)
-    if noise == "tree" and (mid != 0 or brownian_substeps != 1):
-        raise ScenarioError("the Brownian tree needs an explicit method and "
-                            "brownian_substeps = 1", field="noise", value=noise)
+    if noise == "tree" and brownian_substeps != 1:
+        raise ScenarioError("the Brownian tree needs brownian_substeps = 1", field="noise",
+                            value=noise)
     if mid == 0:
         return _simulate_lanes(sc, paths=paths, seed=seed, first_path=first_path, noise=noise,
                                mu_clip=mu_clip, on_funnel_exit=on_funnel_exit,
                                brownian_substeps=int(brownian_substeps), threads=threads,
                                progress=progress, chunk_steps=chunk_steps)
-    pk = _pack(sc)
-    kern = _get_kernel(pk.dynamics, pk.leader_fn)
-    dt = sc.dt
-    n_steps = int(round(sc.horizon / dt))
-    rec_stride = max(1, int(round(sc.record_every / dt)))
-    n_rec = n_steps // rec_stride + 1
-    N, M, ns, R = sc.n_agents, pk.n_act, pk.n_state, pk.n_noise
-    # output buffers (NaN = not reached)
-    out_s = np.full((paths, n_rec, ns), np.nan)
-    out_z = np.full((paths, n_rec, N), np.nan)
-    out_es = np.full((paths, n_rec, N), np.nan)
-    out_u = np.full((paths, n_rec, M), np.nan)
-    out_om = np.full((paths, n_rec, M), np.nan)
-    stats = np.zeros((paths, 4, N))
-    stats[:, 0] = -1.0  # "no step after T_s yet": becomes NaN in the dataset
-    s_init = _initial_state(pk, sc)
-    S = np.tile(s_init, (paths, 1))
-    alive = np.ones(paths, dtype=np.bool_)
-    exit_t = np.full(paths, np.nan)
-    div_t = np.full(paths, np.nan)
-    sat = np.zeros(paths, dtype=np.int64)
-    lmax = int((3 * pk.orders + 2).max())
-    shape = (paths, N, lmax) if mid == 1 else (paths, 1, 1)
-    W = np.zeros(shape + (shape[-1],))      # LU factors of I - dt J per follower (implicit)
-    Wp = np.zeros(shape, dtype=np.int64)
-    Wok = np.zeros(shape[:2], dtype=np.bool_)
-    gens = _generators(seed, first_path, paths)
-    # chunk: a multiple of the record stride, about 32 MB of increments
-    per_step = paths * max(R, 1) * 8 * brownian_substeps
-    chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
-    # keep one chunk to about 2e6 agent-steps (~1 s) so Ctrl-C and progress respond
-    chunk = min(chunk, max(rec_stride, 2_000_000 // (paths * N) // rec_stride * rec_stride))
-    if chunk_steps is not None:
-        chunk = max(rec_stride, int(chunk_steps) // rec_stride * rec_stride)
-    chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))
-    ts_settle = sc.performance.settling_time
-    ts_settle = float(ts_settle) if ts_settle is not None else 0.0
-    n_threads_before = numba.get_num_threads()
-    if threads is not None:
-        numba.set_num_threads(int(threads))
-    partial = False
-    _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid)
-    t_start = _time.perf_counter()
-    bar = _Progress(n_steps, enabled=progress)
-    try:
-        k0 = 0
-        while k0 <= n_steps and alive.any():
-            nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
-            dW = brownian_increments(gens, nsteps, max(R, 1), dt, brownian_substeps)
-            nrec_chunk = (nsteps - 1) // rec_stride + 1
-            rs = np.full((paths, nrec_chunk, ns), np.nan)
-            rz = np.full((paths, nrec_chunk, N), np.nan)
-            re = np.full((paths, nrec_chunk, N), np.nan)
-            ru = np.full((paths, nrec_chunk, max(M, 1)), np.nan)
-            ro = np.full((paths, nrec_chunk, max(M, 1)), np.nan)
-            kern["run_chunk"](S, alive, exit_t, div_t, sat, k0, nsteps, dt, dW, rec_stride, rs, rz, re, ru, ro,
-                              stats, pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
-                              pk.perf_params, pk.leader_kind, pk.leader_params,
-                              float(sc.noise_scale), mu_clip, mid, ts_settle, pk.rows, W,
-                              Wp, Wok, jac_every)
-            r0 = k0 // rec_stride
-            out_s[:, r0:r0 + nrec_chunk] = rs
-            out_z[:, r0:r0 + nrec_chunk] = rz
-            out_es[:, r0:r0 + nrec_chunk] = re
-            out_u[:, r0:r0 + nrec_chunk] = ru[:, :, :M]
-            out_om[:, r0:r0 + nrec_chunk] = ro[:, :, :M]
-            k0 += nsteps
-            bar.update(min(k0, n_steps))
-    except KeyboardInterrupt:
-        partial = True
-    finally:
-        bar.close()
-        if threads is not None:
-            numba.set_num_threads(n_threads_before)
-    wall = _time.perf_counter() - t_start
-    times = record_times(n_rec, rec_stride, dt)  # k * stride * dt from integers
-    ds = _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t,
-                     div_t, sat, seed=seed, paths=paths, mid=mid, partial=partial, wall=wall,
-                     on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
-                     brownian_substeps=brownian_substeps, jacobian_every=jac_every)
-    ds.attrs["first_path"] = int(first_path)
-    return ds
+    return _simulate_implicit(sc, paths=paths, seed=seed, first_path=first_path,
+                              mu_clip=mu_clip, on_funnel_exit=on_funnel_exit, threads=threads,
+                              progress=progress)
 
 
 def _generators(seed, first_path, paths):
@@ -856,22 +496,126 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     stats_p = stats.transpose(0, 3, 1, 2).reshape(Pp, 4, N)[:paths]
     ds = _to_dataset(sc, pk, times, out_s, out_o[..., :N], out_o[..., N:2 * N],
                      out_o[..., 2 * N:2 * N + M], out_o[..., 2 * N + M:], stats_p, exit_t,
-                     div_t, sat.reshape(-1)[:paths].copy(), seed=seed, paths=paths, mid=0,
-                     partial=partial, wall=wall, on_funnel_exit=on_funnel_exit,
-                     mu_clip=mu_clip, brownian_substeps=brownian_substeps)
-    from fuzzybct._kernel.status import NAMES
-    ds["status"] = (("path",), st.copy(), {
-        "long_name": "path status (kernel contract section 2)",
-        "flag_values": np.arange(len(NAMES)), "flag_meanings": " ".join(NAMES)})
-    ds["stop_time"] = (("path",), tstop.copy(), {"long_name": "time the path stopped (NaN: never)",
-                                                "units": "s"})
-    ds["stop_agent"] = (("path",), stop_agent.reshape(-1)[:paths].copy() + 1, {
-        "long_name": "agent (1-based) concerned by the stop, 0: none"})
+                     div_t, sat.reshape(-1)[:paths].copy(), seed=seed, paths=paths,
+                     method=scheme.name, partial=partial, wall=wall,
+                     on_funnel_exit=on_funnel_exit, mu_clip=mu_clip,
+                     brownian_substeps=brownian_substeps)
+    _add_status(ds, st, tstop, stop_agent.reshape(-1)[:paths])
     ds.attrs["method"] = scheme.name
     ds.attrs["first_path"] = int(first_path)
     ds.attrs["noise"] = "tree" if tree else ("external" if increments is not None else "pcg64")
     ds.attrs["rhs_evaluations"] = int(count[:, 0].sum())
     return annotate(ds)  # again: the status variables and their notes
+
+
+def _add_status(ds, st, tstop, stop_agent):
+    """The per-path status variables of the lane kernels (contract section 2)."""
+    from fuzzybct._kernel.status import NAMES
+    ds["status"] = (("path",), np.asarray(st).copy(), {
+        "long_name": "path status (kernel contract section 2)",
+        "flag_values": np.arange(len(NAMES)), "flag_meanings": " ".join(NAMES)})
+    ds["stop_time"] = (("path",), np.asarray(tstop).copy(),
+                       {"long_name": "time the path stopped (NaN: never)", "units": "s"})
+    ds["stop_agent"] = (("path",), np.asarray(stop_agent).copy() + 1, {
+        "long_name": "agent (1-based) concerned by the stop, 0: none"})
+
+
+def _adaptive_module(mod):
+    """The implicit loop (:mod:`fuzzybct._kernel.loop_adaptive`) of the kernel package of
+    `mod` (the built-in package or a generated one that calls the user's functions)."""
+    import importlib
+
+    return importlib.import_module(mod.__name__.rsplit(".", 1)[0] + ".loop_adaptive")
+
+
+H0 = 1e-6
+"""First trial step of an adaptive implicit run (s), clipped to ``[dt_min, dt_max]``."""
+
+
+def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, threads,
+                       progress, lanes=None, chunk_records=None):
+    """The driver of the implicit schemes (:mod:`fuzzybct._kernel.loop_adaptive`).
+
+    Each path reads its own virtual Brownian tree; steps are adaptive (``sc.adaptive``)
+    or fixed (``sc.dt``) and end exactly on the record times ``k record_every``, which
+    are also where the run is split into kernel calls (for the progress bar and
+    Ctrl-C): the steps, hence the results, do not depend on the split.
+    """
+    from types import SimpleNamespace
+
+    from fuzzybct._kernel.compile import compile_notice
+    from fuzzybct._kernel.rng import path_keys
+    from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT, STEP_UNDERFLOW
+
+    pk = _pack(sc)
+    mod, m = _kernel_model(sc, noise_scale=float(sc.noise_scale), mu_clip=mu_clip)
+    m = m._replace(rtol=float(sc.rtol), atol=float(sc.atol))
+    la = _adaptive_module(mod)
+    dt = sc.dt
+    n_steps = int(round(sc.horizon / dt))
+    rec_stride = max(1, int(round(sc.record_every / dt)))
+    n_rec = n_steps // rec_stride + 1
+    times = record_times(n_rec, rec_stride, dt)
+    N, M = sc.n_agents, pk.n_act
+    dt_max = float(sc.dt_max) if sc.dt_max is not None else float(sc.horizon)
+    h0 = min(dt_max, max(float(sc.dt_min), H0))
+    n_threads_before = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(int(threads))
+    L = _lanes_for(paths) if lanes is None else int(lanes)
+    keys = path_keys(seed, first_path, first_path + paths)
+    s_init = _initial_state(pk, sc)
+    run = la.LaneRun(m, keys, s_init, sc.horizon, sc.method, adaptive=bool(sc.adaptive),
+                     dt=dt, h0=h0, dt_min=float(sc.dt_min), dt_max=dt_max, lanes=L,
+                     rec_t=times)
+    # chunk ends: record times (breakpoints already), about 200 calls in all
+    c = max(1, int(chunk_records) if chunk_records else n_rec // 200)
+    ends = [float(v) for v in times[c::c] if v < sc.horizon] + [float(sc.horizon)]
+    partial = False
+    try:
+        with compile_notice(SimpleNamespace(run_chunk=la.run_blocks)):
+            run.advance(0.0)   # compiles; records t = 0 (what the first call does anyway)
+        t_start = _time.perf_counter()
+        bar = _Progress(len(ends), enabled=progress)
+        try:
+            for k, te in enumerate(ends):
+                run.advance(te)
+                bar.update(k + 1)
+                if not run.ACT.any():
+                    break
+        except KeyboardInterrupt:
+            partial = True
+        finally:
+            bar.close()
+    finally:
+        if threads is not None:
+            numba.set_num_threads(n_threads_before)
+    wall = _time.perf_counter() - t_start
+    out_s = run.rec_s[:paths]
+    out_o = run.rec_o[:paths]
+    st = run.per_path("status")
+    tstop = run.per_path("stop_time")
+    ds = _to_dataset(sc, pk, times, out_s, out_o[..., :N], out_o[..., N:2 * N],
+                     out_o[..., 2 * N:2 * N + M], out_o[..., 2 * N + M:],
+                     run.stats_per_path(), np.where(st == FUNNEL_EXIT, tstop, np.nan),
+                     np.where(st == DIVERGED, tstop, np.nan), run.per_path("sat"), seed=seed,
+                     paths=paths, method=sc.method, partial=partial, wall=wall,
+                     on_funnel_exit=on_funnel_exit, mu_clip=mu_clip, brownian_substeps=1)
+    _add_status(ds, st, tstop, run.per_path("stop_agent"))
+    ds["step_underflow_time"] = (("path",), np.where(st == STEP_UNDERFLOW, tstop, np.nan))
+    nacc, nrej = run.per_path("nacc"), run.per_path("nrej")
+    ds["accepted_steps"] = (("path",), nacc)
+    ds["rejected_steps"] = (("path",), nrej)
+    cnt = run.count.sum(axis=0)
+    ds.attrs.update({
+        "first_path": int(first_path), "noise": "tree", "adaptive": int(bool(sc.adaptive)),
+        "rtol": float(sc.rtol), "atol": float(sc.atol), "dt_min": float(sc.dt_min),
+        "dt_max": dt_max, "accepted_steps": int(nacc.sum()), "rejected_steps": int(nrej.sum()),
+        # network-equivalent evaluations (a network evaluation is N block evaluations)
+        "rhs_evaluations": int(round(cnt[0] / max(N, 1))),
+        "rhs_block_evaluations": int(cnt[0]), "jacobian_evaluations": int(cnt[1]),
+        "newton_iterations": int(cnt[2]), "lanes": int(L)})
+    return annotate(ds)
 
 
 def _compile_lanes(mod, m, sid, S, ws_rows):
@@ -888,19 +632,6 @@ def _compile_lanes(mod, m, sid, S, ws_rows):
                       np.zeros((nb, 4, N, L)), np.zeros((nb, 4), np.int64), 0, 0, 0, 1.0,
                       np.zeros((L, 1, max(m.R, 1))), 1, np.zeros((L, 1, ns)),
                       np.zeros((L, 1, 2 * N + 2 * M)), ws_rows, 0, np.zeros((L, 2), np.uint64))
-
-
-def _warm_up(kern, pk, paths, ns, N, M, R, stats, sc, mu_clip, mid):
-    """Compile the kernel (a call with zero steps) so that timing and the
-    progress estimate do not include the compilation."""
-    kern["run_chunk"](np.zeros((1, ns)), np.zeros(1, np.bool_), np.zeros(1), np.zeros(1),
-                      np.zeros(1, np.int64), 0, 0, sc.dt, np.zeros((1, 1, max(R, 1))), 1,
-                      np.zeros((1, 1, ns)), np.zeros((1, 1, N)), np.zeros((1, 1, N)),
-                      np.zeros((1, 1, max(M, 1))), np.zeros((1, 1, max(M, 1))),
-                      np.zeros((1, 4, N)), pk.C, pk.breakpoints, pk.rho, pk.nu, pk.perf_kind,
-                      pk.perf_params, pk.leader_kind, pk.leader_params, float(sc.noise_scale),
-                      mu_clip, mid, 0.0, pk.rows, np.zeros((1, 1, 1, 1)),
-                      np.zeros((1, 1, 1), np.int64), np.zeros((1, 1), np.bool_), 1)
 
 
 class _Progress:
@@ -937,8 +668,8 @@ class _Progress:
 
 
 def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_t, div_t,
-                sat, *, seed, paths, mid, partial, wall, on_funnel_exit, mu_clip,
-                brownian_substeps, jacobian_every=1) -> xr.Dataset:
+                sat, *, seed, paths, method, partial, wall, on_funnel_exit, mu_clip,
+                brownian_substeps) -> xr.Dataset:
     N = sc.n_agents
     nmax = int(pk.orders.max())
     Mmax = max(a.n_actuators for a in sc.agents)
@@ -1016,11 +747,11 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
         attrs={
             "title": f"fuzzybct simulation of scenario {sc.name!r}",
             "scenario": sc.name, "scenario_toml": sc.to_toml(), "reconstruction": sc.reconstruction,
-            "seed": int(seed), "paths": int(paths), "method": METHODS[mid], "dt": float(sc.dt),
+            "seed": int(seed), "paths": int(paths), "method": method, "dt": float(sc.dt),
             "horizon": float(sc.horizon), "noise_scale": float(sc.noise_scale),
             "record_every": float(sc.record_every),
             "on_funnel_exit": on_funnel_exit, "mu_clip": float(mu_clip),
-            "brownian_substeps": int(brownian_substeps), "jacobian_every": int(jacobian_every),
+            "brownian_substeps": int(brownian_substeps),
             "performance": sc.performance.label, "settling_time": float(
                 sc.performance.settling_time or 0.0),
             "sigma_inf": float(sc.performance.sigma_inf), "hbar": float(sc.graph.hbar),

@@ -46,12 +46,15 @@ def lu_factor(A, piv, ok, n, mask):
                 if v > best:
                     best = v
                     p = r
-            piv[k, l] = p if mask[l] else k
+            # a lane outside the mask keeps its earlier factors *and* pivots (its
+            # factors are still solved with: overwriting its pivots with k made the
+            # solve of one lane depend on which other lanes were refactored)
+            piv[k, l] = p if mask[l] else piv[k, l]
             if mask[l] and not (best > 0.0 and best < np.inf):
                 ok[l] = 0
         for l in range(L):
             p = piv[k, l]
-            if p != k:
+            if mask[l] and p != k:
                 for c in range(n):
                     tmp = A[k, c, l]
                     A[k, c, l] = A[p, c, l]

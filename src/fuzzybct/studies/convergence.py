@@ -14,6 +14,10 @@ Procedure
    increments is the sum of the ``dt / ref_dt`` fine increments that the
    reference (explicit EM at ``ref_dt``, one sub-step) uses over that step.
    Hence ``dt / ref_dt`` must be an integer for every ``dt`` of the grid.
+   When an implicit scheme (``trapezoidal``, ``backward-euler``) is in the study,
+   every run reads each path's virtual Brownian tree instead (``noise = "tree"``,
+   :mod:`fuzzybct._kernel.brownian`): its increments on the grid ``k dt`` are the
+   same path's for every ``dt``; the implicit schemes run with fixed steps of ``dt``.
 2. The reference is checked against explicit EM at ``2 ref_dt`` on the same
    paths ("reference converged", below).
 3. Per (method, dt) the statistics of the paths are compared with the
@@ -83,7 +87,7 @@ from fuzzybct.config import Scenario, load_scenario
 from fuzzybct.stats import mean_ci
 from fuzzybct.stats import wilson_interval as _wilson
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import method_id
+from fuzzybct.integrators import IMPLICIT_METHODS, method_id
 
 __all__ = ["ConvergenceResult", "convergence_study", "convergence_markdown",
            "convergence_rows", "convergence_figure", "write_convergence", "parse_float_list",
@@ -205,12 +209,12 @@ class _quiet:
 
 
 def _run(sc, *, method, dt, substeps, paths, seed, noise_scale, horizon, record_every,
-         progress, threads, on_funnel_exit) -> dict:
+         progress, threads, on_funnel_exit, **extra) -> dict:
     from fuzzybct.simulation import simulate
 
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=horizon, noise_scale=noise_scale,
                   method=method, record_every=record_every, brownian_substeps=substeps,
-                  progress=progress, threads=threads, on_funnel_exit=on_funnel_exit)
+                  progress=progress, threads=threads, on_funnel_exit=on_funnel_exit, **extra)
     if ds.attrs["partial"]:
         raise KeyboardInterrupt
     return _numbers(ds)
@@ -366,7 +370,7 @@ def _check_grid(dts, ref_dt):
     return dts, ref_dt, subs
 
 
-def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "implicit-em"),
+def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "trapezoidal"),
                       dts: Sequence[float] = DEFAULT_DTS, ref_dt: float | None = None,
                       paths: int = 8, horizon: float | None = None,
                       noise_scale: float | None = None, seed: int = 0, *,
@@ -389,7 +393,11 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
     scenario : str, Path or Scenario
         A built-in name, a TOML file or a loaded scenario.
     methods : sequence of str
-        Schemes of :data:`fuzzybct.integrators.METHODS` to test.
+        Schemes of :data:`fuzzybct.integrators.METHODS` to test.  The implicit ones
+        (``trapezoidal``, ``backward-euler``) run with fixed steps of each `dts` on each
+        path's virtual Brownian tree; when one is listed, every run (the EM reference
+        too) reads the tree (``noise = "tree"``) instead of summed PCG64 sub-steps, so
+        that all see the same Brownian path.
     dts : sequence of float
         Step sizes [s]; each an integer multiple of `ref_dt`.
     ref_dt : float, optional
@@ -500,11 +508,22 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
     for meth, m, _ in jobs:
         if (meth, m) not in order:
             order.append((meth, m))
+    tree = any(m in IMPLICIT_METHODS for m in methods)
     common = dict(paths=paths, seed=seed, noise_scale=noise_scale, horizon=horizon_used,
                   record_every=record_used, progress=progress, threads=threads,
                   on_funnel_exit=on_funnel_exit)
     step_of = {1: ref_dt, 2: 2 * ref_dt}
     step_of.update({m: d for d, m in zip(dts, subs)})   # the grid's values, as given
+
+    def run_kw(meth, m):
+        """The per-run options: the tree for every run when an implicit scheme is in."""
+        if not tree:
+            return {"method": meth, "dt": step_of[m], "brownian_substeps": m}
+        kw = {"method": meth, "dt": step_of[m], "brownian_substeps": 1, "noise": "tree"}
+        if meth in IMPLICIT_METHODS:
+            kw["adaptive"] = False
+        return kw
+
     def label(meth, m):
         what = {1: " (reference)", 2: " (reference check)"}.get(m, "") \
             if meth == "euler-maruyama" else ""
@@ -517,11 +536,12 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "imp
         for k, (meth, m) in enumerate(order):
             if on_run is not None:
                 on_run(k + 1, len(order), label(meth, m))
-            cache[(meth, m)] = _run(sc, method=meth, dt=step_of[m], substeps=m, **common)
+            kw = run_kw(meth, m)
+            cache[(meth, m)] = _run(sc, substeps=kw.pop("brownian_substeps"), **kw, **common)
     else:
         kw = {k: v for k, v in common.items() if k not in ("paths", "progress", "threads")}
         runs = [{"scenario": sc, "paths": paths,
-                 "simulate": dict(kw, method=meth, dt=step_of[m], brownian_substeps=m)}
+                 "simulate": dict(kw, **run_kw(meth, m))}
                 for meth, m in order]
         done = [0]
 
