@@ -148,7 +148,7 @@ class BenchProfile:
     agree_steps: int = 2000
     w2_peer_steps: int = 200
     w4_candidates: tuple = (("euler-maruyama", 1e-5), ("euler-maruyama", 1e-6),
-                            ("euler-maruyama", 1e-7), ("implicit-em", 1e-3))
+                            ("euler-maruyama", 1e-7), ("trapezoidal", 1e-3))
     w4_probe_paths: int = 8
     w4_max_agent_steps: float = 5e7
     scaling_sizes: tuple = (16, 64, 256, 1024, 4096)
@@ -163,7 +163,7 @@ QUICK = BenchProfile(name="quick", max_agent_steps=1e6, max_paths=None,
                      throughput_steps_kernel=400, throughput_steps_peer=40,
                      agree_seeds=(0,), agree_steps=2000, w2_peer_steps=20,
                      w4_candidates=(("euler-maruyama", 1e-5), ("euler-maruyama", 1e-6),
-                                    ("euler-maruyama", 1e-7), ("implicit-em", 1e-3)),
+                                    ("euler-maruyama", 1e-7), ("trapezoidal", 1e-3)),
                      w4_probe_paths=2, w4_max_agent_steps=5e5,
                      scaling_sizes=(16, 64, 256, 512), scaling_steps=(50, 200),
                      roofline_n=300_000)
@@ -172,7 +172,7 @@ QUICK = BenchProfile(name="quick", max_agent_steps=1e6, max_paths=None,
 TINY = BenchProfile(name="tiny", repeats=1, max_agent_steps=2e4, max_paths=4,
                     throughput_paths=4, throughput_steps_kernel=20, throughput_steps_peer=5,
                     agree_seeds=(0,), agree_paths=1, agree_steps=50, w2_peer_steps=3,
-                    w4_candidates=(("euler-maruyama", 1e-5), ("implicit-em", 1e-3)),
+                    w4_candidates=(("euler-maruyama", 1e-5), ("trapezoidal", 1e-3)),
                     w4_probe_paths=1, w4_max_agent_steps=2e3, scaling_sizes=(8, 16, 32),
                     scaling_steps=(10, 20), roofline_n=20_000)
 """For the tests only: every code path, tiny sizes, one repeat (timings meaningless)."""
@@ -373,8 +373,10 @@ def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
     rec = record_every if record_every is not None else nsteps * dt
     c0 = _cpu_s()
     t0 = time.perf_counter()
+    fixed = {} if method == "euler-maruyama" else {"adaptive": False}  # implicit: at dt
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt, method=method,
-                  noise_scale=noise_scale, record_every=rec, threads=threads, progress=False)
+                  noise_scale=noise_scale, record_every=rec, threads=threads, progress=False,
+                  **fixed)
     call = time.perf_counter() - t0
     ds.attrs["bench_cpu_s"] = _cpu_s() - c0
     return float(ds.attrs["wall_time_s"]), call, ds
@@ -727,7 +729,7 @@ def w4(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
     allows (capped at 20 s); "held" means no path left the funnel or
     diverged over the probe.  The cost of the full workload (256 paths x 20 s)
     is extrapolated linearly from the probe.  The result names the cheapest
-    explicit-EM candidate that held; implicit EM is reported but not chosen,
+    explicit-EM candidate that held; the fixed-step trapezoidal one is reported, not chosen,
     since a convergence study against a fine explicit reference has not
     validated it on this scenario (it can damp a real instability, DESIGN.md
     section 3).
@@ -782,7 +784,7 @@ def w4(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
             + (f", 256 x 20 s would take {est:.3g} s" if est else ""))
     ok = [r for r in rows if r["held"] and r["validated_against_explicit_reference"]]
     best = min(ok, key=lambda r: r["wall_s_extrapolated"]) if ok else None
-    stable_implicit = [r for r in rows if r["held"] and r["method"] == "implicit-em"]
+    stable_implicit = [r for r in rows if r["held"] and r["method"] == "trapezoidal"]
     out = {"scenario": "vehicles-cooperative", "paths": paths, "horizon": HORIZON,
            "noise_scale": float(sc.noise_scale), "candidates": rows,
            "holds": best is not None,
@@ -794,8 +796,9 @@ def w4(profile: BenchProfile, log: Callable[[str], None] = print) -> dict:
            "extrapolated": bool(best and (best["probe_paths"] != paths
                                           or best["probe_steps"]
                                           != int(round(HORIZON / best["dt"])))),
-           "implicit_em_held_at": [r["dt"] for r in stable_implicit],
-           "note": "implicit-em 'holding' at large dt is stability, not accuracy: it is not "
+           "implicit_held_at": [r["dt"] for r in stable_implicit],
+           "note": "fixed-step trapezoidal 'holding' at large dt is stability, not accuracy: "
+                   "it is not "
                    "chosen without a convergence study on this scenario (DESIGN.md section 3)"}
     if best is not None and out["extrapolated"]:
         out["wall_s_extrapolated_from"] = {
@@ -1468,8 +1471,8 @@ def bench_table(res: dict):
     w = res["W4"]
     t.add_row("W4 holds / dt / wall",
               f"{f(w['holds'])} / {f(w['dt'])} / {f(w['wall_s'], ' s')}" + ex(w),
-              "vehicles-cooperative, 256 paths, 20 s; explicit EM; implicit-em held the "
-              "funnel at dt " + (", ".join(f"{v:g}" for v in w["implicit_em_held_at"])
+              "vehicles-cooperative, 256 paths, 20 s; explicit EM; fixed-step trapezoidal "
+              "held the funnel at dt " + (", ".join(f"{v:g}" for v in w["implicit_held_at"])
                                  or "none"))
     sc = res["scaling"]
     t.add_row("scaling exponent", f(sc["exponent"]),

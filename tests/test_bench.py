@@ -137,10 +137,10 @@ def _fake_study(folder, **summary):
 def test_accuracy_matched_reads_a_convergence_result(tmp_path):
     _fake_study(tmp_path / "convergence" / "vehicles-noise-1", scenario="vehicles",
                 noise_scale=1.0, reference_converged=True, ref_dt=1e-6,
-                validated_dt={"euler-maruyama": 2e-5, "implicit-em": 1e-3})
+                validated_dt={"euler-maruyama": 2e-5, "trapezoidal": 1e-3})
     got = bench.accuracy_matched("vehicles", 1.0, search_dirs=[tmp_path])
-    # implicit EM at 1e-3 costs 8/1e-3 = 8000 per second against 1/2e-5 = 50000
-    assert got["method"] == "implicit-em" and got["dt"] == 1e-3
+    # trapezoidal at 1e-3 costs 8/1e-3 = 8000 per second against 1/2e-5 = 50000
+    assert got["method"] == "trapezoidal" and got["dt"] == 1e-3
     assert "convergence/vehicles-noise-1/convergence.nc" in got["source"]
     # measured costs decide: make the implicit step 100x dearer than the explicit one
     got = bench.accuracy_matched("vehicles", 1.0, search_dirs=[tmp_path],
@@ -155,7 +155,7 @@ def test_accuracy_matched_reads_a_convergence_result(tmp_path):
 
 def test_accuracy_matched_without_a_validated_dt_uses_the_reference_check(tmp_path):
     _fake_study(tmp_path / "a", scenario="vehicles", noise_scale=0.0, reference_converged=True,
-                ref_dt=1e-6, validated_dt={"euler-maruyama": None, "implicit-em": None})
+                ref_dt=1e-6, validated_dt={"euler-maruyama": None, "trapezoidal": None})
     got = bench.accuracy_matched("vehicles", 0.0, search_dirs=[tmp_path])
     assert (got["method"], got["dt"]) == ("euler-maruyama", 2e-6)
     assert "no dt of its grid validated" in got["source"]

@@ -94,8 +94,7 @@ def test_catalogue_covers_the_hardening_list():
 def test_bad_input(case, capsys, monkeypatch, tmp_path):
     monkeypatch.chdir(BAD)
     # every case is refused before the kernel is compiled (seconds, not minutes)
-    monkeypatch.setattr(simmod, "_get_kernel", _no_kernel, raising=False)
-    monkeypatch.setattr(simmod, "_kernel_model", _no_kernel)  # the lane kernel
+    monkeypatch.setattr(simmod, "_kernel_model", _no_kernel)  # the lane kernels
     for name in case.get("setup_files", []):
         Path(_subst(name, tmp_path)).touch()
     copies = [(BAD / a, Path(_subst(b, tmp_path))) for a, b in case.get("setup_copies", [])]

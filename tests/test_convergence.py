@@ -35,7 +35,7 @@ def vehicles():
 @pytest.fixture(scope="module")
 def numerical():
     """numerical, noise off, 1 s: explicit EM dies near t = 0.79 s at dt = 3e-5 (DESIGN.md 3)."""
-    return convergence_study("numerical", methods=("euler-maruyama", "implicit-em"),
+    return convergence_study("numerical", methods=("euler-maruyama", "trapezoidal"),
                              dts=(3e-5, 1e-5), ref_dt=5e-6, paths=2, horizon=1.0,
                              noise_scale=0.0, seed=0, progress=False)
 
@@ -121,16 +121,11 @@ def test_diverging_dt_is_not_acceptable(vehicles, numerical):
     assert sv["largest_acceptable_dt"]["euler-maruyama"] != pytest.approx(1e-4)
 
 
-def test_implicit_em_survives_where_explicit_dies(numerical):
+def test_trapezoidal_survives_where_explicit_dies(numerical):
     t, _ = numerical
-    imp = t.sel({"method": "implicit-em"}).sel(dt=3e-5)
+    imp = t.sel({"method": "trapezoidal"}).sel(dt=3e-5)
     assert int(imp.n_div) == 0 and int(imp.n_exit) == 0
     assert np.all(np.isfinite(imp.zmax_mean.values))
-    # ... but stability is not accuracy: DESIGN.md section 3 saw the linearly implicit
-    # scheme at 3e-5 under-estimate max|z| after T_s on numerical (2.7e-3 against 3.3e-3)
-    ref = t.ref_zmax_mean.sel(reference="ref").values
-    assert imp.zmax_mean.values[2] < 0.9 * ref[2]
-    assert int(imp.acceptable) == 0
 
 
 def test_strong_error_decreases_with_dt(vehicles):
@@ -272,7 +267,7 @@ def test_full_vehicles_study():
     assert int(em.sel(dt=1e-4).acceptable) == 0          # DESIGN.md 3: unstable at 1e-4
     assert summary["largest_acceptable_dt"]["euler-maruyama"] != pytest.approx(1e-4)
     # the implicit scheme is stable on the whole grid; its strong error falls with dt
-    imp = table.sel({"method": "implicit-em"})
+    imp = table.sel({"method": "trapezoidal"})
     assert int(imp.n_div.sum()) == 0
     e = imp.strong_error.sel(dt=[1e-4, 3e-5, 1e-5]).values
     assert np.all(np.isfinite(e)) and e[0] > e[1] > e[2] > 0

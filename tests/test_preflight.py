@@ -1,7 +1,7 @@
 """Checks before compiling (``fuzzybct._preflight``), output names and the run summary.
 
 Second hardening round. Every test here runs without compiling the kernel:
-``_get_kernel`` and ``_kernel_model`` (the old and the lane kernel) are replaced by a
+``_kernel_model`` (every lane kernel, explicit and implicit) is replaced by a
 function that fails, so a check that came too late would show as that failure (and
 would have cost minutes).
 """
@@ -47,7 +47,6 @@ def no_kernel(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("the kernel was compiled")
 
-    monkeypatch.setattr(simmod, "_get_kernel", refuse, raising=False)
     monkeypatch.setattr(simmod, "_kernel_model", refuse)
 
 

@@ -197,15 +197,3 @@ def test_bad_options_are_refused():
         simulate("vehicles", on_funnel_exit="ignore")
     with pytest.raises(ScenarioError, match="method"):
         simulate("vehicles", method="rk4", horizon=0.001)
-
-
-def test_implicit_scheme_is_chunk_independent_with_a_frozen_jacobian():
-    kw = dict(paths=2, horizon=0.02, dt=1e-4, noise_scale=0.2, seed=5, progress=False,
-              method="implicit-em", jacobian_every=5, record_every=1e-4)
-    a = simulate("vehicles", **kw)
-    b = simulate("vehicles", chunk_steps=7, **kw)
-    np.testing.assert_array_equal(a.x.values, b.x.values)
-    c = simulate("vehicles", **{**kw, "jacobian_every": 1})
-    assert not np.array_equal(a.x.values, c.x.values)  # the option is not ignored
-    # step 0 refreshes the Jacobian in both runs, so the first step is the same
-    np.testing.assert_array_equal(a.x.values[:, :2], c.x.values[:, :2])

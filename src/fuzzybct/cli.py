@@ -534,7 +534,9 @@ def plot(
 @study_app.command("convergence")
 def study_convergence(
     scenario: str = typer.Argument(..., help="Built-in name or TOML file."),
-    methods: str = typer.Option("euler-maruyama,implicit-em", help="Comma-separated schemes."),
+    methods: str = typer.Option("euler-maruyama,trapezoidal", help="Comma-separated schemes "
+                                "(implicit ones run with fixed steps on each path's "
+                                "Brownian tree)."),
     dts: str = typer.Option("1e-4,3e-5,1e-5", help="Comma-separated step sizes [s]."),
     ref_dt: Optional[float] = typer.Option(None, help="Step of the explicit EM reference "
                                                       "[s] (default: smallest dt / 10)."),

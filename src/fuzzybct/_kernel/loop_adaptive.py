@@ -3,11 +3,15 @@
 Every lane (path) has its own time ``t`` and step ``h``; a block of lanes advances
 together, lanes that have stopped are masked.  One pass of the loop:
 
-1. the drift and diffusion at each lane's ``(t, s)`` (also the by-products: ``z``), the
-   status of that accepted state, the running ``max |z_i1|`` over ``t >= T_s``;
+1. the drift and diffusion at each lane's ``(t, s)`` (also the by-products ``z``,
+   ``e_star``, ``u``, ``omega``), the record of that accepted state when ``t`` is a
+   record time (the same rows as the EM loop of :mod:`fuzzybct._kernel.loop`), its
+   status, and the EM loop's running statistics over every accepted state: ``max |z_i1|``
+   over ``t >= T_s``, ``max |u_ih|``, ``max |x_ij|``; the IAE of ``|z_i1|`` over
+   ``[0, T_s)`` is the left-point sum with the accepted step lengths (EM: ``dt``);
 2. each lane's proposed step: the controller's ``h`` (adaptive) or the rest of the grid
    step ``k dt`` (fixed), cut so that it ends exactly on the next breakpoint (fault
-   onset or end, ``T_s``, the horizon) and never crosses it;
+   onset or end, ``T_s``, a record time, the horizon) and never crosses it;
 3. the Brownian increments ``W(t + h) - W(t)`` of each lane's own path and noise column
    from the tree (:mod:`fuzzybct._kernel.brownian`): a fixed run at ``dt``, one at
    ``dt / 2**k`` and an adaptive run read the same path;
@@ -18,10 +22,14 @@ together, lanes that have stopped are masked.  One pass of the loop:
      accepted steps can diverge);
    - ``info = 1`` (a stage left the funnel) or ``2`` (the implicit solve did not
      converge): rejected, ``h /= 4`` (fixed runs too: the grid step is split into
-     substeps); below ``dt_min`` the lane stops as ``FUNNEL_EXIT`` (at ``t + h``: the
-     crossing is located to within ``dt_min``) or ``STEP_UNDERFLOW`` (at ``t``);
+     substeps); when that falls below ``dt_min`` the lane takes one explicit step over
+     ``[t, t + h]`` (``h < 4 dt_min``): if the evaluation there has ``|z_i1| >= sigma``
+     the lane stops as ``FUNNEL_EXIT`` at ``t + h`` (the crossing located to within
+     ``4 dt_min``, with that state), else the step is undone and the lane stops as
+     ``STEP_UNDERFLOW`` at ``t``;
    - ``err > 1`` (adaptive, noise off): rejected, ``h`` from
-     :func:`~fuzzybct._kernel.stepsize.reject_factor`; below ``dt_min``: ``STEP_UNDERFLOW``;
+     :func:`~fuzzybct._kernel.stepsize.reject_factor`; below ``dt_min``: ``STEP_UNDERFLOW``
+     (an accepted step never sets a next step below ``dt_min``);
    - with noise on, ``err`` never rejects a step: it only sets the next step (PI, or the
      rejection factor when ``err > 1``).  The reason: ``err`` depends on the step's own
      increment ``dW`` (through ``(g_1 - g_0) dW``), and rejecting on it makes the
@@ -35,6 +43,11 @@ together, lanes that have stopped are masked.  One pass of the loop:
      Rejections for the funnel edge and for unsolved steps remain (they are rare and
      needed);
    - ``info >= 10``: the status ``info - 10`` at ``t``.
+
+A run may be split into calls of :func:`run_blocks` at breakpoints (the driver splits
+at record times, for its progress bar and Ctrl-C): the loop's per-lane state travels
+between calls, so the steps, and the results, do not depend on the split, nor on the
+block size, the threads or the other lanes of a block.
 
 Explicit Euler-Maruyama has no error estimate: it is run with fixed steps only, and its
 funnel exits are seen at the next evaluation (not located).
@@ -117,6 +130,8 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
     tb = np.zeros(L)
     hs = np.zeros(L)
     run = np.zeros(L, np.uint8)
+    s_keep = np.zeros((ns, L))
+    t_keep = np.zeros(L)
     while True:
         for l in range(L):
             st[l] = 0
@@ -126,6 +141,16 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
         for l in range(L):
             run[l] = 0
             if not act[l]:
+                continue
+            if fresh[l] == 2 and st[l] != FUNNEL_EXIT:
+                # the explicit last step at the edge did not cross: back to the state
+                # where the step fell below dt_min, which could not be resolved
+                t[l] = t_keep[l]
+                for a in range(ns):
+                    s[a, l] = s_keep[a, l]
+                status[l] = STEP_UNDERFLOW
+                stop_time[l] = t[l]
+                act[l] = 0
                 continue
             while ri[l] < nrec and rec_t[ri[l]] < t[l]:
                 ri[l] += 1           # never happens: record times are breakpoints
@@ -137,12 +162,10 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                 for a in range(nro):
                     rec_o[p, r_i, a] = out[a, l]
                 ri[l] += 1
-            if st[l] != 0 or fresh[l] == 2:
-                # fresh == 2: the explicit last step of a located funnel crossing that
-                # did not cross after all: the crossing could not be resolved
-                status[l] = st[l] if st[l] != 0 else STEP_UNDERFLOW
+            if st[l] != 0:
+                status[l] = st[l]
                 stop_time[l] = t[l]
-                stop_agent[l] = np.int64(out[agent_row, l]) if st[l] != 0 else -1
+                stop_agent[l] = np.int64(out[agent_row, l])
                 act[l] = 0
                 continue
             if fresh[l]:
@@ -223,7 +246,9 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                 if adaptive:
                     fac = pi_factor(e, errp[l], k_err, FMAX if grow[l] else 1.0)
                     fac = fac if (reject_on_err or e <= 1.0) else reject_factor(e, k_err)
-                    h[l] = min(dt_max, max(hs[l], h[l] if grow[l] else hs[l]) * fac)
+                    # never below dt_min after an accepted step: only a rejection may
+                    # ask for less (and then the path stops)
+                    h[l] = max(dt_min, min(dt_max, max(hs[l], h[l] if grow[l] else hs[l]) * fac))
                     errp[l] = max(e, 1e-4)
                     grow[l] = 1
                 else:
@@ -242,11 +267,16 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                     hn = hs[l] * reject_factor(e, k_err)
                 grow[l] = 0
                 h[l] = hn
-                if hn < dt_min and inf == INFO_FUNNEL:
-                    # located to within 4 dt_min: one explicit step over [t, t + hs] ends
-                    # the path beyond the edge, and the next evaluation sees |z| >= sigma
-                    # there (status FUNNEL_EXIT at t + hs, as the EM loop's exit)
+                if hn < dt_min and inf != 0:
+                    # the funnel edge (a stage left it, or Newton failed against the
+                    # barrier xi -> inf), located to within 4 dt_min: one explicit step
+                    # over [t, t + hs]; if the next evaluation sees |z| >= sigma there the
+                    # path left the funnel at t + hs (status FUNNEL_EXIT, as the EM loop's
+                    # exit; z depends on the plant rows only, which are not stiff), else
+                    # the step is restored and the path stops as STEP_UNDERFLOW at t
+                    t_keep[l] = t[l]
                     for a in range(ns):
+                        s_keep[a, l] = s[a, l]
                         s[a, l] += hs[l] * f[a, l]
                     for i in range(N):
                         o = m.boff[i]

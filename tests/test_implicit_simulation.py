@@ -1,0 +1,229 @@
+"""simulate() with the implicit schemes (trapezoidal, backward Euler) on the implicit lane loop.
+
+Short horizons; the first test of a session compiles the implicit loop for the closed
+loop (about a minute on an idle 2-core machine; numba caches it on disk afterwards).
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fuzzybct.simulation as simmod
+from fuzzybct import simulate
+from fuzzybct._kernel import status as kstatus
+from fuzzybct.config import load_scenario
+from fuzzybct.errors import ScenarioError
+
+sys.path.insert(0, str(Path(__file__).parent))  # user_models, leaders
+
+SHORT = dict(horizon=0.02, record_every=5e-3, progress=False)
+
+
+@pytest.fixture(scope="module")
+def adaptive_run():
+    return simulate("vehicles", paths=3, seed=4, method="trapezoidal", noise_scale=1.0,
+                    **SHORT)
+
+
+def test_adaptive_run_returns_the_em_dataset(adaptive_run):
+    ds = adaptive_run
+    em = simulate("vehicles", paths=3, seed=4, dt=1e-5, noise_scale=1.0, **SHORT)
+    assert set(em.data_vars) <= set(ds.data_vars)
+    for name in em.data_vars:
+        assert ds[name].dims == em[name].dims, name
+        assert ds[name].shape == em[name].shape, name
+    np.testing.assert_array_equal(ds.time.values, em.time.values)
+    for key in ("horizon", "sigma_inf", "settling_time", "seed", "paths", "noise_scale"):
+        assert ds.attrs[key] == em.attrs[key], key
+    assert ds.attrs["method"] == "trapezoidal" and ds.attrs["adaptive"] == 1
+    for key in ("accepted_steps", "rejected_steps", "rhs_evaluations",
+                "jacobian_evaluations", "wall_time_s", "rtol", "atol", "dt_min", "dt_max"):
+        assert key in ds.attrs, key
+    assert ds.attrs["accepted_steps"] == int(ds.accepted_steps.sum()) > 0
+    assert ds.attrs["rhs_evaluations"] > ds.attrs["accepted_steps"]
+    # every path ran through; the record grid is complete and finite
+    assert np.all(ds.status.values == kstatus.OK)
+    assert np.all(np.isnan(ds.step_underflow_time.values))
+    assert np.all(np.isfinite(ds.x.values[..., :2]))
+    assert np.all(np.isfinite(ds.z.values)) and np.all(np.isfinite(ds.u.values))
+    # the running statistics are there and positive (|u| ~ 1e3 at the stiff start)
+    assert np.all(ds.max_abs_u.values > 1.0)
+    assert np.all(ds.iae_transient.values > 0)
+    assert np.all(ds.max_abs_x.values >= np.abs(ds.x.values[:, 0, :, 0]))
+
+
+def test_recorded_states_are_the_grid_values(adaptive_run):
+    """Steps land on the record times: the first sample is the initial state exactly."""
+    ds = adaptive_run
+    x0 = simmod.initial_state(load_scenario("vehicles"))
+    pk = simmod._pack(load_scenario("vehicles"))
+    for i in range(4):
+        np.testing.assert_array_equal(ds.x.values[:, 0, i, :2],
+                                      np.broadcast_to(x0[pk.block_off[i]:pk.block_off[i] + 2],
+                                                      (3, 2)))
+
+
+def test_paths_do_not_depend_on_first_path_lanes_or_chunks():
+    sc = load_scenario("vehicles").replace(horizon=0.03, record_every=5e-3, noise_scale=1.0,
+                                           method="trapezoidal")
+    a = simulate(sc, paths=3, seed=2, progress=False)
+    b = simulate(sc, paths=2, seed=2, first_path=1, progress=False)
+    for name in ("x", "z", "u", "max_abs_z_after_settling", "max_abs_u", "iae_transient",
+                 "max_abs_x", "accepted_steps", "rejected_steps"):
+        np.testing.assert_array_equal(a[name].values[1:], b[name].values, err_msg=name)
+    kw = dict(paths=3, seed=2, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
+              threads=None, progress=False)
+    c = simmod._simulate_implicit(sc, lanes=1, chunk_records=1, **kw)
+    np.testing.assert_array_equal(a.x.values, c.x.values)
+    np.testing.assert_array_equal(a.iae_transient.values, c.iae_transient.values)
+
+
+def test_fixed_step_trapezoidal_agrees_with_fine_em_on_the_same_tree():
+    """The same Brownian path (each path's tree) and a refinement of the implicit step.
+
+    Noise on, 10 ms from the stiff start (inputs ~1e3 .. 1e4 at t = 0).  The difference
+    of the recorded outputs to EM at 2**-20 s must fall as the trapezoidal step shrinks
+    from 2**-14 to 2**-17 s (both schemes converge to the same strong solution) and end
+    below 1e-4 (0.1 % of the outputs' range 0.1 .. 0.6; measured 2.6e-6 .. 5e-7).
+    """
+    sc = load_scenario("vehicles").replace(dt=2.0 ** -20, horizon=2.0 ** -7,
+                                           record_every=2.0 ** -9, noise_scale=1.0)
+    ref = simulate(sc, paths=2, seed=1, dt=2.0 ** -20, noise="tree", progress=False)
+    errs = []
+    for k in (14, 17):
+        tr = simulate(sc, paths=2, seed=1, dt=2.0 ** -k, method="trapezoidal",
+                      adaptive=False, progress=False)
+        assert np.all(tr.status.values == 0)
+        errs.append(float(np.max(np.abs(tr.y.values - ref.y.values))))
+    assert errs[1] < errs[0]
+    assert errs[1] < 1e-4
+
+
+def test_step_underflow_is_told_apart():
+    # dt_min = 1e-4 with rtol 1e-9: the stiff start needs far smaller steps
+    ds = simulate("vehicles", paths=2, method="trapezoidal", noise_scale=0.0, rtol=1e-9,
+                  atol=1e-12, dt_min=1e-4, **SHORT)
+    assert np.all(ds.status.values == kstatus.STEP_UNDERFLOW)
+    assert np.all(np.isfinite(ds.step_underflow_time.values))
+    assert np.all(np.isnan(ds.funnel_exit_time.values))
+    assert np.all(np.isnan(ds.diverged_time.values))
+    np.testing.assert_array_equal(ds.step_underflow_time.values, ds.stop_time.values)
+
+
+@pytest.mark.slow  # a user leader: compiles the implicit loop of a generated kernel (minutes)
+def test_funnel_exit_is_located_with_z_beyond_sigma():
+    """A leader jump of 5 at t = 0.01 s (not a breakpoint of the loop: a user function)
+    puts every |z_i1| above sigma.  The implicit loop refines the step that crosses it
+    until it is below dt_min, ends the path with one explicit step there, and records a
+    funnel exit within 4 dt_min after 0.01 s whose state has |z| >= sigma."""
+    import tomllib
+
+    from fuzzybct._kernel import loop_adaptive  # noqa: F401
+    from fuzzybct._kernel.rng import path_keys
+    from fuzzybct.config import parse_scenario
+
+    d = tomllib.loads(load_scenario("vehicles").to_toml())
+    d["leader_signal"] = {"kind": "function", "function": "leaders:step_at_10ms"}
+    sc = parse_scenario(d).replace(horizon=0.015, record_every=3e-3, noise_scale=0.0,
+                                   method="trapezoidal")
+    ds = simulate(sc, paths=2, progress=False)
+    assert np.all(ds.status.values == kstatus.FUNNEL_EXIT)
+    np.testing.assert_array_equal(ds.funnel_exit_time.values, ds.stop_time.values)
+    t_exit = ds.funnel_exit_time.values
+    assert np.all((t_exit > 0.01) & (t_exit <= 0.01 + 4 * sc.dt_min))
+    assert np.all(ds.stop_agent.values >= 1)
+    assert np.all(np.isnan(ds.diverged_time.values))
+    assert np.all(np.isnan(ds.step_underflow_time.values))
+    # the same run through the loop: its final state is the state at the stop
+    mod, m = simmod._kernel_model(sc, noise_scale=0.0, mu_clip=1.0)
+    la = simmod._adaptive_module(mod)
+    run = la.LaneRun(m._replace(rtol=sc.rtol, atol=sc.atol), path_keys(0, 2),
+                     simmod.initial_state(sc), sc.horizon, "trapezoidal", adaptive=True,
+                     dt_min=sc.dt_min, lanes=2)
+    run.advance(sc.horizon)
+    np.testing.assert_array_equal(run.per_path("stop_time"), t_exit)
+    X = run.state()
+    for p in range(2):
+        r = simmod.closed_loop_rhs(sc, X[:, p], float(t_exit[p]))
+        assert r["status"] == 1
+        i = int(ds.stop_agent.values[p]) - 1
+        assert abs(r["z"][i]) >= float(sc.performance(float(t_exit[p])))
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(rtol=0.0), "simulation.rtol"),
+    (dict(atol=-1.0), "simulation.atol"),
+    (dict(dt_min=1e-3, dt_max=1e-4), "simulation.dt_max"),
+    (dict(method="implicit-em"), "method"),
+])
+def test_bad_implicit_options_are_one_line(kw, field, monkeypatch):
+    monkeypatch.setattr(simmod, "_kernel_model", None)   # refused before any compile
+    with pytest.raises(ScenarioError) as info:
+        simulate("vehicles", horizon=0.001, **kw)
+    msg = str(info.value)
+    assert field in msg and "\n" not in msg
+    if "method" in kw:
+        assert "'trapezoidal'" in msg and "retired" in msg
+
+
+def test_implicit_method_refuses_brownian_substeps():
+    with pytest.raises(ScenarioError, match="brownian_substeps"):
+        simulate("vehicles", horizon=0.001, method="trapezoidal", brownian_substeps=2)
+
+
+def _user_vehicles(bad_agent=None):
+    """vehicles with its dynamics given as a user function (a generated kernel package)."""
+    import tomllib
+
+    from fuzzybct.config import parse_scenario
+
+    d = tomllib.loads(load_scenario("vehicles").to_toml())
+    n = len(d["agents"]["x0"])
+    d["agents"]["model"] = "user_models:vehicle_copy"
+    d["agents"]["order"] = 2
+    d["agents"]["noise_dim"] = 1
+    d["agents"]["params"] = [[0.5, 0.5, 0.02, 10.0, 0.1, 1.0 if i == bad_agent else 0.0]
+                             for i in range(n)]
+    return parse_scenario(d)
+
+
+def test_user_model_packages_route_the_implicit_schemes_to_their_own_rhs():
+    """Without compiling: the generated package's implicit loop is its own module, and
+    the block right-hand side its schemes call is the generated package's (which calls
+    the user's dynamics), not the built-in one."""
+    import numba
+
+    from fuzzybct._kernel import compile as kcompile
+
+    sc = _user_vehicles()
+    mod, m = simmod._kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
+    pkg = mod.__name__.rsplit(".", 1)[0]
+    assert pkg != "fuzzybct._kernel"
+    la = simmod._adaptive_module(mod)
+    assert la.__name__ == pkg + ".loop_adaptive"
+    import importlib
+
+    problems = importlib.import_module(pkg + ".schemes.problems")
+    assert la.theta_core.py_func.__module__ == pkg + ".schemes.theta"
+    for gen in (problems._block_rhs, problems._network_rhs):
+        impl = gen(numba.typeof(m), *([None] * (7 if gen is problems._block_rhs else 6)))
+        called = [c.cell_contents for c in impl.__closure__]
+        assert [getattr(c, "py_func", c).__module__ for c in called] == [pkg + ".rhs"]
+    assert kcompile.builtin_id(sc.agents[0].dynamics) is None
+
+
+@pytest.mark.slow  # compiles the implicit loop of a generated kernel (minutes)
+def test_user_model_runs_the_implicit_schemes():
+    kw = dict(paths=2, seed=2, horizon=0.01, record_every=5e-3, noise_scale=0.3,
+              method="trapezoidal", progress=False)
+    ref = simulate(load_scenario("vehicles"), **kw)
+    good = simulate(_user_vehicles(), **kw)
+    # the user copy is the built-in vehicle with the same arithmetic
+    np.testing.assert_array_equal(good.x.values, ref.x.values)
+    np.testing.assert_array_equal(good.accepted_steps.values, ref.accepted_steps.values)
+    # its NaN drift (p[5] > 0, agent 3) is seen: status 5 at t = 0, agent 3
+    bad = simulate(_user_vehicles(bad_agent=2), **kw)
+    assert np.all(bad.status.values == kstatus.NONFINITE_DYNAMICS)
+    assert np.all(bad.stop_time.values == 0.0) and np.all(bad.stop_agent.values == 3)
