@@ -141,7 +141,7 @@ def test_funnel_exit_is_located_with_z_beyond_sigma():
     la = simmod._adaptive_module(mod)
     run = la.LaneRun(m._replace(rtol=sc.rtol, atol=sc.atol), path_keys(0, 2),
                      simmod.initial_state(sc), sc.horizon, "trapezoidal", adaptive=True,
-                     dt_min=sc.dt_min, lanes=2)
+                     dt_min=sc.dt_min, lanes=2, rec_t=ds.time.values)
     run.advance(sc.horizon)
     np.testing.assert_array_equal(run.per_path("stop_time"), t_exit)
     X = run.state()

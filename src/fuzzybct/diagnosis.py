@@ -368,7 +368,9 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
 def _recommend(sc: Scenario, agents, net_lim, net_fast, methods) -> list[str]:
     """One line per finding: what to do, and why."""
     recs = []
-    stiff = [m for m in methods if m not in ("euler-maruyama", "implicit-em")]
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
+    stiff = [m for m in methods if m in IMPLICIT_METHODS]
     for a in agents:
         if a.z0_ratio > 0.9:  # (>= 1 is refused when the scenario is loaded)
             recs.append(f"agent {a.agent}: starts near the funnel edge (|z_i1(0)| / sigma(0) = "

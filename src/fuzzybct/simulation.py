@@ -13,6 +13,13 @@ early with the finished part kept (``attrs["partial"] = 1``).  Only decimated
 samples are stored (every ``record_every`` of simulated time), so memory grows
 with ``horizon / record_every`` and the number of paths, never with the number
 of steps.
+
+Explicit Euler-Maruyama runs on the fixed-step lane loop
+(:mod:`fuzzybct._kernel.loop`); the implicit schemes ``"trapezoidal"`` and
+``"backward-euler"`` run on the adaptive/fixed-step lane loop
+(:mod:`fuzzybct._kernel.loop_adaptive`), which reads each path's virtual Brownian
+tree, ends its steps on the record times (where it also splits the run for the
+progress bar and Ctrl-C) and returns the same dataset, with the step counts.
 """
 
 from __future__ import annotations
@@ -61,8 +68,6 @@ class _Packed:
         Total sizes.
     s0 : ndarray
         Initial state vector of a path.
-    dynamics : tuple
-        Distinct dynamics functions, in dispatch order.
     """
 
     C: tuple
@@ -73,7 +78,6 @@ class _Packed:
     n_act: int
     n_noise: int
     s0: np.ndarray
-    dynamics: tuple
     orders: np.ndarray
     breakpoints: np.ndarray
     rho: np.ndarray
@@ -82,8 +86,6 @@ class _Packed:
     perf_params: np.ndarray
     leader_kind: int
     leader_params: np.ndarray
-    leader_fn: object
-    rows: np.ndarray
 
 
 def _pack(sc: Scenario) -> _Packed:
@@ -150,15 +152,12 @@ def _pack(sc: Scenario) -> _Packed:
         for h in range(nact[i]):
             rho_f[:, aoff[i] + h] = rho[:, i, h]
             nu_f[:, aoff[i] + h] = nu[:, i, h]
-    leader_fn = sc.leader.compiled_function()
     return _Packed(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
-                  n_act=M, n_noise=int(noff[-1]), s0=s0, dynamics=tuple(dyn), orders=orders,
+                  n_act=M, n_noise=int(noff[-1]), s0=s0, orders=orders,
                   breakpoints=np.asarray(bp, float), rho=rho_f, nu=nu_f,
                   perf_kind=int(sc.performance.kind_id),
                   perf_params=np.asarray(sc.performance.params, float),
-                  leader_kind=sc.leader.kind_id, leader_params=sc.leader.params,
-                  leader_fn=leader_fn,
-                  rows=np.stack([boff[:-1], orders], axis=1).astype(np.int64))
+                  leader_kind=sc.leader.kind_id, leader_params=sc.leader.params)
 
 
 def _pack_fuzzy(sc: Scenario, dmax: int) -> tuple:
