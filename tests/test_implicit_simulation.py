@@ -83,10 +83,14 @@ def test_paths_do_not_depend_on_first_path_lanes_or_chunks():
 def test_fixed_step_trapezoidal_agrees_with_fine_em_on_the_same_tree():
     """The same Brownian path (each path's tree) and a refinement of the implicit step.
 
-    Noise on, 10 ms from the stiff start (inputs ~1e3 .. 1e4 at t = 0).  The difference
-    of the recorded outputs to EM at 2**-20 s must fall as the trapezoidal step shrinks
-    from 2**-14 to 2**-17 s (both schemes converge to the same strong solution) and end
-    below 1e-4 (0.1 % of the outputs' range 0.1 .. 0.6; measured 2.6e-6 .. 5e-7).
+    Noise on, 7.8 ms from the stiff start (inputs ~1e3 .. 1e4 at t = 0).  The largest
+    difference of the recorded outputs to EM at 2**-20 s must fall as the trapezoidal
+    step shrinks from 2**-14 to 2**-17 s (both schemes converge to the same strong
+    solution).  Measured: 1.25e-5 and 2.7e-6 (EM at the same steps: 1.2e-4 and 2.0e-5;
+    the outputs span 0.4).  The vehicles' noise is additive (constant g), so both schemes
+    have strong order 1: EM at 2**-20 is then about 2.0e-5 / 8 ~ 2.5e-6 from the strong
+    solution, the size of the measured difference, and the bound 1e-5 at 2**-17 (4x the
+    measured value) leaves room for that error of the reference rather than testing it.
     """
     sc = load_scenario("vehicles").replace(dt=2.0 ** -20, horizon=2.0 ** -7,
                                            record_every=2.0 ** -9, noise_scale=1.0)
@@ -98,7 +102,7 @@ def test_fixed_step_trapezoidal_agrees_with_fine_em_on_the_same_tree():
         assert np.all(tr.status.values == 0)
         errs.append(float(np.max(np.abs(tr.y.values - ref.y.values))))
     assert errs[1] < errs[0]
-    assert errs[1] < 1e-4
+    assert errs[1] < 1e-5
 
 
 def test_step_underflow_is_told_apart():
@@ -220,10 +224,20 @@ def test_user_model_runs_the_implicit_schemes():
               method="trapezoidal", progress=False)
     ref = simulate(load_scenario("vehicles"), **kw)
     good = simulate(_user_vehicles(), **kw)
-    # the user copy is the built-in vehicle with the same arithmetic
+    # the user copy is the built-in vehicle with the same arithmetic (a loop that called
+    # the built-in kernel's stub for a user id would see f = 0 and another trajectory)
     np.testing.assert_array_equal(good.x.values, ref.x.values)
     np.testing.assert_array_equal(good.accepted_steps.values, ref.accepted_steps.values)
-    # its NaN drift (p[5] > 0, agent 3) is seen: status 5 at t = 0, agent 3
-    bad = simulate(_user_vehicles(bad_agent=2), **kw)
-    assert np.all(bad.status.values == kstatus.NONFINITE_DYNAMICS)
-    assert np.all(bad.stop_time.values == 0.0) and np.all(bad.stop_agent.values == 3)
+    # its NaN drift (p[5] > 0, agent 3) reaches the implicit loop: status 5 at t = 0
+    # (simulate() refuses it before compiling; the loop is called directly)
+    from fuzzybct._kernel.rng import path_keys
+
+    bad = _user_vehicles(bad_agent=2)
+    mod, m = simmod._kernel_model(bad, noise_scale=0.3, mu_clip=1.0)
+    la = simmod._adaptive_module(mod)
+    run = la.LaneRun(m, path_keys(2, 2), simmod.initial_state(_user_vehicles()), 0.01,
+                     "trapezoidal", adaptive=True, lanes=2)
+    run.advance(0.01)
+    assert np.all(run.per_path("status") == kstatus.NONFINITE_DYNAMICS)
+    assert np.all(run.per_path("stop_time") == 0.0)
+    assert np.all(run.per_path("stop_agent") == 2)        # 0-based inside the kernel
