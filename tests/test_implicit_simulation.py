@@ -241,3 +241,23 @@ def test_user_model_runs_the_implicit_schemes():
     assert np.all(run.per_path("status") == kstatus.NONFINITE_DYNAMICS)
     assert np.all(run.per_path("stop_time") == 0.0)
     assert np.all(run.per_path("stop_agent") == 2)        # 0-based inside the kernel
+
+
+def test_ctrl_c_keeps_the_finished_part(monkeypatch):
+    from fuzzybct._kernel import loop_adaptive as la
+
+    real, calls = la.LaneRun.advance, [0]
+
+    def interrupted(self, t_stop):
+        calls[0] += 1
+        if calls[0] == 4:          # the compile call, then two chunks, then Ctrl-C
+            raise KeyboardInterrupt
+        real(self, t_stop)
+
+    monkeypatch.setattr(la.LaneRun, "advance", interrupted)
+    ds = simulate("vehicles", paths=2, method="trapezoidal", noise_scale=0.0,
+                  horizon=0.01, record_every=1e-3, progress=False)
+    assert ds.attrs["partial"] == 1
+    # chunks of one record (11 records // 200 -> 1): t = 0, 1, 2 ms are recorded
+    assert np.all(np.isfinite(ds.y.values[:, :3]))
+    assert np.all(np.isnan(ds.y.values[:, 3:]))
