@@ -261,3 +261,26 @@ def test_ctrl_c_keeps_the_finished_part(monkeypatch):
     # chunks of one record (11 records // 200 -> 1): t = 0, 1, 2 ms are recorded
     assert np.all(np.isfinite(ds.y.values[:, :3]))
     assert np.all(np.isnan(ds.y.values[:, 3:]))
+
+
+def test_cli_run_and_check_take_the_implicit_flags(tmp_path):
+    from typer.testing import CliRunner
+
+    from fuzzybct.cli import app
+    from fuzzybct.io import load_result
+
+    out = tmp_path / "r.nc"
+    res = CliRunner().invoke(app, ["run", "vehicles", "--method", "trapezoidal", "--fixed-step",
+                                   "--dt", "1e-5", "--dt-min", "1e-9", "--horizon", "0.002",
+                                   "--record-every", "1e-3", "--noise-scale", "0",
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "method = trapezoidal" in text and "implicit steps, fixed dt 1e-05 s" in text
+    ds = load_result(out)
+    assert ds.attrs["adaptive"] == 0 and ds.attrs["dt_min"] == 1e-9
+    assert int(ds.accepted_steps.values[0]) == 200
+    res = CliRunner().invoke(app, ["check", "vehicles", "--method", "trapezoidal", "--rtol",
+                                   "1e-4", "--atol", "1e-8", "--dt-max", "1e-3",
+                                   "--no-diagnose"])
+    assert res.exit_code == 0, res.output
