@@ -276,6 +276,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         ``"tree"``: drawn inside the kernel from each path's virtual Brownian tree
         (counter-based normals keyed by the path's ``SeedSequence``), the path that
         runs at any step size or adaptive steps read; ``brownian_substeps`` must be 1.
+        The implicit methods always read the tree (this option is for explicit EM).
     first_path : int
         Index of the first path (>= 0): a run of paths ``a .. b-1`` can be split into
         runs with ``first_path = a, a + k, ...`` that reproduce it path by path.
