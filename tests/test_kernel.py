@@ -85,6 +85,31 @@ def test_blocks_lanes_threads_and_path_offsets_do_not_matter():
         np.testing.assert_array_equal(a.iae_transient.values, c.iae_transient.values)
 
 
+def test_thread_count_splits_blocks_and_draws_bit_identically():
+    # one thread: one block of 64 lanes and the draws in this thread; two threads: two
+    # blocks of 32 run by two threads, the paths' draws split over two threads too
+    sc = load_scenario("vehicles")
+    kw = dict(seed=5, dt=1e-5, horizon=0.002, noise_scale=0.4, progress=False)
+    a = simulate(sc, paths=48, threads=1, **kw)
+    b = simulate(sc, paths=48, threads=2, **kw)
+    np.testing.assert_array_equal(a.x.values, b.x.values)
+    np.testing.assert_array_equal(a.u.values, b.u.values)
+    np.testing.assert_array_equal(a.max_abs_u.values, b.max_abs_u.values)
+    np.testing.assert_array_equal(a.iae_transient.values, b.iae_transient.values)
+    gens = simmod._generators(5, 0, 40)
+    want = brownian_increments(simmod._generators(5, 0, 40), 7, 3, 1e-5)
+    got = np.zeros((48, 7, 3))
+    import numba
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(2)
+        simmod._draw_increments(got, gens, 7, 3, 1e-5, 1)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(got[:40], want)
+    assert np.all(got[40:] == 0.0)
+
+
 def test_first_path_is_the_spawned_child():
     seq = np.random.SeedSequence(17)
     kids = seq.spawn(6)

@@ -750,6 +750,29 @@ def _generators(seed, first_path, paths):
         seed, spawn_key=(first_path + p,)))) for p in range(paths)]
 
 
+def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
+    """:func:`~fuzzybct.integrators.brownian_increments` of every path into ``dW[:paths]``,
+    the paths split over the kernel's threads (NumPy releases the GIL while it fills; each
+    path's generator is used by one thread only, so the draws do not depend on the split).
+    Drawn in one thread these were the serial part of a multi-threaded run (about 15 % of
+    its loop time with one thread)."""
+    paths = len(gens)
+    workers = min(numba.get_num_threads(), max(1, paths // 16))
+    if workers <= 1:
+        dW[:paths] = brownian_increments(gens, nsteps, dim, dt, substeps)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    edges = np.linspace(0, paths, workers + 1).astype(int)
+
+    def part(w):
+        a, b = edges[w], edges[w + 1]
+        dW[a:b] = brownian_increments(gens[a:b], nsteps, dim, dt, substeps)
+
+    with ThreadPoolExecutor(workers) as ex:
+        list(ex.map(part, range(workers)))
+
+
 LANES_MIN, LANES_MAX = 1, 64
 """Lanes per block of the kernel (contract section 1): the smallest power of two that
 gives every thread one block, within these bounds (64 is fastest per lane here, a few
@@ -826,16 +849,16 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
             if tree:
                 pass
             elif increments is None:
-                dW[:paths] = brownian_increments(gens, nsteps, max(R, 1), dt,
-                                                 brownian_substeps)
+                _draw_increments(dW, gens, nsteps, max(R, 1), dt, brownian_substeps)
             else:
                 dW[:paths] = increments(k0, nsteps)
             nrec_chunk = (nsteps - 1) // rec_stride + 1
             rs = np.full((Pp, nrec_chunk, ns), np.nan)
             ro = np.full((Pp, nrec_chunk, 2 * N + 2 * M), np.nan)
-            mod.run_chunk(m, scheme.id, S, active, status, stop_time, stop_agent, sat, stats,
-                          count, k0, nsteps, n_steps, dt, dW, rec_stride, rs, ro, ws_rows,
-                          1 if tree else 0, keys)
+            mod.run_chunk_threaded(numba.get_num_threads(), m, scheme.id, S, active, status,
+                                   stop_time, stop_agent, sat, stats, count, k0, nsteps,
+                                   n_steps, dt, dW, rec_stride, rs, ro, ws_rows,
+                                   1 if tree else 0, keys)
             r0 = k0 // rec_stride
             out_s[:, r0:r0 + nrec_chunk] = rs[:paths]
             out_o[:, r0:r0 + nrec_chunk] = ro[:paths]

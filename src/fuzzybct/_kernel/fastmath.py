@@ -52,6 +52,23 @@ def _i2f(typingctx, x):
     return types.float64(types.int64), codegen
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` with one rounding (IEEE fused multiply-add, ``llvm.fma``): the same
+    bits on every machine, one ``vfmadd`` instruction where the CPU has FMA (a library
+    call where it has none), and it vectorises.  Used only in the polynomial (Horner)
+    evaluations below, whose error bounds it can only tighten."""
+    if not all(isinstance(x, types.Float) for x in (a, b, c)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return types.float64(types.float64, types.float64, types.float64), codegen
+
+
 _LN2_HI = 6.93147180369123816490e-01
 _LN2_LO = 1.90821492927058770002e-10
 _INV_LN2 = 1.44269504088896338700e+00
@@ -69,47 +86,23 @@ def fexp(x):
     kf = (xc * _INV_LN2 + _SHIFTER) - _SHIFTER
     r = (xc - kf * _LN2_HI) - kf * _LN2_LO
     p = 1.0 / 6227020800.0
-    p = p * r + 1.0 / 479001600.0
-    p = p * r + 1.0 / 39916800.0
-    p = p * r + 1.0 / 3628800.0
-    p = p * r + 1.0 / 362880.0
-    p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    p = p * r + 1.0
-    p = p * r + 1.0
+    p = _fma(p, r, 1.0 / 479001600.0)
+    p = _fma(p, r, 1.0 / 39916800.0)
+    p = _fma(p, r, 1.0 / 3628800.0)
+    p = _fma(p, r, 1.0 / 362880.0)
+    p = _fma(p, r, 1.0 / 40320.0)
+    p = _fma(p, r, 1.0 / 5040.0)
+    p = _fma(p, r, 1.0 / 720.0)
+    p = _fma(p, r, 1.0 / 120.0)
+    p = _fma(p, r, 1.0 / 24.0)
+    p = _fma(p, r, 1.0 / 6.0)
+    p = _fma(p, r, 0.5)
+    p = _fma(p, r, 1.0)
+    p = _fma(p, r, 1.0)
     k = numba.int64(kf)
     scale = _i2f((k + 1023) << 52)
     out = p * scale
     return out if x == x else x
-
-
-@numba.njit(**_OPTS)
-def fexpm1_small(r):
-    """``exp(r) - 1`` for ``|r| <= 0.7`` (Taylor to r^18, no cancellation)."""
-    p = 1.0 / 6402373705728000.0
-    p = p * r + 1.0 / 355687428096000.0
-    p = p * r + 1.0 / 20922789888000.0
-    p = p * r + 1.0 / 1307674368000.0
-    p = p * r + 1.0 / 87178291200.0
-    p = p * r + 1.0 / 6227020800.0
-    p = p * r + 1.0 / 479001600.0
-    p = p * r + 1.0 / 39916800.0
-    p = p * r + 1.0 / 3628800.0
-    p = p * r + 1.0 / 362880.0
-    p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    p = p * r + 1.0
-    return p * r
 
 
 _SQRT_HALF_BITS = 0x3FE6A09E667F3BCD  # bits of sqrt(1/2)
@@ -132,16 +125,16 @@ def flog(x):
     s = (m - 1.0) / (m + 1.0)
     s2 = s * s
     p = 2.0 / 23.0
-    p = p * s2 + 2.0 / 21.0
-    p = p * s2 + 2.0 / 19.0
-    p = p * s2 + 2.0 / 17.0
-    p = p * s2 + 2.0 / 15.0
-    p = p * s2 + 2.0 / 13.0
-    p = p * s2 + 2.0 / 11.0
-    p = p * s2 + 2.0 / 9.0
-    p = p * s2 + 2.0 / 7.0
-    p = p * s2 + 2.0 / 5.0
-    p = p * s2 + 2.0 / 3.0
+    p = _fma(p, s2, 2.0 / 21.0)
+    p = _fma(p, s2, 2.0 / 19.0)
+    p = _fma(p, s2, 2.0 / 17.0)
+    p = _fma(p, s2, 2.0 / 15.0)
+    p = _fma(p, s2, 2.0 / 13.0)
+    p = _fma(p, s2, 2.0 / 11.0)
+    p = _fma(p, s2, 2.0 / 9.0)
+    p = _fma(p, s2, 2.0 / 7.0)
+    p = _fma(p, s2, 2.0 / 5.0)
+    p = _fma(p, s2, 2.0 / 3.0)
     # log m = 2 s + s^3 p
     lm = 2.0 * s + s * s2 * p
     ef = numba.float64(e)
@@ -158,25 +151,25 @@ def _sincos_small(y):
     """``(sin y, cos y)`` for ``|y| <= pi/4`` (Taylor to y^19 and y^20)."""
     y2 = y * y
     ps = -1.0 / 121645100408832000.0
-    ps = ps * y2 + 1.0 / 355687428096000.0
-    ps = ps * y2 - 1.0 / 1307674368000.0
-    ps = ps * y2 + 1.0 / 6227020800.0
-    ps = ps * y2 - 1.0 / 39916800.0
-    ps = ps * y2 + 1.0 / 362880.0
-    ps = ps * y2 - 1.0 / 5040.0
-    ps = ps * y2 + 1.0 / 120.0
-    ps = ps * y2 - 1.0 / 6.0
+    ps = _fma(ps, y2, 1.0 / 355687428096000.0)
+    ps = _fma(ps, y2, -1.0 / 1307674368000.0)
+    ps = _fma(ps, y2, 1.0 / 6227020800.0)
+    ps = _fma(ps, y2, -1.0 / 39916800.0)
+    ps = _fma(ps, y2, 1.0 / 362880.0)
+    ps = _fma(ps, y2, -1.0 / 5040.0)
+    ps = _fma(ps, y2, 1.0 / 120.0)
+    ps = _fma(ps, y2, -1.0 / 6.0)
     sn = y + y * y2 * ps
     pc = 1.0 / 2432902008176640000.0
-    pc = pc * y2 - 1.0 / 6402373705728000.0
-    pc = pc * y2 + 1.0 / 20922789888000.0
-    pc = pc * y2 - 1.0 / 87178291200.0
-    pc = pc * y2 + 1.0 / 479001600.0
-    pc = pc * y2 - 1.0 / 3628800.0
-    pc = pc * y2 + 1.0 / 40320.0
-    pc = pc * y2 - 1.0 / 720.0
-    pc = pc * y2 + 1.0 / 24.0
-    pc = pc * y2 - 0.5
+    pc = _fma(pc, y2, -1.0 / 6402373705728000.0)
+    pc = _fma(pc, y2, 1.0 / 20922789888000.0)
+    pc = _fma(pc, y2, -1.0 / 87178291200.0)
+    pc = _fma(pc, y2, 1.0 / 479001600.0)
+    pc = _fma(pc, y2, -1.0 / 3628800.0)
+    pc = _fma(pc, y2, 1.0 / 40320.0)
+    pc = _fma(pc, y2, -1.0 / 720.0)
+    pc = _fma(pc, y2, 1.0 / 24.0)
+    pc = _fma(pc, y2, -0.5)
     cs = 1.0 + y2 * pc
     return sn, cs
 
@@ -199,16 +192,33 @@ def ftan(x):
 
 @numba.njit(**_OPTS)
 def ftanh(x):
-    """``tanh(x)``: ``em / (em + 2)`` with ``em = expm1(2|x|)`` from a series for
-    ``|x| <= 0.35``, ``(e - 1) / (e + 1)`` with ``e = exp(2|x|)`` otherwise (``|x|``
-    clamped at 20, where tanh is 1 in double precision); one division."""
+    """``tanh(x) = em / (em + 2)`` with ``em = expm1(2|x|)`` (``|x|`` clamped at 20, where
+    tanh is 1 in double precision): one Cody-Waite reduction ``2|x| = k ln2 + r``,
+    ``|r| <= ln2/2``, ``expm1(r)`` by its Taylor series to ``r^14``, then ``em = 2^k
+    expm1(r) + (2^k - 1)`` (exact scaling, no cancellation: for ``k = 0`` it is
+    ``expm1(r)`` itself); one polynomial and one division, no branch."""
     ax = abs(x)
-    small = ax <= 0.35
-    em = fexpm1_small(2.0 * min(ax, 0.35))
-    e = fexp(2.0 * min(ax, 20.0))
-    num = em if small else e - 1.0
-    den = em + 2.0 if small else e + 1.0
-    t = num / den
+    y = 2.0 * min(ax, 20.0)
+    kf = (y * _INV_LN2 + _SHIFTER) - _SHIFTER
+    r = (y - kf * _LN2_HI) - kf * _LN2_LO
+    p = 1.0 / 87178291200.0
+    p = _fma(p, r, 1.0 / 6227020800.0)
+    p = _fma(p, r, 1.0 / 479001600.0)
+    p = _fma(p, r, 1.0 / 39916800.0)
+    p = _fma(p, r, 1.0 / 3628800.0)
+    p = _fma(p, r, 1.0 / 362880.0)
+    p = _fma(p, r, 1.0 / 40320.0)
+    p = _fma(p, r, 1.0 / 5040.0)
+    p = _fma(p, r, 1.0 / 720.0)
+    p = _fma(p, r, 1.0 / 120.0)
+    p = _fma(p, r, 1.0 / 24.0)
+    p = _fma(p, r, 1.0 / 6.0)
+    p = _fma(p, r, 0.5)
+    p = _fma(p, r, 1.0)
+    em1 = p * r
+    scale = _i2f((numba.int64(kf) + 1023) << 52)
+    em = scale * em1 + (scale - 1.0)
+    t = em / (em + 2.0)
     t = t if x == x else x
     return t if x >= 0.0 else -t
 
@@ -226,7 +236,7 @@ def fcbrt(x):
     y = _i2f(0x553EF0FF289DD796 - bits // 3)
     for _ in range(4):
         y3 = y * y * y
-        y = y * (4.0 - ax * y3) * (1.0 / 3.0)
+        y = y * _fma(-ax, y3, 4.0) * (1.0 / 3.0)
     c = ax * y * y
     c = c + (ax / (c * c) - c) * (1.0 / 3.0)
     c = c if ax > 0.0 else 0.0

@@ -1,8 +1,8 @@
 """The fixed-step time loop over blocks of lanes (contract sections 1, 2, 4).
 
-``run_chunk`` advances every block of ``L`` lanes by up to ``nsteps`` steps:
-``prange`` over blocks; per step one evaluation of the right-hand side at
-``(t, s)`` (recorded by-products, running statistics, status), one call of the
+``run_chunk`` advances every block of ``L`` lanes by up to ``nsteps`` steps
+(``run_chunk_threaded`` splits the blocks over Python threads); per step one
+evaluation of the right-hand side at ``(t, s)`` (recorded by-products, running statistics, status), one call of the
 scheme's ``step`` through a fixed dispatch over registered scheme ids, the
 divergence check, and a masked commit.  A lane that stops is masked (its
 ``active`` flag cleared), never branched on inside the lane loops; a block
@@ -15,11 +15,11 @@ import numba
 import numpy as np
 
 from .brownian import DEPTH, increments, walker_init
-from .rhs import rhs_eval, scratch
+from .rhs import N_TMP, rhs_eval, scratch
 from .schemes.euler_maruyama import em_step
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET
 
-__all__ = ["run_chunk", "scheme_step", "init_filters", "rhs_once", "DIVERGENCE_LIMIT"]
+__all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "rhs_once", "DIVERGENCE_LIMIT"]
 
 DIVERGENCE_LIMIT = 1e12
 
@@ -32,40 +32,6 @@ def scheme_step(sid, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
     else:
         for l in range(info.shape[0]):
             info[l] = INFO_STATUS_OFFSET + DIVERGED
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _block(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
-           n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys):
-    ns = s.shape[0]
-    L = s.shape[1]
-    N = m.N
-    M = m.M
-    R = max(m.R, 1)
-    f = np.zeros((ns, L))
-    g = np.zeros((ns, m.rmax, L))
-    out = np.zeros((m.n_out, L))
-    s_new = np.zeros((ns, L))
-    err = np.zeros(L)
-    info = np.zeros(L, np.int64)
-    st = np.zeros(L, np.int64)
-    t = np.zeros(L)
-    h = np.zeros(L)
-    dWb = np.zeros((R, L))
-    ws = np.zeros((max(ws_rows, 1), L))
-    bad = np.zeros(L)
-    tmp, xb, fb, gb = scratch(m, L)
-    tb = np.zeros(L)
-    nw = R if noise_mode == 1 else 1
-    widx = np.zeros((DEPTH + 1, nw, L), np.int64)
-    wval = np.zeros((2, DEPTH + 1, nw, L))
-    wdep = np.zeros((nw, L), np.int64)
-    kb = keys[b * L:(b + 1) * L]
-    if noise_mode == 1:
-        walker_init(kb, widx, wval, wdep)
-    _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
-             n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
-             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep)
 
 
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
@@ -176,10 +142,12 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             act[l] = 0 if (act[l] == 1 and (bad[l] != 0.0 or info[l] != 0)) else act[l]
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy", nogil=True)
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
               nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys):
-    """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`.
+    """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`, one block
+    after the other, without the GIL (:func:`run_chunk_threaded` runs slices of the blocks
+    in threads).
 
     Parameters
     ----------
@@ -213,10 +181,81 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
         uint64), ``W(t_{k+1}) - W(t_k)`` on the grid ``t_k = k dt``.
     """
     nb = S.shape[0]
-    for b in numba.prange(nb):
-        _block(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
-               stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o,
-               ws_rows, noise_mode, keys)
+    ns = S.shape[1]
+    L = S.shape[2]
+    N = m.N
+    R = max(m.R, 1)
+    nw = R if noise_mode == 1 else 1
+    for b in range(nb):
+        # The block's buffers are allocated here and `_advance` is called directly: every
+        # compiled layer between the right-hand side and the function called from Python
+        # re-optimises and re-emits all of the code it calls, so each layer less is a
+        # shorter first compile (the threads are Python threads: see `run_chunk_threaded`).
+        f = np.zeros((ns, L))
+        g = np.zeros((ns, m.rmax, L))
+        out = np.zeros((m.n_out, L))
+        s_new = np.zeros((ns, L))
+        err = np.zeros(L)
+        info = np.zeros(L, np.int64)
+        st = np.zeros(L, np.int64)
+        t = np.zeros(L)
+        h = np.zeros(L)
+        dWb = np.zeros((R, L))
+        ws = np.zeros((max(ws_rows, 1), L))
+        bad = np.zeros(L)
+        tmp = np.zeros((N_TMP, L))
+        nmax = max(m.nmax, 1)
+        xb = np.zeros(nmax)
+        fb = np.zeros(nmax)
+        gb = np.zeros((nmax, m.rmax))
+        tb = np.zeros(L)
+        widx = np.zeros((DEPTH + 1, nw, L), np.int64)
+        wval = np.zeros((2, DEPTH + 1, nw, L))
+        wdep = np.zeros((nw, L), np.int64)
+        kb = keys[b * L:(b + 1) * L]
+        if noise_mode == 1:
+            walker_init(kb, widx, wval, wdep)
+        _advance(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
+                 stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, f,
+                 g, out, s_new, err, info, st, t, h, dWb, ws, bad, tmp, xb, fb, gb, noise_mode,
+                 kb, tb, widx, wval, wdep)
+
+
+def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent, sat, stats,
+                       count, k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows,
+                       noise_mode, keys):
+    """:func:`run_chunk` with the blocks split into `threads` contiguous slices, each run by
+    one Python thread (``run_chunk`` releases the GIL).
+
+    The blocks are independent, so the result does not depend on `threads` (bit for bit).
+    Threads from Python instead of ``numba.prange``: a ``parallel=True`` function adds two
+    compiled layers (the generated gufunc and its launcher), each of which re-optimises
+    and re-emits the whole kernel, about 10 s of the first compile; the slices are plain
+    views (the per-path arrays are sliced by path ``b L + l``), so no new
+    specialisation is compiled.  Arguments as :func:`run_chunk`, and ``threads`` (int).
+    """
+    nb = S.shape[0]
+    L = S.shape[2]
+    workers = max(1, min(int(threads), nb))
+    if workers == 1:
+        run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
+                  nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    edges = [nb * w // workers for w in range(workers + 1)]
+
+    def part(w):
+        a, b = edges[w], edges[w + 1]
+        pa, pb = a * L, b * L
+        dw = dW if noise_mode == 1 else dW[pa:pb]
+        run_chunk(m, sid, S[a:b], active[a:b], status[a:b], stop_time[a:b], stop_agent[a:b],
+                  sat[a:b], stats[a:b], count[a:b], k0, nsteps, n_total, dt, dw, rec_stride,
+                  rec_s[pa:pb], rec_o[pa:pb], ws_rows, noise_mode, keys[pa:pb])
+
+    with ThreadPoolExecutor(workers) as ex:
+        for fut in [ex.submit(part, w) for w in range(workers)]:
+            fut.result()  # re-raises an error of a thread
 
 
 @numba.njit(cache=True, error_model="numpy")
