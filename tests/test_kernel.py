@@ -136,7 +136,11 @@ def _user_scenario(bad_agent=None):
 
 @pytest.mark.slow  # compiles a generated kernel (1-3 min); test_simulation's funnel-exit
 # test covers a generated kernel (a user leader) in the default suite
-def test_user_functions_run_in_the_generated_kernel_and_statuses_4_5():
+def test_user_functions_run_in_the_generated_kernel_and_statuses_4_5(monkeypatch):
+    # the pre-checks (tests/test_preflight.py) refuse these scenarios before compiling;
+    # switched off here so that the kernel's own statuses 4 and 5 (its second line of
+    # defence, for values off the record grid) are exercised
+    monkeypatch.setattr(simmod._preflight, "preflight", lambda *a, **k: None)
     kw = dict(paths=2, seed=2, dt=1e-5, noise_scale=0.3, progress=False)
     # before 20 ms the user copies give the built-in trajectories (same arithmetic)
     ref = simulate(load_scenario("vehicles"), horizon=0.015, **kw)
