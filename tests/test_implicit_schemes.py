@@ -166,3 +166,51 @@ def test_strong_order_one_for_additive_noise_against_fine_em(step):
         errs.append(np.mean(np.abs(x - ref)))
     # stated order 1 for additive noise; band [0.8, 1.3] (reference error ~1e-4 of errs)
     assert 0.8 < _slope(dts, errs) < 1.3
+
+
+def _step_ws(m, s, dW, h, t, ws, theta=0.5):
+    """One theta step from `t` on the workspace `ws` (kept by the caller)."""
+    from fuzzybct._kernel.schemes.theta import theta_core
+
+    ns, L = s.shape
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    rhs_network(m, np.full(L, t), s, f, g, np.zeros((4, L)), np.zeros(L, np.int64))
+    s_new = np.zeros((ns, L))
+    info = np.zeros(L, np.int64)
+    count = np.zeros(4, np.int64)
+    theta_core(theta, 1.0, m, np.full(L, t), np.full(L, h), s, f, g, dW, np.ones(L, np.uint8),
+               ws, s_new, np.zeros(L), info, count)
+    return s_new, info, count, f, g
+
+
+def test_the_jacobian_is_kept_from_one_step_of_a_lane_to_its_next():
+    m, s, dW = _coupled(seed=6)
+    ns, L = s.shape
+    h = 1e-2
+    ws = np.zeros((theta_workspace_rows(ns, m.rmax, 3, m.N), L))
+    x1, info, c1, _, _ = _step_ws(m, s, dW, h, 0.0, ws)
+    assert np.all(info == 0)
+    assert c1[1] == m.N                     # first step: one Jacobian per block
+    # the next step of the same lanes (from t + h, at the state just solved), with a
+    # different step size: no new Jacobian (the Newton matrix is refactored from J) ...
+    x2, info2, c2, f, g = _step_ws(m, x1, dW, h / 2, h, ws)
+    assert np.all(info2 == 0) and c2[1] == 0
+    # ... and the same root as with fresh Jacobians, to the Newton tolerance
+    want = _closed_form(m, x1, dW, h / 2, 0.5, f, g)
+    tol = 10 * (NEWTON_ATOL + NEWTON_RTOL * np.abs(want))  # as in the first test above
+    assert np.all(np.abs(x2 - want) <= tol)
+    # a workspace column that last served another state differences afresh
+    x3, info3, c3, _, _ = _step_ws(m, x1 + 1.0, dW, h / 2, h, ws)
+    assert np.all(info3 == 0) and c3[1] == m.N
+
+
+def test_a_retried_step_reuses_the_jacobian_only_after_a_solved_attempt():
+    m, s, dW = _coupled(seed=7)
+    ns, L = s.shape
+    ws = np.zeros((theta_workspace_rows(ns, m.rmax, 3, m.N), L))
+    _, info, c1, _, _ = _step_ws(m, s, dW, 1e-2, 0.0, ws)
+    assert np.all(info == 0) and c1[1] == m.N
+    # the same start again (the loop rejected the step on its error estimate): reused
+    _, info, c2, _, _ = _step_ws(m, s, dW, 2.5e-3, 0.0, ws)
+    assert np.all(info == 0) and c2[1] == 0

@@ -70,7 +70,7 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
                       noise_scale: float = 1.0, ref_k: int = 20, fixed_k=(12, 13, 14, 15, 16),
                       rtols=(1e-2, 1e-3, 1e-4), methods=("trapezoidal", "backward-euler"),
                       accept_rtol: float = 0.05, lanes: int = 16, em_k=(16, 17, 18),
-                      check_ref: bool = True, ref_cache=None, log=print) -> dict:
+                      check_ref: bool = True, ref_cache=None, em_dt=(), log=print) -> dict:
     """Run the study (see the module docstring).
 
     Parameters
@@ -93,6 +93,8 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     lanes : int
     em_k : sequence of int
         Extra explicit EM steps ``2**-k`` (for the cost comparison).
+    em_dt : sequence of float
+        Extra explicit EM steps in seconds, not dyadic (e.g. the ``1e-5`` of the cost goal).
     check_ref : bool
         Also run EM at ``2 ref_dt`` (the reference's own convergence check).
     ref_cache : path, optional
@@ -154,6 +156,10 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
         r = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False, dt=2.0 ** -k,
                            lanes=lanes)
         add("fixed", "euler-maruyama", r, f"2^-{k}")
+    for dt in em_dt:
+        r = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False, dt=float(dt),
+                           lanes=lanes)
+        add("fixed", "euler-maruyama", r, f"{dt:g}")
     for meth in methods:
         for k in fixed_k:
             r = simulate_lanes(m, keys, x0, horizon, meth, adaptive=False, dt=2.0 ** -k,

@@ -21,14 +21,29 @@ on the exact residual ``F_i(X_i) = X_i - c_i - theta h f_i(t_1^-, X)`` with the
 neighbours' rows of ``X`` at their latest values, and the coupling between blocks by
 block Gauss-Seidel sweeps:
 
-- Newton, block ``i``: ``(I - theta h J_i) delta = -F_i``, ``X_i += delta``, until
-  ``|delta_r| <= NEWTON_ATOL + NEWTON_RTOL |X_r|`` for every row (at most
-  ``NEWTON_MAXIT`` iterations).  ``J_i`` is the block Jacobian by forward differences
-  (step ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel),
-  kept from one iteration to the next (a chord method) and refreshed, per lane, when an
-  iteration contracts by less than a factor 2.  The iteration converges to the root of
-  the exact residual whatever the Jacobian's accuracy (so long as it contracts): the
-  Jacobian moves the number of iterations, not the converged ``X_1``.
+- Newton, block ``i``: ``(I - theta h J_i) delta = -F_i``, ``X_i += delta``, until the
+  scaled correction ``dn = max_r |delta_r| / (NEWTON_ATOL + NEWTON_RTOL |X_r|)`` is at
+  most 1, or the remaining error estimated from the contraction ``rho = dn_k / dn_{k-1}``,
+  ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test), at most ``NEWTON_MAXIT``
+  iterations.  ``J_i`` is the block Jacobian by forward differences (step
+  ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
+  ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
+  against a second-order reference, so it is as good as an exact one for Newton).  It is
+  stored raw in the workspace and kept from one iteration to the next and from one step of
+  a lane to its next (a chord method; the Newton matrix ``I - theta h J`` is refactored
+  when ``h`` changes, which costs no evaluation), and differenced afresh, per lane, at the
+  lane's first step (or after an unsolved attempt, or when the workspace column last
+  served another state), and when an iteration contracts by less than ``REFRESH_RATE`` or
+  too slowly to converge within the iterations left (``dn rho^(left) > 1 - rho``).  The
+  iteration converges to the root of the exact residual whatever the Jacobian's accuracy
+  (so long as it contracts): the Jacobian moves the number of iterations, not the
+  converged ``X_1`` (beyond the Newton tolerance).  Why the refresh rule matters
+  (measured, ``vehicles``, printed noise, ``h = 2^-13``): the Jacobian at the predictor is
+  exact to 1e-7 but the root lies up to 8e-4 away in the high-gain zone of eq. (33), so
+  the Jacobian at the predictor is stale at the root: the chord contracts by only 0.1-0.25
+  per iteration and needs 11-17 iterations from the first correction
+  (``dn ~ 1e7 .. 3e8``), while Newton with the Jacobian refreshed converges quadratically
+  in 4-5.
 - Gauss-Seidel: sweeps over the blocks until a sweep in which no block's first Newton
   correction exceeds the Newton tolerance (at most ``GS_MAXIT`` sweeps; one sweep when
   there is one block).
@@ -64,10 +79,15 @@ whether the accepted point is inside the funnel.  ``E`` is ``O(h^2)`` without no
 ``O(h)`` with multiplicative noise (a first-order estimate: the trapezoidal rule's
 second deterministic order is not used by the step controller).
 
+Kept between steps (workspace rows): each block's raw Jacobian ``J_i`` and, per lane,
+``t_1`` and ``X_1[0]`` of the last solved step and ``t_0``, ``X_0[0]`` of the last attempt
+(the test that the stored Jacobians belong to this lane's own previous step).
+
 Orders (Ito, general multiplicative noise): strong 0.5, weak 1 for both; strong 1 for
 additive noise; without noise, order 1 (backward Euler) and 2 (trapezoidal).  Cost per
 step: per block and Newton iteration one block evaluation and one ``n x n`` solve, per
-Jacobian ``n`` block evaluations and one LU, plus one evaluation of every block at the end.
+Jacobian ``n`` block evaluations and one LU, plus one evaluation of every block at the end (Jacobians mostly reused from the previous
+step).
 """
 
 from __future__ import annotations
@@ -80,15 +100,27 @@ from .problems import block_rhs, sign_rows
 from ..status import FUNNEL_EXIT, INFO_FUNNEL, INFO_NO_CONVERGENCE, INFO_STATUS_OFFSET
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
-           "GS_MAXIT"]
+           "GS_MAXIT", "REFRESH_RATE", "JAC_REUSE", "theta_jacobians"]
 
 NEWTON_RTOL = 1e-10
-"""Newton stops when every correction is below ``NEWTON_ATOL + NEWTON_RTOL |x|``."""
+"""Newton stops when every correction (or its estimated remaining error) is below
+``NEWTON_ATOL + NEWTON_RTOL |x|``."""
 NEWTON_ATOL = 1e-12
-NEWTON_MAXIT = 10
-"""Newton iterations per block and sweep before the step is declared unsolved."""
+NEWTON_MAXIT = 20
+"""Newton iterations per block and sweep before the step is declared unsolved (10 left
+lanes unsolved at ``h = 2^-11`` on ``vehicles`` with the noise on, where Newton from the
+predictor first contracts by only ~0.8 per iteration, then quadratically)."""
 GS_MAXIT = 30
 """Block Gauss-Seidel sweeps before the step is declared unsolved."""
+REFRESH_RATE = 0.0
+"""The Jacobian is differenced afresh when an iteration's contraction ``dn_k / dn_{k-1}``
+exceeds this.  0 (Newton proper: a fresh Jacobian after every iteration that has not
+converged) was measured cheapest on the lane blocks, because a refresh in any lane costs
+the block's evaluations for all lanes: on 16 lanes of ``vehicles`` at the printed noise,
+block evaluations per step at h = 2^-11 / 2^-13 / 2^-15: 718 / 188 / 148 with 0,
+643 / 240 / 249 with 0.05, 885 / 283 / 245 with 0.12, 944 / 323 / - with 0.25."""
+JAC_REUSE = True
+"""Keep each block's Jacobian from one step of a lane to its next (chord across steps)."""
 _FD = 1.4901161193847656e-08
 _EPS = 2.220446049250313e-16
 _D0 = 1e-250
@@ -97,7 +129,20 @@ _D0 = 1e-250
 @nb.njit(cache=True)
 def theta_workspace_rows(ns, rmax, lmax, nblk):
     """Rows of the ``(rows, L)`` float64 workspace of :func:`theta_core`."""
-    return ns + 5 * lmax + 2 * lmax * rmax + (nblk + 1) * lmax * lmax + 6
+    return ns + 5 * lmax + 2 * lmax * rmax + 2 * nblk * lmax * lmax + 10
+
+
+def theta_jacobians(ws, ns, rmax, lmax, nblk):
+    """The block Jacobians that :func:`theta_core` keeps in its workspace `ws`.
+
+    Returns
+    -------
+    ndarray, shape (nblk, lmax, lmax, L)
+        A view: ``[i, r, q, l]`` = ``d f_r / d x_q`` of block ``i`` (local rows) in lane
+        ``l``, as last differenced or reused there.
+    """
+    row = ns + 5 * lmax + 2 * lmax * rmax
+    return ws[row:row + nblk * lmax * lmax].reshape((nblk, lmax, lmax, ws.shape[1]))
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -171,8 +216,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     row += lmax * rmax
     gj = ws[row:row + lmax * rmax].reshape((lmax, rmax, L))
     row += lmax * rmax
-    Mt = ws[row:row + lmax * lmax].reshape((lmax, lmax, L))
-    row += lmax * lmax
+    Jst = ws[row:row + N * lmax * lmax].reshape((N, lmax, lmax, L))   # kept between steps
+    row += N * lmax * lmax
     LU = ws[row:row + N * lmax * lmax].reshape((N, lmax, lmax, L))
     row += N * lmax * lmax
     dn = ws[row]
@@ -181,6 +226,10 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     dpert = ws[row + 3]
     esum = ws[row + 4]
     ts = ws[row + 5]
+    jt1 = ws[row + 6]          # kept between steps: t_1 of the last solved step ...
+    jx1 = ws[row + 7]          # ... and its X_1[0]; t_0 of the last attempt and its X_0[0]
+    jt0 = ws[row + 8]
+    jx0 = ws[row + 9]
     piv = np.zeros((N, lmax, L), np.int64)
     out = np.zeros((m.n_out, L))
     st = np.zeros(L, np.int64)
@@ -192,6 +241,9 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     okf = np.zeros(L, np.uint8)
     bwd = np.zeros(L, np.uint8)
     cand = np.zeros(L, np.uint8)
+    valid = np.zeros(L, np.uint8)
+    refac = np.zeros(L, np.uint8)
+    repin = np.zeros(L, np.uint8)
     pin = np.zeros((N, lmax, L), np.uint8)
     nsc = m.noise_scale
     for l in range(L):
@@ -200,6 +252,15 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         err[l] = 0.0
         t1 = t[l] + h[l]
         ts[l] = t1 - _EPS * abs(t1) if h[l] > _EPS * abs(t1) else t1   # t_1^-
+        # the stored Jacobians belong to this lane's previous step (continued from its end,
+        # or retried from its start after a solved but rejected step): reuse them;
+        # otherwise (first step, an unsolved previous attempt, another path in this column
+        # of the workspace) difference afresh
+        cont = jt1[l] > 0.0 and abs(t[l] - jt1[l]) <= 4.0 * _EPS * abs(t[l]) and s[0, l] == jx1[l]
+        retry = t[l] == jt0[l] and s[0, l] == jx0[l] and jt1[l] > 0.0    # solved, rejected
+        valid[l] = 1 if (JAC_REUSE and (cont or retry)) else 0
+        jt0[l] = t[l]
+        jx0[l] = s[0, l]
     # constant part c = X0 + (1 - theta) h f0 + noise ; predictor X = X0 + noise
     for a in range(ns):
         for l in range(L):
@@ -246,14 +307,20 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else INFO_STATUS_OFFSET + st[l]
                         alive[l] = 0
                         work[l] = 0
-                    need[l] = 1 if (work[l] and ((sweep == 0 and it == 0) or refresh[l])) else 0
-                    nneed += need[l]
+                    first = sweep == 0 and it == 0
+                    need[l] = 1 if (work[l] and ((first and not valid[l]) or refresh[l])) else 0
+                    refac[l] = 1 if (work[l] and (need[l] or (first and valid[l]) or repin[l])) else 0
+                    repin[l] = 0
+                    nneed += refac[l]
                 for r in range(nb_):
                     for l in range(L):
                         v = -(s_new[o + r, l] - c[o + r, l] - theta * h[l] * fb[r, l])
                         dl[r, l] = 0.0 if pin[i, r, l] else v
-                if nneed > 0:
-                    # forward-difference block Jacobian -> Newton matrix I - theta h J
+                nfd = 0
+                for l in range(L):
+                    nfd += need[l]
+                if nfd > 0:
+                    # forward-difference block Jacobian J (stored raw, for reuse)
                     for q in range(nb_):
                         isg = sr0 <= q < sr0 + sn
                         nzero = 0
@@ -274,7 +341,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             nb_bad += bwd[l]
                         for r in range(nb_):
                             for l in range(L):
-                                Mt[r, q, l] = -jfac * theta * h[l] * (fp[r, l] - fb[r, l]) / dpert[l]
+                                if need[l]:
+                                    Jst[i, r, q, l] = (fp[r, l] - fb[r, l]) / dpert[l]
                         if nzero > 0:
                             # sgn row at exactly 0: one-sided difference between +d and +2d,
                             # so that the jump of sgn at 0 does not enter the Jacobian
@@ -285,9 +353,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             count[0] += 1
                             for r in range(nb_):
                                 for l in range(L):
-                                    if xs[q, l] == 0.0:
-                                        Mt[r, q, l] = (-jfac * theta * h[l] * (fm[r, l] - fp[r, l])
-                                                       / dpert[l])
+                                    if need[l] and xs[q, l] == 0.0:
+                                        Jst[i, r, q, l] = (fm[r, l] - fp[r, l]) / dpert[l]
                         if nb_bad > 0:
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] - dpert[l]
@@ -303,20 +370,23 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             for r in range(nb_):
                                 for l in range(L):
                                     if bwd[l]:
-                                        Mt[r, q, l] = jfac * theta * h[l] * (fp[r, l] - fb[r, l]) / dpert[l]
+                                        Jst[i, r, q, l] = (fb[r, l] - fp[r, l]) / dpert[l]
                         for l in range(L):
                             s_new[o + q, l] = xs[q, l]
-                            Mt[q, q, l] += 1.0
                     count[1] += 1
+                if nneed > 0:
+                    # Newton matrix I - theta h J from the stored J (fresh or reused), pinned
+                    # rows replaced by identity rows
                     for r in range(nb_):
                         for q in range(nb_):
                             for l in range(L):
-                                if need[l]:
-                                    pv = (1.0 if q == r else 0.0) if pin[i, r, l] else Mt[r, q, l]
+                                if refac[l]:
+                                    idr = 1.0 if q == r else 0.0
+                                    pv = idr if pin[i, r, l] else idr - jfac * theta * h[l] * Jst[i, r, q, l]
                                     LU[i, r, q, l] = pv
-                    lu_factor(LU[i], piv[i], okf, nb_, need)
+                    lu_factor(LU[i], piv[i], okf, nb_, refac)
                     for l in range(L):
-                        if need[l]:
+                        if refac[l]:
                             refresh[l] = 0
                             if not okf[l]:
                                 info[l] = INFO_NO_CONVERGENCE
@@ -343,10 +413,16 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             info[l] = INFO_NO_CONVERGENCE
                             alive[l] = 0
                             work[l] = 0
-                        elif dn[l] <= 1.0:
-                            work[l] = 0
-                        elif dn[l] > 0.5 * dnp[l]:
-                            refresh[l] = 1
+                        else:
+                            rate = dn[l] / dnp[l]          # contraction of this iteration
+                            est = dnp[l] < np.inf and rate < 1.0 and rate / (1.0 - rate) * dn[l] <= 1.0
+                            if dn[l] <= 1.0 or est:
+                                work[l] = 0                # converged (estimated remaining error)
+                            elif rate > REFRESH_RATE or (
+                                    dn[l] * rate ** (NEWTON_MAXIT - 1 - it) > 1.0 - rate):
+                                # stale Jacobian (slow, or too slow to converge within the
+                                # iterations left): difference afresh
+                                refresh[l] = 1
                         dnp[l] = dn[l]
                 # sgn rows straddling 0: is eta = 0 the set-valued root of the row?
                 if it >= 1:
@@ -362,7 +438,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                                               st, cand, pin, xs, count)
                             for l in range(L):
                                 if cand[l]:
-                                    refresh[l] = 1
+                                    repin[l] = 1           # refactor with the pinned row
                                     dnp[l] = np.inf
             for l in range(L):
                 if work[l]:                            # Newton did not converge
@@ -425,3 +501,6 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 esum[l] += e * e
     for l in range(L):
         err[l] = np.sqrt(esum[l] / ns) if alive[l] else 0.0
+        # the Jacobians stay valid for the lane's next step if this one was solved
+        jt1[l] = t[l] + h[l] if alive[l] else -1.0
+        jx1[l] = s_new[0, l] if alive[l] else 0.0
