@@ -77,8 +77,9 @@ def _theta_step(m, s, t0, h, dW, ws=None):
 @pytest.mark.slow
 def test_newton_converges_in_the_high_gain_zone_at_large_steps(vehicles):
     # With the noise on, the chord Newton of the first version (Jacobian at the predictor,
-    # refreshed only when an iteration contracted by less than 2) failed on most of these
-    # lanes at h = 2^-13 (it contracted by 0.1-0.25 and ran out of iterations).
+    # refreshed only when an iteration contracted by less than 2, 10 iterations) left 7 of
+    # these 8 steps unsolved at h = 2^-13 (it contracted by 0.1-0.25 and ran out of
+    # iterations).
     from fuzzybct._kernel.rhs import rhs_network
     from fuzzybct._kernel.schemes.theta import NEWTON_ATOL, NEWTON_RTOL, theta_jacobians
 

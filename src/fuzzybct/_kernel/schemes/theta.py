@@ -29,12 +29,13 @@ block Gauss-Seidel sweeps:
   ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
   ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
   against a second-order reference, so it is as good as an exact one for Newton).  It is
-  stored raw in the workspace and kept from one iteration to the next and from one step of
-  a lane to its next (a chord method; the Newton matrix ``I - theta h J`` is refactored
-  when ``h`` changes, which costs no evaluation), and differenced afresh, per lane, at the
-  lane's first step (or after an unsolved attempt, or when the workspace column last
-  served another state), and when an iteration contracts by less than ``REFRESH_RATE`` or
-  too slowly to converge within the iterations left (``dn rho^(left) > 1 - rho``).  The
+  stored raw in the workspace and kept for the first iteration of the lane's next step
+  (the Newton matrix ``I - theta h J`` is refactored for the new ``h``, which costs no
+  evaluation); it is differenced afresh, per lane, at the lane's first step (or after an
+  unsolved attempt, or when the workspace column last served another state), and after
+  every iteration whose contraction exceeds ``REFRESH_RATE`` (0: every iteration that
+  has not converged, i.e. Newton proper) or that converges too slowly to finish within the
+  iterations left (``dn rho^(left) > 1 - rho``; matters only for ``REFRESH_RATE > 0``).  The
   iteration converges to the root of the exact residual whatever the Jacobian's accuracy
   (so long as it contracts): the Jacobian moves the number of iterations, not the
   converged ``X_1`` (beyond the Newton tolerance).  Why the refresh rule matters
@@ -43,7 +44,8 @@ block Gauss-Seidel sweeps:
   the Jacobian at the predictor is stale at the root: the chord contracts by only 0.1-0.25
   per iteration and needs 11-17 iterations from the first correction
   (``dn ~ 1e7 .. 3e8``), while Newton with the Jacobian refreshed converges quadratically
-  in 4-5.
+  in 4-5 (8-12 at ``h = 2^-11``).  Newton's full step is taken (no damping): with the
+  refreshed Jacobian every traced step converged without it.
 - Gauss-Seidel: sweeps over the blocks until a sweep in which no block's first Newton
   correction exceeds the Newton tolerance (at most ``GS_MAXIT`` sweeps; one sweep when
   there is one block).
