@@ -96,13 +96,15 @@ def _em(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
 @nb.njit(cache=True, error_model="numpy")
 def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_stop, bps, rec_t,
                 adaptive, reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M,
-                status, stop_time, stop_agent, sat, stats, rec_s, rec_o, p0, count, nacc, nrej):
+                status, stop_time, stop_agent, sat, stats, rec_s, rec_o, p0, count, nacc, nrej,
+                ws):
     """Advance one block of lanes until each reaches `t_stop` or stops (module docstring).
 
     Every per-lane array is the block's slice (lanes last) and carries the loop's state
     from one call to the next (``t``, ``h``, ``errp``, ``grow``, ``act``, ``bpi``, ``kg``,
-    ``ri``, ``fresh``), so that a run split at breakpoints into several calls takes the
-    same steps as one call.
+    ``ri``, ``fresh``, and the scheme's workspace ``ws``, which keeps each lane's last
+    block Jacobians for its next Newton solve), so that a run split at breakpoints into
+    several calls takes the same steps as one call.
     """
     ns, L = s.shape
     N = m.N
@@ -111,10 +113,6 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
     nro = 2 * N + 2 * M
     sat_row = nro
     agent_row = nro + 1
-    lmax = 1
-    for i in range(N):
-        lmax = max(lmax, m.boff[i + 1] - m.boff[i])
-    ws = np.zeros((theta_workspace_rows(ns, m.rmax, lmax, N), L))
     widx = np.zeros((DEPTH + 1, R, L), np.int64)
     wval = np.zeros((2, DEPTH + 1, R, L))
     wdep = np.zeros((R, L), np.int64)
@@ -295,7 +293,7 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
 @nb.njit(cache=True, parallel=True, error_model="numpy", nogil=True)
 def run_blocks(sid, m, keys, S, T, H, ERRP, GROW, ACT, BPI, KG, RI, FRESH, t_stop, bps, rec_t,
                adaptive, reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M,
-               status, stop_time, stop_agent, sat, stats, rec_s, rec_o, count, nacc, nrej):
+               status, stop_time, stop_agent, sat, stats, rec_s, rec_o, count, nacc, nrej, WS):
     """Advance every block of lanes until `t_stop` (``prange`` over blocks).
 
     Parameters
@@ -340,6 +338,9 @@ def run_blocks(sid, m, keys, S, T, H, ERRP, GROW, ACT, BPI, KG, RI, FRESH, t_sto
         network evaluation counts ``N`` block evaluations).
     nacc, nrej : ndarray of int64, shape (nb, L)
         Accepted and rejected steps per lane.
+    WS : ndarray, shape (nb, theta_workspace_rows(...), L)
+        The scheme's workspace per block, kept between calls (the lanes' last block
+        Jacobians are reused by their next Newton solve).
     """
     nblk = S.shape[0]
     L = S.shape[2]
@@ -348,7 +349,7 @@ def run_blocks(sid, m, keys, S, T, H, ERRP, GROW, ACT, BPI, KG, RI, FRESH, t_sto
                     ACT[b], BPI[b], KG[b], RI[b], FRESH[b], t_stop, bps, rec_t, adaptive,
                     reject_on_err, dt, dt_min, dt_max, k_err, ts_settle, aoff, M, status[b],
                     stop_time[b], stop_agent[b], sat[b], stats[b], rec_s, rec_o, b * L,
-                    count[b], nacc[b], nrej[b])
+                    count[b], nacc[b], nrej[b], WS[b])
 
 
 class LaneRun:
@@ -438,6 +439,8 @@ class LaneRun:
         self.count = np.zeros((nb_, 4), np.int64)
         self.nacc = np.zeros(shape, np.int64)
         self.nrej = np.zeros(shape, np.int64)
+        lmax = max(int(m.boff[i + 1] - m.boff[i]) for i in range(N))
+        self.WS = np.zeros((nb_, theta_workspace_rows(ns, m.rmax, lmax, N), L))
 
     def advance(self, t_stop: float) -> None:
         """Run every lane to `t_stop` (a breakpoint: a record time or the horizon)."""
@@ -446,7 +449,7 @@ class LaneRun:
                    self.rec_t, self.adaptive, self.reject_on_err, self.dt, self.dt_min,
                    self.dt_max, self.k_err, self.ts, self.aoff, self.M, self.status,
                    self.stop_time, self.stop_agent, self.sat, self.stats, self.rec_s,
-                   self.rec_o, self.count, self.nacc, self.nrej)
+                   self.rec_o, self.count, self.nacc, self.nrej, self.WS)
 
     def lanes_min_time(self) -> float:
         """The earliest time of a lane still running (the horizon when none is)."""

@@ -261,8 +261,11 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         cont = jt1[l] > 0.0 and abs(t[l] - jt1[l]) <= 4.0 * _EPS * abs(t[l]) and s[0, l] == jx1[l]
         retry = t[l] == jt0[l] and s[0, l] == jx0[l] and jt1[l] > 0.0    # solved, rejected
         valid[l] = 1 if (JAC_REUSE and (cont or retry)) else 0
-        jt0[l] = t[l]
-        jx0[l] = s[0, l]
+        if active[l]:
+            # a masked lane keeps its records: whether it waits while its block mates
+            # step must not change its own next solve
+            jt0[l] = t[l]
+            jx0[l] = s[0, l]
     # constant part c = X0 + (1 - theta) h f0 + noise ; predictor X = X0 + noise
     for a in range(ns):
         for l in range(L):
@@ -504,5 +507,6 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     for l in range(L):
         err[l] = np.sqrt(esum[l] / ns) if alive[l] else 0.0
         # the Jacobians stay valid for the lane's next step if this one was solved
-        jt1[l] = t[l] + h[l] if alive[l] else -1.0
-        jx1[l] = s_new[0, l] if alive[l] else 0.0
+        if active[l]:
+            jt1[l] = t[l] + h[l] if alive[l] else -1.0
+            jx1[l] = s_new[0, l] if alive[l] else 0.0
