@@ -25,8 +25,14 @@ Z_975 = 1.959963984540054
 
 def make_result(*, z_after=0.03, paths=4, horizon=20.0, dt=0.01, settling=T_S, hbar=1.0,
                 z_jitter=None, e_level=0.02, exit_t=None, div_t=None, eta_late=None,
-                flip_agent=None, seed=0) -> xr.Dataset:
-    """A result whose z is exactly `z_after` (in absolute value) for t >= T_s."""
+                flip_agent=None, seed=0, under_t=None, status=False) -> xr.Dataset:
+    """A result whose z is exactly `z_after` (in absolute value) for t >= T_s.
+
+    `under_t` (per path, NaN = never) adds step underflows; with it or `status`,
+    the result carries the kernel's per-path ``status`` (0 ok, 1 funnel exit,
+    2 diverged, 3 step underflow), ``stop_time`` and ``step_underflow_time``, as
+    an implicit run's result does.
+    """
     rng = np.random.default_rng(seed)
     t = np.round(np.arange(0.0, horizon + dt / 2, dt), 10)
     T, N, M, P = t.size, 4, 2, paths
@@ -56,20 +62,21 @@ def make_result(*, z_after=0.03, paths=4, horizon=20.0, dt=0.01, settling=T_S, h
     th = 1.0 + 0.01 * t[None, :, None] * np.ones((P, T, N))
     exit_arr = np.full(P, np.nan) if exit_t is None else np.asarray(exit_t, float)
     div_arr = np.full(P, np.nan) if div_t is None else np.asarray(div_t, float)
+    under_arr = np.full(P, np.nan) if under_t is None else np.asarray(under_t, float)
     for p in range(P):
-        stop = np.fmin(exit_arr[p], div_arr[p])
+        stop = np.fmin(np.fmin(exit_arr[p], div_arr[p]), under_arr[p])
         if np.isfinite(stop):
             gone = t > stop
             for arr in (z, y, u, omega, eta, th):
                 arr[p, gone] = np.nan
     zmax = np.abs(zval).copy()
     for p in range(P):
-        stop = np.fmin(exit_arr[p], div_arr[p])
+        stop = np.fmin(np.fmin(exit_arr[p], div_arr[p]), under_arr[p])
         if np.isfinite(stop) and stop < settling:
             zmax[p] = np.nan
     iae = np.tile(np.trapezoid(0.5 * sig[~late], t[~late]) if (~late).any() else 0.0, (P, N))
     d3 = ("path", "time", "agent")
-    return xr.Dataset(
+    out = xr.Dataset(
         {"y": (d3, y), "y_r": (("time",), y_r), "z": (d3, z), "sigma": (("time",), sig),
          "u": (d3 + ("actuator",), u), "omega": (d3 + ("actuator",), omega),
          "eta": (d3 + ("step",), eta), "theta_hat": (d3, th), "vartheta_hat": (d3, th),
@@ -85,6 +92,16 @@ def make_result(*, z_after=0.03, paths=4, horizon=20.0, dt=0.01, settling=T_S, h
         attrs={"scenario": "numerical", "settling_time": settling, "sigma_inf": SIGMA_INF,
                "hbar": hbar, "horizon": horizon, "dt": 1e-5, "seed": 0, "noise_scale": 0.01,
                "method": "euler-maruyama", "brownian_substeps": 1})
+    if under_t is not None or status:
+        code = np.where(np.isfinite(exit_arr), 1, np.where(np.isfinite(div_arr), 2, np.where(
+            np.isfinite(under_arr), 3, 0)))
+        out["status"] = (("path",), code.astype(np.int8))
+        out["stop_time"] = (("path",), np.fmin(np.fmin(exit_arr, div_arr), under_arr))
+        out["step_underflow_time"] = (("path",), under_arr)
+        out.attrs.update({"method": "trapezoidal", "rtol": 1e-3, "atol": 1e-6,
+                          "dt_min": 1e-10, "adaptive": 1})
+        out["accepted_steps"] = (("path",), np.full(P, 1000, np.int64))
+    return out
 
 
 def cell(cells, cid):
@@ -283,6 +300,51 @@ def test_funnel_exit_probability():
     h = Z_975 * math.sqrt(0.25 / 4 + Z_975 ** 2 / 64) / den
     assert (p, lo, hi) == pytest.approx((0.5, c - h, c + h))
     assert fe["median_stop_time"] == pytest.approx(1.5)
+
+
+def test_step_underflow_is_its_own_kind():
+    # paths: ok, left the funnel at 1.0, diverged at 2.0, step underflow at 3.0 and 5.0
+    ds = make_result(paths=5, exit_t=[np.nan, 1.0, np.nan, np.nan, np.nan],
+                     div_t=[np.nan, np.nan, 2.0, np.nan, np.nan],
+                     under_t=[np.nan, np.nan, np.nan, 3.0, 5.0])
+    st = an.path_status(ds)
+    assert (st["n_exited"], st["n_diverged"], st["n_underflow"], st["n_stopped"]) == (1, 1, 2, 4)
+    assert st["underflow"].tolist() == [False, False, False, True, True]
+    assert not (st["underflow"] & (st["exited"] | st["diverged"] | st["alive"])).any()
+    fe = an.funnel_exit_probability(ds)
+    assert (fe["exited"], fe["diverged"], fe["underflow"], fe["stopped"]) == (1, 1, 2, 4)
+    assert fe["p_under"] == pytest.approx(an.wilson_interval(2, 5))
+    assert fe["p_exit"] == pytest.approx(an.wilson_interval(1, 5))
+    assert (fe["median_exit_time"], fe["median_div_time"], fe["median_under_time"]) == \
+        pytest.approx((1.0, 2.0, 4.0))
+    assert fe["median_stop_time"] == pytest.approx(2.5)               # of 1, 2, 3, 5
+    c9 = cell(an.claim_cells(ds, "r"), "C9")
+    assert "step underflow 2/5" in c9.text and "left the funnel 1/5" in c9.text
+    assert c9.verdict == "fails (1/5 left the funnel, 1/5 diverged, 2/5 step underflow)"
+
+
+def test_only_step_underflow_is_never_held_nor_a_funnel_exit():
+    ds = make_result(under_t=[np.nan, 3.0, np.nan, np.nan])
+    st = an.path_status(ds)
+    assert (st["n_exited"], st["n_diverged"], st["n_underflow"]) == (0, 0, 1)
+    assert st["alive"].sum() == 3
+    cells = an.claim_cells(ds, "r")
+    for cid in ("C1.1", "C1.sup", "C2", "C3", "C7.u", "C8.1", "C9"):
+        v = cell(cells, cid).verdict
+        assert an.verdict_keyword(v) == "undecided", (cid, v)
+        assert "step floor" in v
+    # without the status variable, the times alone tell the three kinds apart
+    bare = ds.drop_vars(["status", "stop_time"])
+    st2 = an.path_status(bare)
+    assert (st2["n_exited"], st2["n_diverged"], st2["n_underflow"]) == (0, 0, 1)
+
+
+def test_status_codes_beat_the_times():
+    # status 3 with a finite diverged_time too (the kernel records only one kind per path)
+    ds = make_result(under_t=[np.nan, 3.0, np.nan, np.nan])
+    ds["diverged_time"] = (("path",), np.array([np.nan, 3.0, np.nan, np.nan]))
+    st = an.path_status(ds)
+    assert (st["n_diverged"], st["n_underflow"]) == (0, 1)
 
 
 def test_overall_verdict():

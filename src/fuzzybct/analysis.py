@@ -35,7 +35,8 @@ claim      what is measured
 Verdicts: ``holds`` (the 95 % interval lies on the claimed side of the bound
 and no path left the funnel), ``fails`` (the interval lies on the other side,
 or paths left the funnel / diverged), ``undecided`` (the interval contains
-the bound), ``n/a`` (the horizon does not reach the claim's time span).
+the bound, or paths stopped only at the adaptive step floor: a step underflow
+is never a funnel exit and never "held"), ``n/a`` (the horizon does not reach the claim's time span).
 With one path there is no interval and the point value decides.
 """
 
@@ -48,10 +49,12 @@ import numpy as np
 import xarray as xr
 from scipy import stats
 
-from fuzzybct.stats import CONFIDENCE, Estimate, fmt, mean_ci, path_status, wilson_interval
+from fuzzybct.stats import (CONFIDENCE, Estimate, fmt, mean_ci, path_status, stop_times,
+                            wilson_interval)
 
 __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci",
-           "wilson_interval", "path_status", "paper_fault_windows", "max_z_after_settling",
+           "wilson_interval", "path_status", "stop_times", "stopped_text", "stop_verdict",
+           "paper_fault_windows", "max_z_after_settling",
            "sup_mean_abs_z", "tracking_error_after_settling", "observed_bipartition",
            "actuator_fault_check", "fault_window_tracking", "transient_metrics",
            "compare_transient", "signal_bounds", "eta_decay", "funnel_exit_probability",
@@ -197,8 +200,9 @@ CLAIMS: dict[str, dict] = {
                   "guaranteed to be true, thus ensuring that control objective (b) can be "
                   "achieved.",
         },
-        "measured": "share of paths that left the funnel (|z_i1| >= sigma) or diverged "
-                    "over the horizon, Wilson 95 % interval",
+        "measured": "share of paths that stopped over the horizon, Wilson 95 % interval, "
+                    "with the three kinds apart: left the funnel (|z_i1| >= sigma), "
+                    "diverged (integrator), step underflow (adaptive step below dt_min)",
         "bound": "0",
     },
 }
@@ -515,7 +519,7 @@ def transient_metrics(ds: xr.Dataset) -> dict[str, np.ndarray]:
     z = np.abs(_ptai(ds.z))
     P = z.shape[0]
     iae = np.asarray(ds.iae_transient.transpose("path", "agent").values, float).sum(axis=1)
-    stop_time = np.fmin(ds.funnel_exit_time.values, ds.diverged_time.values)
+    stop_time = stop_times(ds)
     iae = np.where(st["stopped"] & ~(stop_time >= Ts), np.nan, iae)
     if _horizon(ds) < Ts:
         iae[:] = np.nan
@@ -732,7 +736,13 @@ def eta_decay(ds: xr.Dataset, late_fraction: float = ETA_LATE_FRACTION) -> list[
 # ---------------------------------------------------------------------------
 
 def funnel_exit_probability(ds: xr.Dataset) -> dict:
-    """C9: share of paths that left the funnel or diverged, with Wilson intervals.
+    """C9: share of paths that left the funnel, diverged or hit the step floor (Wilson).
+
+    The three ways a path stops are kept apart (status codes of
+    :mod:`fuzzybct._kernel.status`): it left the funnel (``|z_i1| >= sigma``,
+    objective (b) of the paper broken), the integrator diverged (non-finite or
+    huge state), or the adaptive step fell below ``dt_min`` (step underflow:
+    the integrator gave up, which says nothing either way about the loop).
 
     Parameters
     ----------
@@ -741,19 +751,76 @@ def funnel_exit_probability(ds: xr.Dataset) -> dict:
     Returns
     -------
     dict
-        ``n``; ``exited``, ``diverged``, ``stopped`` (counts); ``p_stop``,
-        ``p_exit``, ``p_div`` as ``(p, lo, hi)`` (Wilson 95 %);
-        ``median_stop_time`` (s, NaN when no path stopped).
+        ``n``; ``exited``, ``diverged``, ``underflow``, ``stopped`` (counts);
+        ``p_stop``, ``p_exit``, ``p_div``, ``p_under`` as ``(p, lo, hi)``
+        (Wilson 95 %); ``median_stop_time`` over every stopped path and
+        ``median_exit_time``, ``median_div_time``, ``median_under_time`` per
+        kind (s, NaN when no such path).
     """
     st = path_status(ds)
     n = st["n"]
-    stop_t = np.fmin(ds.funnel_exit_time.values, ds.diverged_time.values)
+    stop_t = stop_times(ds)
+
+    def med(mask):
+        return float(np.nanmedian(stop_t[mask])) if mask.any() and \
+            np.isfinite(stop_t[mask]).any() else float("nan")
+
     return {"n": n, "exited": st["n_exited"], "diverged": st["n_diverged"],
-            "stopped": st["n_stopped"], "p_stop": wilson_interval(st["n_stopped"], n),
+            "underflow": st["n_underflow"], "stopped": st["n_stopped"],
+            "p_stop": wilson_interval(st["n_stopped"], n),
             "p_exit": wilson_interval(st["n_exited"], n),
             "p_div": wilson_interval(st["n_diverged"], n),
-            "median_stop_time": float(np.nanmedian(stop_t)) if st["n_stopped"] else
-            float("nan")}
+            "p_under": wilson_interval(st["n_underflow"], n),
+            "median_stop_time": med(st["stopped"]),
+            "median_exit_time": med(st["exited"]),
+            "median_div_time": med(st["diverged"]),
+            "median_under_time": med(st["underflow"])}
+
+
+def stopped_text(st: dict) -> str:
+    """The stopped paths of :func:`path_status` in words, each kind apart.
+
+    Parameters
+    ----------
+    st : dict
+        A result of :func:`path_status`.
+
+    Returns
+    -------
+    str
+        e.g. ``"1/4 left the funnel, 1/4 diverged, 2/4 step underflow"`` (kinds
+        with no path are left out; ``""`` when no path stopped).
+    """
+    n = st["n"]
+    parts = [f"{st[k]}/{n} {w}" for k, w in (("n_exited", "left the funnel"),
+                                              ("n_diverged", "diverged"),
+                                              ("n_underflow", "step underflow"))
+             if st.get(k, 0)]
+    return ", ".join(parts)
+
+
+def stop_verdict(st: dict) -> str | None:
+    """The verdict that stopped paths impose on a claim, or ``None`` if none stopped.
+
+    A path that left the funnel or diverged makes the claim fail.  A path that
+    only hit the step floor (step underflow) decides nothing: the claim is
+    ``undecided``, never ``holds``.
+
+    Parameters
+    ----------
+    st : dict
+        A result of :func:`path_status`.
+
+    Returns
+    -------
+    str or None
+    """
+    if st["n_exited"] or st["n_diverged"]:
+        return f"fails ({stopped_text(st)})"
+    if st.get("n_underflow", 0):
+        return (f"undecided ({st['n_underflow']}/{st['n']} paths stopped at the step floor "
+                "dt_min: the integrator gave up, neither held nor failed)")
+    return None
 
 
 # ---------------------------------------------------------------------------
@@ -809,7 +876,7 @@ def _upper_verdict(est: Estimate, bound: float, st: dict, *, needs_settling=True
     if not reached:
         return "n/a (horizon ends before T_s)" if needs_settling else "n/a (outside the horizon)"
     if k:
-        return f"fails ({k}/{n} paths left the funnel or diverged)"
+        return stop_verdict(st)
     if est.n == 0 or not math.isfinite(est.value):
         return "n/a (no value)"
     if est.n == 1 or not math.isfinite(est.hi):
@@ -864,16 +931,14 @@ def claim_cells(ds: xr.Dataset, run: str) -> list[Cell]:
     if not reached:
         cells.append(Cell("C3", run, "n/a", "n/a (horizon ends before T_s)"))
     elif bp["n"] == 0:
-        cells.append(Cell("C3", run, "no surviving path",
-                          f"fails ({st['n_stopped']}/{st['n']} paths left the funnel or "
-                          "diverged)"))
+        cells.append(Cell("C3", run, "no surviving path", stop_verdict(st)))
     else:
         seen = (f"V1 = {_set(bp['V1'])}, V2 = {_set(bp['V2'])}" if bp["V1"] is not None
                 else "the paths disagree")
         text = (f"{seen}; {bp['n_agree']}/{bp['n']} paths as the paper; "
                 f"max |y_i - S_i y_r| = {bp['error'].text()}")
         if st["n_stopped"]:
-            verdict = f"fails ({st['n_stopped']}/{st['n']} paths left the funnel or diverged)"
+            verdict = stop_verdict(st)
         else:
             verdict = "holds" if bp["n_agree"] == bp["n"] else \
                 f"fails ({bp['n'] - bp['n_agree']}/{bp['n']} paths on other sides)"
@@ -906,6 +971,8 @@ def claim_cells(ds: xr.Dataset, run: str) -> list[Cell]:
             verdict = f"fails ({st['n_diverged']}/{st['n']} paths diverged)"
         elif st["n_exited"]:
             verdict = f"fails ({st['n_exited']}/{st['n']} paths left the funnel: e* unbounded)"
+        elif st["n_underflow"]:
+            verdict = stop_verdict(st)
         elif math.isfinite(mx):
             verdict = f"holds (on [0, {fmt(_horizon(ds))}] s)"
         else:
@@ -916,14 +983,13 @@ def claim_cells(ds: xr.Dataset, run: str) -> list[Cell]:
         lt, pk = row["late"], row["peak"]
         if not reached or lt.n == 0:
             why = "n/a (horizon ends before T_s)" if not reached else (
-                f"fails ({st['n_stopped']}/{st['n']} paths left the funnel or diverged)"
-                if st["n_stopped"] else "n/a (no value)")
+                stop_verdict(st) if st["n_stopped"] else "n/a (no value)")
             cells.append(Cell(f"C8.{row['step']}", run, "n/a", why))
             continue
         text = (f"{lt.text()} on [{fmt(row['window'][0])}, {fmt(row['window'][1])}] s; "
                 f"peak {pk.text()}; ratio {fmt(row['ratio'])}")
         if st["n_stopped"]:
-            verdict = f"fails ({st['n_stopped']}/{st['n']} paths left the funnel or diverged)"
+            verdict = stop_verdict(st)
         elif row["ratio"] < ETA_DECAY_RATIO:
             verdict = "holds"
         else:
@@ -933,11 +999,19 @@ def claim_cells(ds: xr.Dataset, run: str) -> list[Cell]:
                           {"ratio": row["ratio"]}))
     fe = funnel_exit_probability(ds)
     p, lo, hi = fe["p_stop"]
-    text = (f"left the funnel {fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}; "
-            f"P = {fmt(p)} [{fmt(lo)}, {fmt(hi)}]")
+    text = (f"left the funnel {fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}, "
+            f"step underflow {fe['underflow']}/{fe['n']}; P(stopped) = {fmt(p)} "
+            f"[{fmt(lo)}, {fmt(hi)}]")
     if fe["stopped"]:
-        text += f"; median stop at {fmt(fe['median_stop_time'])} s"
-        verdict = f"fails ({fe['stopped']}/{fe['n']} paths)"
+        text += "; median stop at " + ", ".join(
+            f"{fmt(fe[key])} s ({what})" for key, cnt, what in (
+                ("median_exit_time", "exited", "funnel"), ("median_div_time", "diverged",
+                                                           "divergence"),
+                ("median_under_time", "underflow", "underflow")) if fe[cnt])
+        if fe["exited"] or fe["diverged"]:
+            verdict = f"fails ({stopped_text(st)})"
+        else:
+            verdict = stop_verdict(st)
     else:
         verdict = f"holds (P <= {fmt(hi)} at 95 %)"
     cells.append(Cell("C9", run, text, verdict, p, {"lo": lo, "hi": hi}))

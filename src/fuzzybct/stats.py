@@ -39,6 +39,7 @@ from fuzzybct._kernel import status as _status
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["CONFIDENCE", "RULE", "Estimate", "mean_ci", "wilson_interval", "path_status",
+           "stop_times",
            "summarize", "fmt"]
 
 CONFIDENCE = 0.95
@@ -159,37 +160,71 @@ def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE
 
 
 def path_status(ds: xr.Dataset) -> dict:
-    """Which paths ran to the horizon, left the funnel or diverged.
+    """Which paths ran to the horizon, left the funnel, diverged or hit the step floor.
 
     Parameters
     ----------
     ds : xarray.Dataset
         A result of :func:`fuzzybct.simulate`.  Uses the per-path ``status``
         codes (:mod:`fuzzybct._kernel.status`) when present, else derives
-        them from ``funnel_exit_time`` and ``diverged_time`` (NaN = never).
+        them from ``funnel_exit_time``, ``diverged_time`` and
+        ``step_underflow_time`` (NaN = never).
 
     Returns
     -------
     dict
-        ``n`` (paths), boolean arrays ``exited`` (left the funnel),
-        ``diverged`` (every other non-ok code: diverged, step underflow,
-        non-finite leader or dynamics), ``stopped`` (either) and ``alive``
+        ``n`` (paths), boolean arrays ``exited`` (left the funnel, status 1),
+        ``diverged`` (the integrator's failures: diverged, non-finite leader or
+        dynamics, statuses 2, 4, 5), ``underflow`` (the adaptive step fell below
+        ``dt_min``, status 3: neither a funnel exit nor a divergence, and never
+        a path that held), ``stopped`` (any of the three) and ``alive``
         (status ok), and the counts ``n_exited``, ``n_diverged``,
-        ``n_stopped``.
+        ``n_underflow``, ``n_stopped``.
     """
     n = int(ds.sizes["path"]) if "path" in ds.sizes else 1
     if "status" in ds and ds["status"].dims == ("path",):
         code = np.asarray(ds["status"].values).astype(np.int64)
         ex = code == _status.FUNNEL_EXIT
-        dv = (code != _status.OK) & ~ex
+        uf = code == _status.STEP_UNDERFLOW
+        dv = (code != _status.OK) & ~ex & ~uf
     else:
-        ex = (np.isfinite(ds.funnel_exit_time.values) if "funnel_exit_time" in ds
-              else np.zeros(n, bool))
-        dv = (np.isfinite(ds.diverged_time.values) if "diverged_time" in ds
-              else np.zeros(n, bool))
-    st = ex | dv
-    return {"n": n, "exited": ex, "diverged": dv, "stopped": st, "alive": ~st,
-            "n_exited": int(ex.sum()), "n_diverged": int(dv.sum()), "n_stopped": int(st.sum())}
+        def _hit(name):
+            return (np.isfinite(np.asarray(ds[name].values, float)) if name in ds
+                    else np.zeros(n, bool))
+        ex = _hit("funnel_exit_time")
+        uf = _hit("step_underflow_time") & ~ex
+        dv = _hit("diverged_time") & ~ex & ~uf
+    st = ex | dv | uf
+    return {"n": n, "exited": ex, "diverged": dv, "underflow": uf, "stopped": st,
+            "alive": ~st, "n_exited": int(ex.sum()), "n_diverged": int(dv.sum()),
+            "n_underflow": int(uf.sum()), "n_stopped": int(st.sum())}
+
+
+def stop_times(ds: xr.Dataset) -> np.ndarray:
+    """Per path, the time its run stopped (NaN for a path that ran to the horizon).
+
+    Uses ``stop_time`` when present, else the earliest of ``funnel_exit_time``,
+    ``diverged_time`` and ``step_underflow_time``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(paths,)``.
+    """
+    st = path_status(ds)
+    if "stop_time" in ds:
+        t = np.asarray(ds["stop_time"].values, float).copy()
+    else:
+        t = np.full(st["n"], np.nan)
+        for name in ("funnel_exit_time", "diverged_time", "step_underflow_time"):
+            if name in ds:
+                t = np.fmin(t, np.asarray(ds[name].values, float))
+    t[st["alive"]] = np.nan
+    return t
 
 
 def _nan_note(ds: xr.Dataset, st: dict) -> str:
@@ -201,7 +236,8 @@ def _nan_note(ds: xr.Dataset, st: dict) -> str:
                 f"T_s = {float(ts):g} s; run with a horizon > T_s")
     if st["n"] and not (~st["stopped"]).any():
         return (f"NaN: no path ran to the horizon ({st['n_exited']} of {st['n']} left the "
-                f"funnel, {st['n_diverged']} diverged)")
+                f"funnel, {st['n_diverged']} diverged, {st['n_underflow']} hit the step "
+                "floor)")
     return ""
 
 

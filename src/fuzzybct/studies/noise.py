@@ -15,11 +15,17 @@ factor ``s`` (``noise_scale``; ``s = 1`` is the printed noise), simulates
     explicit Euler-Maruyama's stability limit shrinks as the noise grows
     (DESIGN.md section 3), so a divergence may be a numerical instability of
     the integrator rather than a property of the loop; such rows are flagged;
+``p_under``
+    share of paths whose adaptive step fell below ``dt_min`` (step underflow,
+    implicit methods): the integrator gave up, which is neither a funnel exit
+    nor a divergence; such rows are flagged too;
 ``zmax``
     ``E max_{t >= T_s} max_i |z_i1|`` over the paths that ran to the end
     (the kernel's running maximum over every step), Student-t 95 % interval.
 
-Every row records its ``dt`` and method.  All scales use the same seed, so the
+Each kind of stop has its count, Wilson interval and median time.  Every row
+records its ``dt``, method and tolerances (``rtol``, ``atol``: NaN for the
+fixed-step explicit method) and the mean number of accepted steps per path.  All scales use the same seed, so the
 scales share their Brownian paths (the increments are scaled, not redrawn).
 """
 
@@ -57,12 +63,19 @@ class NoiseRow:
     method : str
     paths : int
     horizon : float
-    exited, diverged : int
-        Paths that left the funnel / diverged.
-    p_exit, p_div : tuple of float
+    rtol, atol : float
+        Tolerances of an adaptive implicit run (NaN for explicit EM).
+    steps : float
+        Mean accepted steps per path (``horizon / dt`` for a fixed-step
+        explicit run; NaN when unknown).
+    exited, diverged, underflow : int
+        Paths that left the funnel / diverged / hit the step floor.
+    p_exit, p_div, p_under : tuple of float
         ``(p, lo, hi)``, Wilson 95 %.
     median_stop : float
         Median time at which the stopped paths stopped (NaN if none).
+    median_exit, median_div, median_under : float
+        Median stop time of each kind (NaN if none).
     zmax : Estimate
         ``E max_{t >= T_s} max_i |z_i1|`` over the paths that ran to the end.
     flag : str
@@ -81,6 +94,14 @@ class NoiseRow:
     median_stop: float
     zmax: Estimate
     flag: str
+    underflow: int = 0
+    p_under: tuple = (0.0, 0.0, 1.0)
+    median_exit: float = float("nan")
+    median_div: float = float("nan")
+    median_under: float = float("nan")
+    rtol: float = float("nan")
+    atol: float = float("nan")
+    steps: float = float("nan")
 
 
 def parse_scales(text: str) -> list[float]:
@@ -137,16 +158,37 @@ def noise_row(ds: xr.Dataset) -> NoiseRow:
     zm = zm[st["alive"]]
     with np.errstate(invalid="ignore"):
         per = np.array([np.nanmax(r) if np.isfinite(r).any() else np.nan for r in zm])
-    flag = ""
+    method = str(ds.attrs["method"])
+    implicit = "rtol" in ds.attrs
+    adaptive = implicit and bool(int(ds.attrs.get("adaptive", 1)))
+    flags = []
     if fe["diverged"]:
-        flag = (f"divergence ended {fe['diverged']}/{fe['n']} paths: a numerical (explicit EM "
-                f"at dt = {fmt(ds.attrs['dt'])}) or real instability; rerun at a smaller dt "
-                "to tell")
+        how = (f"{method} at dt = {fmt(ds.attrs['dt'])}" if not adaptive else
+               f"{method}, rtol = {fmt(ds.attrs['rtol'])}")
+        flags.append(f"divergence ended {fe['diverged']}/{fe['n']} paths: a numerical "
+                     f"({how}) or real instability; rerun at a smaller "
+                     f"{'tolerance' if adaptive else 'dt'} or with another method to tell")
+    if fe["underflow"]:
+        flags.append(f"step underflow ended {fe['underflow']}/{fe['n']} paths (the adaptive "
+                     f"step fell below dt_min = {fmt(ds.attrs.get('dt_min', float('nan')))} "
+                     "s): undecided, neither a funnel exit nor a divergence")
+    if "accepted_steps" in ds:
+        steps = float(np.mean(np.asarray(ds["accepted_steps"].values, float)))
+    elif not implicit:
+        steps = float(ds.attrs["horizon"]) / float(ds.attrs["dt"])
+    else:
+        steps = float("nan")
+    nan = float("nan")
     return NoiseRow(scale=float(ds.attrs["noise_scale"]), dt=float(ds.attrs["dt"]),
-                    method=str(ds.attrs["method"]), paths=fe["n"],
+                    method=method, paths=fe["n"],
                     horizon=float(ds.attrs["horizon"]), exited=fe["exited"],
                     diverged=fe["diverged"], p_exit=fe["p_exit"], p_div=fe["p_div"],
-                    median_stop=fe["median_stop_time"], zmax=mean_ci(per), flag=flag)
+                    median_stop=fe["median_stop_time"], zmax=mean_ci(per),
+                    flag="; ".join(flags), underflow=fe["underflow"], p_under=fe["p_under"],
+                    median_exit=fe["median_exit_time"], median_div=fe["median_div_time"],
+                    median_under=fe["median_under_time"],
+                    rtol=float(ds.attrs["rtol"]) if implicit else nan,
+                    atol=float(ds.attrs["atol"]) if implicit else nan, steps=steps)
 
 
 def noise_rows(datasets: Sequence[xr.Dataset]) -> list[NoiseRow]:
@@ -160,12 +202,15 @@ def noise_rows(datasets: Sequence[xr.Dataset]) -> list[NoiseRow]:
     -------
     list of NoiseRow
     """
-    return sorted((noise_row(ds) for ds in datasets), key=lambda r: (r.scale, r.dt))
+    return sorted((noise_row(ds) for ds in datasets),
+                  key=lambda r: (r.scale, r.method, r.dt,
+                                 -r.rtol if math.isfinite(r.rtol) else 0.0))
 
 
 def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: int = 4,
                 dt: float | None = None, horizon: float | None = None, seed: int = 0,
-                method: str | None = None, record_every: float | None = None,
+                method: str | None = None, rtol: float | None = None,
+                atol: float | None = None, record_every: float | None = None,
                 threads: int | None = None, progress: bool | None = None,
                 log: Callable[[str], None] | None = None, workers: int = 1,
                 scheduler: str | None = None, paths_per_task: int | None = None,
@@ -189,6 +234,10 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     dt, horizon, method : optional
         Override the scenario's values (default horizon: ``T_s + 2`` s, at
         most the scenario's horizon).
+    rtol, atol : float, optional
+        Tolerances of the adaptive implicit methods (``"trapezoidal"``,
+        ``"backward-euler"``), passed to :func:`fuzzybct.simulation.simulate`
+        and recorded in every row; default: the scenario's.
     seed : int
         Root seed; every scale uses it.
     record_every : float, optional
@@ -239,15 +288,17 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     runs = [{"scenario": sc, "paths": paths,
              "simulate": {"seed": seed, "dt": dt, "horizon": horizon,
                           "noise_scale": float(s), "method": method,
-                          "record_every": record_every}} for s in scales]
+                          "record_every": record_every, "rtol": rtol,
+                          "atol": atol}} for s in scales]
     count = [0]
 
     def done(k, ds):
         count[0] += 1
         r = noise_row(ds)
         say(f"[{count[0]}/{len(scales)}] noise scale {fmt(scales[k])}: left the funnel "
-            f"{r.exited}/{r.paths}, diverged {r.diverged}/{r.paths} "
-            f"(dt = {fmt(r.dt)}, wall {ds.attrs['wall_time_s']:.1f} s)")
+            f"{r.exited}/{r.paths}, diverged {r.diverged}/{r.paths}, step underflow "
+            f"{r.underflow}/{r.paths} ({r.method}, {_step_text(r)}, "
+            f"wall {ds.attrs['wall_time_s']:.1f} s)")
 
     if executor is not None:
         return simulate_paths(executor, runs, per_task=paths_per_task, on_done=done,
@@ -263,6 +314,18 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
 def _p(t) -> str:
     p, lo, hi = t
     return f"{fmt(p)} [{fmt(lo)}, {fmt(hi)}]"
+
+
+def _step_text(r: NoiseRow) -> str:
+    """``dt = ...`` for a fixed step, ``rtol = ..., atol = ...`` for an adaptive run."""
+    if math.isfinite(r.rtol):
+        return f"rtol = {fmt(r.rtol)}, atol = {fmt(r.atol)}"
+    return f"dt = {fmt(r.dt)}"
+
+
+def _kind(count: int, r: NoiseRow, p, med: float) -> str:
+    """``k/n``, Wilson interval and median time of one kind of stop (table cells)."""
+    return f"{count}/{r.paths} | {_p(p)} | {fmt(med) if count else '-'}"
 
 
 def noise_markdown(rows: Sequence[NoiseRow], *, scenario: str = "",
@@ -281,8 +344,10 @@ def noise_markdown(rows: Sequence[NoiseRow], *, scenario: str = "",
     -------
     str
     """
-    head = ("| noise scale | dt [s] | method | paths | horizon [s] | left the funnel | "
-            "P(left) [95 % CI] | diverged | P(diverged) [95 % CI] | median stop [s] | "
+    head = ("| noise scale | method | dt [s] | rtol | atol | steps per path | paths | "
+            "horizon [s] | left the funnel | P(left) [95 % CI] | median exit [s] | "
+            "diverged | P(diverged) [95 % CI] | median divergence [s] | step underflow | "
+            "P(underflow) [95 % CI] | median underflow [s] | "
             "E max_{t>=T_s} max_i abs(z_i1) [95 % CI] | flag |")
     lines = []
     if scenario:
@@ -290,12 +355,16 @@ def noise_markdown(rows: Sequence[NoiseRow], *, scenario: str = "",
         if reconstruction:
             cap += f" (topology: {reconstruction})"
         lines += [cap + ".", ""]
-    lines += [head, "|" + "---|" * 12]
+    lines += [head, "|" + "---|" * 19]
     for r in rows:
+        ad = math.isfinite(r.rtol)
         lines.append(
-            f"| {fmt(r.scale)} | {fmt(r.dt)} | {r.method} | {r.paths} | {fmt(r.horizon)} | "
-            f"{r.exited}/{r.paths} | {_p(r.p_exit)} | {r.diverged}/{r.paths} | "
-            f"{_p(r.p_div)} | {fmt(r.median_stop)} | "
+            f"| {fmt(r.scale)} | {r.method} | {'adaptive' if ad else fmt(r.dt)} | "
+            f"{fmt(r.rtol) if ad else '-'} | {fmt(r.atol) if ad else '-'} | "
+            f"{fmt(r.steps) if math.isfinite(r.steps) else '-'} | {r.paths} | "
+            f"{fmt(r.horizon)} | {_kind(r.exited, r, r.p_exit, r.median_exit)} | "
+            f"{_kind(r.diverged, r, r.p_div, r.median_div)} | "
+            f"{_kind(r.underflow, r, r.p_under, r.median_under)} | "
             f"{r.zmax.text() if r.zmax.n else 'n/a (no path ran to the end)'} | "
             f"{'**' + r.flag + '**' if r.flag else ''} |")
     return "\n".join(lines) + "\n"
@@ -316,21 +385,26 @@ def noise_summary(rows: Sequence[NoiseRow], sigma_inf: float | None = None) -> s
     """
     if not rows:
         return ""
-    safe = [r for r in rows if r.exited == 0 and r.diverged == 0]
-    bad = [r for r in rows if r.exited or r.diverged]
+    safe = [r for r in rows if r.exited == 0 and r.diverged == 0 and r.underflow == 0]
+    bad = [r for r in rows if r.exited or r.diverged or r.underflow]
     parts = []
     if safe:
-        parts.append("no path left the funnel or diverged at noise scale "
-                     + ", ".join(fmt(r.scale) for r in safe))
+        parts.append("no path left the funnel, diverged or hit the step floor at noise scale "
+                     + ", ".join(f"{fmt(r.scale)} ({r.method}, {_step_text(r)})" for r in safe))
     if bad:
         parts.append("paths stopped at noise scale " + ", ".join(
-            f"{fmt(r.scale)} ({r.exited}/{r.paths} left the funnel, "
-            f"{r.diverged}/{r.paths} diverged)" for r in bad))
+            f"{fmt(r.scale)} ({r.method}, {_step_text(r)}: {r.exited}/{r.paths} left the "
+            f"funnel, {r.diverged}/{r.paths} diverged, {r.underflow}/{r.paths} step "
+            "underflow)" for r in bad))
     text = "; ".join(parts) + "."
     if any(r.diverged for r in rows):
         text += (" Rows with divergence are flagged: explicit Euler-Maruyama's stability limit "
                  "shrinks as the noise grows, so these paths may have been ended by the "
                  "integrator rather than by the loop.")
+    if any(r.underflow for r in rows):
+        text += (" Rows with step underflow are flagged: the adaptive step fell below dt_min, "
+                 "so the integrator gave up; these paths are counted neither as funnel exits "
+                 "nor as paths that held.")
     if sigma_inf is not None and safe:
         worst = max(safe, key=lambda r: r.zmax.value if r.zmax.n else -1)
         if worst.zmax.n:
@@ -339,11 +413,12 @@ def noise_summary(rows: Sequence[NoiseRow], sigma_inf: float | None = None) -> s
     for r in bad:
         if r.scale != 1.0:
             continue
-        kept = r.paths - r.exited - r.diverged
+        kept = r.paths - r.exited - r.diverged - r.underflow
         p, lo, hi = wilson_interval(kept, r.paths)
-        text += (f" At the printed noise (scale 1) {kept}/{r.paths} paths ran to the end of "
-                 f"the {fmt(r.horizon)} s horizon ({r.exited} left the funnel, {r.diverged} "
-                 f"diverged, median stop at {fmt(r.median_stop)} s, dt = {fmt(r.dt)} s): the "
+        text += (f" At the printed noise (scale 1, {r.method}) {kept}/{r.paths} paths ran to "
+                 f"the end of the {fmt(r.horizon)} s horizon ({r.exited} left the funnel, "
+                 f"{r.diverged} diverged, {r.underflow} step underflow, median stop at "
+                 f"{fmt(r.median_stop)} s, {_step_text(r)}): the "
                  "simulation does not reproduce the funnel at the printed noise. The paper's "
                  "guarantee is one in probability; the measured probability of keeping the "
                  f"funnel over the horizon is {fmt(p)} [{fmt(lo)}, {fmt(hi)}] (Wilson 95 %).")
@@ -373,13 +448,24 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     fig = Figure(figsize=(7.16, 3.0), layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
     s = np.array([max(r.scale, 1e-12) for r in rows])
-    for key, lab, col, mk in (("p_exit", "left the funnel", "tab:red", "o"),
-                              ("p_div", "diverged", "tab:purple", "s")):
-        p = np.array([getattr(r, key)[0] for r in rows])
-        lo = np.array([getattr(r, key)[1] for r in rows])
-        hi = np.array([getattr(r, key)[2] for r in rows])
-        ax.errorbar(s, p, yerr=[p - lo, hi - p], color=col, marker=mk, capsize=3,
-                    label=f"P({lab}), Wilson 95 %", gid=f"noise:{key}")
+    rows = list(rows)
+    methods = sorted({(r.method, r.rtol if math.isfinite(r.rtol) else -1.0) for r in rows})
+    styles = ("-", "--", ":", "-.")
+    for j, (meth, tol) in enumerate(methods):
+        sel = [i for i, r in enumerate(rows) if (r.method, r.rtol if math.isfinite(r.rtol)
+                                                  else -1.0) == (meth, tol)]
+        tag = meth if tol < 0 else f"{meth} rtol {tol:g}"
+        suffix = "" if len(methods) == 1 else f":{tag}"
+        for key, lab, col, mk in (("p_exit", "left the funnel", "tab:red", "o"),
+                                  ("p_div", "diverged", "tab:purple", "s"),
+                                  ("p_under", "step underflow", "tab:orange", "^")):
+            p = np.array([getattr(rows[i], key)[0] for i in sel])
+            lo = np.array([getattr(rows[i], key)[1] for i in sel])
+            hi = np.array([getattr(rows[i], key)[2] for i in sel])
+            ax.errorbar(s[sel], p, yerr=[p - lo, hi - p], color=col, marker=mk, capsize=3,
+                        linestyle=styles[j % len(styles)],
+                        label=f"P({lab}){'' if len(methods) == 1 else ', ' + tag}",
+                        gid=f"noise:{key}{suffix}")
     ax.set_xscale("log")
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("noise scale (1 = printed)")
@@ -387,7 +473,7 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     ax.legend(loc="center left", fontsize=7)
     flagged = [r for r in rows if r.flag]
     for r in flagged:
-        ax.annotate("flag: div.", (max(r.scale, 1e-12), r.p_div[0]),
+        ax.annotate("flag", (max(r.scale, 1e-12), max(r.p_div[0], r.p_under[0])),
                     textcoords="offset points", xytext=(-14, -12), fontsize=6,
                     color="tab:purple")
     z = np.array([r.zmax.value if r.zmax.n else np.nan for r in rows])
@@ -460,8 +546,15 @@ def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
     sinf = float(ds0.attrs.get("sigma_inf", float("nan")))
     files: dict = {"results": []}
     if save_results:
+        def key(ds):
+            return (str(ds.attrs["method"]), float(ds.attrs.get("rtol", float("nan"))))
+        mixed = len({repr(key(ds)) for ds in datasets}) > 1
         for ds in datasets:
-            p = out / f"{stem}_scale{fmt(ds.attrs['noise_scale'])}.nc"
+            tag = ""
+            if mixed:
+                m, tol = key(ds)
+                tag = f"_{m}" + (f"_rtol{fmt(tol)}" if math.isfinite(tol) else "")
+            p = out / f"{stem}_scale{fmt(ds.attrs['noise_scale'])}{tag}.nc"
             files["results"].append(save_dataset(ds, p, overwrite=overwrite))
     md = out / f"{stem}.md"
     check_output_path(md, overwrite=overwrite)
@@ -472,13 +565,17 @@ def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
     check_output_path(cp, overwrite=overwrite)
     with open(cp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["noise_scale", "dt", "method", "paths", "horizon", "exited", "p_exit",
-                    "p_exit_lo", "p_exit_hi", "diverged", "p_div", "p_div_lo", "p_div_hi",
+        w.writerow(["noise_scale", "dt", "method", "rtol", "atol", "steps", "paths", "horizon",
+                    "exited", "p_exit", "p_exit_lo", "p_exit_hi", "median_exit",
+                    "diverged", "p_div", "p_div_lo", "p_div_hi", "median_div",
+                    "underflow", "p_under", "p_under_lo", "p_under_hi", "median_under",
                     "median_stop", "zmax", "zmax_lo", "zmax_hi", "zmax_n", "flag"])
         for r in rows:
-            w.writerow([r.scale, r.dt, r.method, r.paths, r.horizon, r.exited, *r.p_exit,
-                        r.diverged, *r.p_div, r.median_stop, r.zmax.value, r.zmax.lo,
-                        r.zmax.hi, r.zmax.n, r.flag])
+            w.writerow([r.scale, r.dt, r.method, r.rtol, r.atol, r.steps, r.paths, r.horizon,
+                        r.exited, *r.p_exit, r.median_exit, r.diverged, *r.p_div,
+                        r.median_div, r.underflow, *r.p_under, r.median_under,
+                        r.median_stop, r.zmax.value, r.zmax.lo, r.zmax.hi, r.zmax.n,
+                        r.flag])
     files["csv"] = cp
     title = (f"noise study: {scen} (topology: {recon}); dt = "
              f"{', '.join(sorted({fmt(r.dt) for r in rows}))} s, "
