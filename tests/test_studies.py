@@ -13,6 +13,7 @@ from fuzzybct.errors import ScenarioError
 from fuzzybct.graph import SignedDigraph
 from fuzzybct.studies import noise as ns
 from fuzzybct.studies import topologies as tp
+from fuzzybct import analysis as an
 from test_analysis import make_result
 
 # --- topologies: the enumeration ------------------------------------------------
@@ -128,6 +129,64 @@ def test_noise_row_counts_and_flags_divergence():
     assert "divergence ended 1/4 paths" in r.flag
     clean = ns.noise_row(make_result(exit_t=[np.nan, 1.0, np.nan, np.nan]))
     assert clean.flag == ""
+
+
+def test_noise_row_keeps_the_three_failure_kinds_apart(tmp_path):
+    # 8 paths of an adaptive implicit stand-in: 3 ok, 1 funnel exit at 1.0, 2 divergences
+    # at 2.0 and 4.0, 2 step underflows at 3.0 and 6.0
+    nan = np.nan
+    ds = make_result(paths=8, exit_t=[nan, nan, nan, 1.0, nan, nan, nan, nan],
+                     div_t=[nan, nan, nan, nan, 2.0, 4.0, nan, nan],
+                     under_t=[nan, nan, nan, nan, nan, nan, 3.0, 6.0])
+    r = ns.noise_row(ds)
+    assert (r.exited, r.diverged, r.underflow, r.paths) == (1, 2, 2, 8)
+    assert r.p_exit == pytest.approx(an.wilson_interval(1, 8))
+    assert r.p_div == pytest.approx(an.wilson_interval(2, 8))
+    assert r.p_under == pytest.approx(an.wilson_interval(2, 8))
+    assert (r.median_exit, r.median_div, r.median_under) == pytest.approx((1.0, 3.0, 4.5))
+    assert (r.method, r.rtol, r.atol, r.steps) == ("trapezoidal", 1e-3, 1e-6, 1000.0)
+    assert "divergence ended 2/8" in r.flag and "step underflow ended 2/8" in r.flag
+    assert r.zmax.n == 3                                  # only the paths that held
+    md = ns.noise_markdown([r])
+    head = [c.strip() for c in md.splitlines()[0].strip("|").split("|")]
+    cells = [c.strip() for c in md.splitlines()[2].strip("|").split("|")]
+    got = dict(zip(head, cells))
+    assert (got["left the funnel"], got["diverged"], got["step underflow"]) == \
+        ("1/8", "2/8", "2/8")
+    assert (got["median exit [s]"], got["median divergence [s]"],
+            got["median underflow [s]"]) == ("1", "3", "4.5")
+    assert (got["rtol"], got["atol"], got["dt [s]"]) == ("0.001", "1e-06", "adaptive")
+    text = ns.noise_summary([r])
+    assert "2/8 step underflow" in text and "neither as funnel exits" in text
+    em = ns.noise_row(make_result(div_t=[nan, 0.4, nan, nan]))
+    assert math.isnan(em.rtol) and em.underflow == 0 and em.steps == pytest.approx(20 / 1e-5)
+    files = ns.write_noise([ds, make_result(div_t=[nan, 0.4, nan, nan])], tmp_path)
+    import csv
+    rows = list(csv.DictReader(files["csv"].open()))
+    by = {row["method"]: row for row in rows}
+    assert by["trapezoidal"]["underflow"] == "2" and by["trapezoidal"]["diverged"] == "2"
+    assert by["trapezoidal"]["exited"] == "1" and float(by["trapezoidal"]["rtol"]) == 1e-3
+    assert float(by["trapezoidal"]["median_under"]) == 4.5
+    assert by["euler-maruyama"]["diverged"] == "1" and by["euler-maruyama"]["underflow"] == "0"
+    # two methods at the same scale: two result files, not one overwriting the other
+    assert len({p.name for p in files["results"]}) == 2
+
+
+def test_noise_study_passes_method_and_tolerances(monkeypatch):
+    from fuzzybct import _cluster
+
+    seen = []
+
+    def fake(ex, runs, **kw):
+        seen.extend(runs)
+        return []
+
+    monkeypatch.setattr(_cluster, "simulate_paths", fake)
+    ns.noise_study("numerical", [0.1, 1.0], paths=2, method="trapezoidal", rtol=1e-4,
+                   atol=1e-7, horizon=1.0, executor=object())
+    assert [r["simulate"]["noise_scale"] for r in seen] == [0.1, 1.0]
+    assert all(r["simulate"]["method"] == "trapezoidal" and r["simulate"]["rtol"] == 1e-4
+               and r["simulate"]["atol"] == 1e-7 for r in seen)
 
 
 def test_parse_scales():

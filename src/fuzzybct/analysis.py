@@ -1000,7 +1000,7 @@ def claim_cells(ds: xr.Dataset, run: str) -> list[Cell]:
     fe = funnel_exit_probability(ds)
     p, lo, hi = fe["p_stop"]
     text = (f"left the funnel {fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}, "
-            f"step underflow {fe['underflow']}/{fe['n']}; P(stopped) = {fmt(p)} "
+            f"step underflow {fe['underflow']}/{fe['n']}; P = {fmt(p)} "
             f"[{fmt(lo)}, {fmt(hi)}]")
     if fe["stopped"]:
         text += "; median stop at " + ", ".join(

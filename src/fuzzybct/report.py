@@ -359,7 +359,8 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
         save_dataset(ds, out / "results" / f"{r.id}.nc", overwrite=overwrite)
         fe = an.funnel_exit_probability(ds)
         say(f"    {r.id} simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
-            f"{fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}")
+            f"{fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}, step underflow "
+            f"{fe['underflow']}/{fe['n']}")
         if r.figures:
             t1 = time.perf_counter()
             plot_all(ds, out / "figures" / r.id)
@@ -696,7 +697,7 @@ def report_markdown(out) -> str:
           "missing; ruling R13); the comparison FTPF is an inferred form (R2).", ""]
     head = ["run", "scenario", "topology (R13 reconstruction)", "FTPF", "noise scale",
             "method", "dt [s]", "horizon [s]", "paths", "record every [s]", "seed",
-            "wall [s]", "left the funnel", "diverged", "note"]
+            "wall [s]", "left the funnel", "diverged", "step underflow", "note"]
     rows = []
     total = 0.0
     for ds in runs:
@@ -708,7 +709,8 @@ def report_markdown(out) -> str:
             ds.attrs.get("method", ""), an.fmt(ds.attrs["dt"]), an.fmt(ds.attrs["horizon"]),
             str(int(ds.sizes["path"])), an.fmt(ds.attrs.get("record_every", float("nan"))),
             str(ds.attrs.get("seed", "")), f"{float(ds.attrs.get('wall_time_s', 0)):.1f}",
-            f"{fe['exited']}/{fe['n']}", f"{fe['diverged']}/{fe['n']}", _note(ds))])
+            f"{fe['exited']}/{fe['n']}", f"{fe['diverged']}/{fe['n']}",
+            f"{fe['underflow']}/{fe['n']}", _note(ds))])
     L += _md_table(head, rows)
     L += ["", f"Simulation wall time of these runs (kernel only): {total:.0f} s.", ""]
     # --- claims
@@ -719,7 +721,9 @@ def report_markdown(out) -> str:
           "(Student t; one path: no interval), then the verdict.", "",
           "Verdicts: **holds** = the interval lies below the bound and no path left the "
           "funnel or diverged; **fails** = it lies above, or paths stopped (leaving the funnel "
-          "violates every claim after it); **undecided** = the interval contains the bound; "
+          "violates every claim after it, a divergence ends the path's evidence); "
+          "**undecided** = the interval contains the bound, or paths stopped only because "
+          "the adaptive step fell below dt_min (step underflow: neither held nor failed); "
           "**n/a** = the run's horizon does not reach the claim (e.g. it ends before T_s or "
           "before the first fault). C8 holds when the late size of eta_ij is below "
           f"{an.fmt(an.ETA_DECAY_RATIO)} of its peak on [0, T_s). The overall verdict names "
