@@ -221,6 +221,17 @@ def test_cli_study_noise_refuses_bad_scales(capsys):
     assert capsys.readouterr().err.startswith("error: ")
 
 
+def test_cli_study_noise_passes_the_tolerances(tmp_path, capsys):
+    # the bad rtol reaches the scenario's check (one line naming the field), which it only
+    # can if the flag is passed through to simulate
+    rc = cli.main(["study", "noise", "numerical", "--scales", "0.1", "--method", "trapezoidal",
+                   "--rtol", "-1", "--paths", "1", "--horizon", "0.1",
+                   "--out", str(tmp_path / "n")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "simulation.rtol = -1" in err
+
+
 def test_cli_study_topologies_refuses_unknown_example(tmp_path, capsys):
     rc = cli.main(["study", "topologies", "boats", "--out", str(tmp_path)])
     assert rc == 2

@@ -644,6 +644,10 @@ def study_noise(
     horizon: Optional[float] = typer.Option(None, help="Simulated time [s] "
                                                        "(default: T_s + 2 s)."),
     method: Optional[str] = typer.Option(None, help="Integration scheme."),
+    rtol: Optional[float] = typer.Option(None, help="Relative tolerance of the adaptive "
+                                                    "implicit methods."),
+    atol: Optional[float] = typer.Option(None, help="Absolute tolerance of the adaptive "
+                                                    "implicit methods."),
     seed: int = typer.Option(0, help="Root seed (the same Brownian paths at every scale)."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("noise"), help="Output folder."),
@@ -655,7 +659,8 @@ def study_noise(
     paths_per_task: Optional[int] = typer.Option(None, help=_PPT_HELP + " Default: all the "
                                                  "paths of a scale."),
 ):
-    """Funnel-exit and divergence probability and E max|z| against the noise scale."""
+    """Funnel-exit, divergence and step-underflow probability and E max|z| against the noise
+    scale."""
     from fuzzybct.studies.noise import (noise_markdown, noise_rows, noise_study, parse_scales,
                                         write_noise)
 
@@ -671,7 +676,7 @@ def study_noise(
             console.print(line, markup=False, highlight=False)
 
         results = noise_study(scenario, grid, paths=paths, dt=dt, horizon=horizon, seed=seed,
-                              method=method, threads=threads, log=log, workers=workers,
+                              method=method, rtol=rtol, atol=atol, threads=threads, log=log, workers=workers,
                               scheduler=scheduler, paths_per_task=paths_per_task)
         files = write_noise(results, out, overwrite=overwrite)
     except ScenarioError as err:
