@@ -158,8 +158,14 @@ def test_noise_row_keeps_the_three_failure_kinds_apart(tmp_path):
     assert (got["rtol"], got["atol"], got["dt [s]"]) == ("0.001", "1e-06", "adaptive")
     text = ns.noise_summary([r])
     assert "2/8 step underflow" in text and "neither as funnel exits" in text
+    # at the printed noise, a row that only the integrator ended is no verdict on the funnel
+    only = ns.noise_row(make_result(under_t=[nan, 0.3, nan, nan]))
+    only = ns.NoiseRow(**{**only.__dict__, "scale": 1.0})
+    text = ns.noise_summary([only])
+    assert "neither confirms nor refutes" in text and "does not reproduce" not in text
     em = ns.noise_row(make_result(div_t=[nan, 0.4, nan, nan]))
-    assert math.isnan(em.rtol) and em.underflow == 0 and em.steps == pytest.approx(20 / 1e-5)
+    assert math.isnan(em.rtol) and em.underflow == 0
+    assert em.steps == pytest.approx((3 * 20 + 0.4) / 4 / 1e-5)   # the stopped path ran 0.4 s
     files = ns.write_noise([ds, make_result(div_t=[nan, 0.4, nan, nan])], tmp_path)
     import csv
     rows = list(csv.DictReader(files["csv"].open()))

@@ -41,7 +41,7 @@ import numpy as np
 import xarray as xr
 
 from fuzzybct.analysis import (Estimate, fmt, funnel_exit_probability, mean_ci, path_status,
-                               wilson_interval)
+                               stop_times, wilson_interval)
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["NoiseRow", "noise_study", "noise_rows", "noise_row", "noise_markdown",
@@ -66,8 +66,8 @@ class NoiseRow:
     rtol, atol : float
         Tolerances of an adaptive implicit run (NaN for explicit EM).
     steps : float
-        Mean accepted steps per path (``horizon / dt`` for a fixed-step
-        explicit run; NaN when unknown).
+        Mean accepted steps per path (a fixed-step explicit run: the time each
+        path ran, to its stop or the horizon, over ``dt``; NaN when unknown).
     exited, diverged, underflow : int
         Paths that left the funnel / diverged / hit the step floor.
     p_exit, p_div, p_under : tuple of float
@@ -174,8 +174,10 @@ def noise_row(ds: xr.Dataset) -> NoiseRow:
                      "s): undecided, neither a funnel exit nor a divergence")
     if "accepted_steps" in ds:
         steps = float(np.mean(np.asarray(ds["accepted_steps"].values, float)))
-    elif not implicit:
-        steps = float(ds.attrs["horizon"]) / float(ds.attrs["dt"])
+    elif not implicit:   # fixed step: the steps each path took before it stopped
+        hz = float(ds.attrs["horizon"])
+        ran = np.where(st["stopped"], np.nan_to_num(stop_times(ds), nan=hz), hz)
+        steps = float(np.mean(ran)) / float(ds.attrs["dt"])
     else:
         steps = float("nan")
     nan = float("nan")
@@ -418,10 +420,16 @@ def noise_summary(rows: Sequence[NoiseRow], sigma_inf: float | None = None) -> s
         text += (f" At the printed noise (scale 1, {r.method}) {kept}/{r.paths} paths ran to "
                  f"the end of the {fmt(r.horizon)} s horizon ({r.exited} left the funnel, "
                  f"{r.diverged} diverged, {r.underflow} step underflow, median stop at "
-                 f"{fmt(r.median_stop)} s, {_step_text(r)}): the "
-                 "simulation does not reproduce the funnel at the printed noise. The paper's "
-                 "guarantee is one in probability; the measured probability of keeping the "
-                 f"funnel over the horizon is {fmt(p)} [{fmt(lo)}, {fmt(hi)}] (Wilson 95 %).")
+                 f"{fmt(r.median_stop)} s, {_step_text(r)}): ")
+        if r.exited:
+            text += ("paths left the funnel, so the simulation does not reproduce the funnel "
+                     "at the printed noise. The paper's guarantee is one in probability; the "
+                     "measured probability of keeping the funnel over the horizon is "
+                     f"{fmt(p)} [{fmt(lo)}, {fmt(hi)}] (Wilson 95 %).")
+        else:
+            text += ("no path was seen to leave the funnel; the runs were ended by the "
+                     "integrator (divergence or step underflow), so this row neither "
+                     "confirms nor refutes the funnel at the printed noise.")
     return text
 
 
@@ -449,12 +457,14 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     ax, ax2 = fig.subplots(1, 2)
     s = np.array([max(r.scale, 1e-12) for r in rows])
     rows = list(rows)
-    methods = sorted({(r.method, r.rtol if math.isfinite(r.rtol) else -1.0) for r in rows})
+    def group(r):   # one curve per method and setting (rtol, or the fixed dt)
+        return (r.method, f"rtol {r.rtol:g}" if math.isfinite(r.rtol) else f"dt {r.dt:.3g}")
+
+    methods = sorted({group(r) for r in rows})
     styles = ("-", "--", ":", "-.")
-    for j, (meth, tol) in enumerate(methods):
-        sel = [i for i, r in enumerate(rows) if (r.method, r.rtol if math.isfinite(r.rtol)
-                                                  else -1.0) == (meth, tol)]
-        tag = meth if tol < 0 else f"{meth} rtol {tol:g}"
+    for j, (meth, setting) in enumerate(methods):
+        sel = [i for i, r in enumerate(rows) if group(r) == (meth, setting)]
+        tag = f"{meth} {setting}"
         suffix = "" if len(methods) == 1 else f":{tag}"
         for key, lab, col, mk in (("p_exit", "left the funnel", "tab:red", "o"),
                                   ("p_div", "diverged", "tab:purple", "s"),
@@ -470,7 +480,7 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("noise scale (1 = printed)")
     ax.set_ylabel("probability over the horizon")
-    ax.legend(loc="center left", fontsize=7)
+    ax.legend(loc="center left", fontsize=7 if len(methods) == 1 else 5)
     flagged = [r for r in rows if r.flag]
     for r in flagged:
         ax.annotate("flag", (max(r.scale, 1e-12), max(r.p_div[0], r.p_under[0])),
@@ -483,8 +493,15 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     if ok.any():
         err = np.vstack([np.where(np.isfinite(zlo), z - zlo, 0), np.where(np.isfinite(zhi),
                                                                           zhi - z, 0)])
-        ax2.errorbar(s[ok], z[ok], yerr=err[:, ok], color="tab:blue", marker="o", capsize=3,
-                     label="E max$_{t\\geq T_s}$ max$_i |z_{i1}|$", gid="noise:zmax")
+        for j, g in enumerate(methods):
+            sel = np.array([group(r) == g for r in rows]) & ok
+            if not sel.any():
+                continue
+            ax2.errorbar(s[sel], z[sel], yerr=err[:, sel], marker="o", capsize=3,
+                         linestyle=styles[j % len(styles)],
+                         label="E max$_{t\\geq T_s}$ max$_i |z_{i1}|$"
+                         + ("" if len(methods) == 1 else f", {g[0]} {g[1]}"),
+                         gid="noise:zmax" + ("" if len(methods) == 1 else f":{g[0]} {g[1]}"))
         ax2.set_yscale("log")
     else:
         ax2.text(0.5, 0.5, "no path ran to the end", transform=ax2.transAxes, ha="center")
@@ -580,7 +597,8 @@ def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
     title = (f"noise study: {scen} (topology: {recon}); dt = "
              f"{', '.join(sorted({fmt(r.dt) for r in rows}))} s, "
              f"{', '.join(sorted({r.method for r in rows}))}, "
-             f"{rows[0].paths} paths, horizon {fmt(rows[0].horizon)} s")
+             f"{', '.join(str(p) for p in sorted({r.paths for r in rows}))} paths, horizon "
+             f"{', '.join(fmt(h) for h in sorted({r.horizon for r in rows}))} s")
     fig = noise_figure(rows, sigma_inf=sinf if math.isfinite(sinf) else None, title=title)
     png, pdf = save_figure(fig, out, stem)
     files["png"], files["pdf"] = png, pdf
