@@ -42,7 +42,10 @@ def test_status_codes_take_precedence_over_the_exit_times():
                  status=[codes.OK, codes.FUNNEL_EXIT, codes.STEP_UNDERFLOW])
     st = stats.path_status(ds)
     assert st["exited"].tolist() == [False, True, False]
-    assert st["diverged"].tolist() == [False, False, True]
+    # a step underflow is its own kind: neither a divergence nor a funnel exit (issue 10)
+    assert st["diverged"].tolist() == [False, False, False]
+    assert st["underflow"].tolist() == [False, False, True]
+    assert st["stopped"].tolist() == [False, True, True]
     assert float(stats.summarize(ds).max_abs_z_after_settling_mean[0]) == 1.0
 
 

@@ -482,7 +482,8 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
         say(f"implicit steps, {mode}: {ds.attrs['accepted_steps']} accepted, "
             f"{ds.attrs['rejected_steps']} rejected, {ds.attrs['rhs_evaluations']} rhs "
             f"and {ds.attrs['jacobian_evaluations']} Jacobian evaluations")
-    say(f"left the funnel: {st['n_exited']}/{st['n']}, diverged: {st['n_diverged']}/{st['n']}")
+    say(f"left the funnel: {st['n_exited']}/{st['n']}, diverged: {st['n_diverged']}/{st['n']}, "
+        f"step underflow: {st['n_underflow']}/{st['n']}")
     for line in outcome_lines(ds, sc)[1:] if "status" in ds else []:
         say(line)  # the status counts and the non-finite user functions, named
     var = summary.max_abs_z_after_settling_mean
@@ -500,9 +501,8 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
 def _all_stopped_hint(ds, st) -> str:
     """The warning printed when no path ran to the horizon: likely causes, what to try."""
     dt, method = float(ds.attrs["dt"]), str(ds.attrs["method"])
-    what = (f"{st['n_exited']} left the funnel, {st['n_diverged']} diverged"
-            if st["n_exited"] and st["n_diverged"] else
-            "every path left the funnel" if st["n_exited"] else "every path diverged")
+    from fuzzybct.analysis import stopped_text
+    what = stopped_text(st)
     other = "trapezoidal" if method != "trapezoidal" else "euler-maruyama"
     return (f"warning: no path ran to the horizon ({what}). Likely causes: a time step too "
             f"large for this stiff loop (dt = {dt:g} s, method = {method}), gains or "

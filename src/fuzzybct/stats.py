@@ -235,9 +235,10 @@ def _nan_note(ds: xr.Dataset, st: dict) -> str:
         return (f"NaN: the horizon {float(hz):g} s ends before the settling time "
                 f"T_s = {float(ts):g} s; run with a horizon > T_s")
     if st["n"] and not (~st["stopped"]).any():
+        under = (f", {st['n_underflow']} hit the step floor" if st.get("n_underflow")
+                 else "")
         return (f"NaN: no path ran to the horizon ({st['n_exited']} of {st['n']} left the "
-                f"funnel, {st['n_diverged']} diverged, {st['n_underflow']} hit the step "
-                "floor)")
+                f"funnel, {st['n_diverged']} diverged{under})")
     return ""
 
 
