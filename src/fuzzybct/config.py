@@ -257,8 +257,9 @@ class SimulationCfg(_Base):
     adaptive: bool = _f(True, d="implicit methods: adaptive steps (PI controller on the "
                                 "embedded error estimate); false: fixed steps of dt",
                         units="switch")
-    rtol: Num = _f(1e-3, d="implicit methods, adaptive: relative tolerance of the local "
-                           "error estimate", range="> 0")
+    rtol: Num = _f(1e-4, d="implicit methods, adaptive: relative tolerance of the local "
+                           "error estimate (1e-3 was 7 % off on vehicles, 1e-4 within "
+                           "0.26 %: docs/results/stiff_convergence.md)", range="> 0")
     atol: Num = _f(1e-6, d="implicit methods, adaptive: absolute tolerance of the local "
                            "error estimate", range="> 0")
     dt_min: Num = _f(1e-10, d="implicit methods: smallest step; a path whose step must fall "
@@ -562,7 +563,7 @@ class Scenario:
     raw: dict
     source: str
     adaptive: bool = True
-    rtol: float = 1e-3
+    rtol: float = 1e-4
     atol: float = 1e-6
     dt_min: float = 1e-10
     dt_max: float | None = None
