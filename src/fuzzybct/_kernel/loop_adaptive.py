@@ -64,6 +64,7 @@ import numba as nb
 import numpy as np
 
 from .brownian import DEPTH, T_TREE, increments, walker_init
+from .schemes.euler_maruyama import em_step
 from .schemes.problems import network_rhs
 from .schemes.theta import theta_core, theta_workspace_rows
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STEP_UNDERFLOW
@@ -73,24 +74,6 @@ __all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_
 
 METHOD_IDS = {"euler-maruyama": 0, "backward-euler": 1, "trapezoidal": 2}
 DIVERGENCE_LIMIT = 1e12
-
-
-@nb.njit(cache=True, error_model="numpy")
-def _em(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    ns, L = s.shape
-    for a in range(ns):
-        for l in range(L):
-            s_new[a, l] = s[a, l] + h[l] * f[a, l]
-    for i in range(m.N):
-        o = m.boff[i]
-        r0 = m.noff[i]
-        for j in range(m.order[i]):
-            for rr in range(m.noff[i + 1] - r0):
-                for l in range(L):
-                    s_new[o + j, l] += m.noise_scale * g[o + j, rr, l] * dW[r0 + rr, l]
-    for l in range(L):
-        err[l] = 0.0
-        info[l] = 0
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -113,6 +96,7 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
     nro = 2 * N + 2 * M
     sat_row = nro
     agent_row = nro + 1
+    em_count = np.zeros(4, np.int64)
     widx = np.zeros((DEPTH + 1, R, L), np.int64)
     wval = np.zeros((2, DEPTH + 1, R, L))
     wdep = np.zeros((R, L), np.int64)
@@ -214,7 +198,9 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
             hs[l] = end - t[l]
         increments(keys, t, tb, run, widx, wval, wdep, dW)
         if sid == 0:
-            _em(m, t, hs, s, f, g, dW, run, ws, s_new, err, info, count)
+            # the registered step (it counts its evaluation in the lane kernel's
+            # convention; this loop counts the network evaluation above itself)
+            em_step(m, t, hs, s, f, g, dW, run, ws, s_new, err, info, em_count)
         elif sid == 1:
             theta_core(1.0, 1.0, m, t, hs, s, f, g, dW, run, ws, s_new, err, info, count)
         else:

@@ -15,6 +15,8 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
+from .schemes.euler_maruyama import em_step  # noqa: F401 - the reference, re-exported
+
 __all__ = ["LinearModel", "linear_model", "rhs_network", "rhs_block", "be_step", "tr_step",
            "tr_step_jfac", "em_step", "run_fixed"]
 
@@ -131,26 +133,6 @@ def tr_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
 def tr_step_jfac(jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
     """Trapezoidal with the Newton matrix built from ``jfac`` times the Jacobian (tests)."""
     theta_core(0.5, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """Explicit Euler-Maruyama (the reference)."""
-    ns, L = s.shape
-    for a in range(ns):
-        for l in range(L):
-            s_new[a, l] = s[a, l] + h[l] * f[a, l]
-    for i in range(m.N):
-        o = m.boff[i]
-        r0 = m.noff[i]
-        for j in range(m.order[i]):
-            for rr in range(m.noff[i + 1] - r0):
-                for l in range(L):
-                    s_new[o + j, l] += m.noise_scale * g[o + j, rr, l] * dW[r0 + rr, l]
-    for l in range(L):
-        err[l] = 0.0
-        info[l] = 0
-    count[0] += 1
 
 
 @nb.njit(cache=True, error_model="numpy")
