@@ -327,3 +327,19 @@ def test_an_unexpected_exception_is_one_line_without_debug(monkeypatch, capsys, 
     with pytest.raises(TypeError):
         main(["--debug", *argv])
     assert list(tmp_path.iterdir()) == []  # the lock is released
+
+
+def test_an_adaptive_implicit_run_is_not_counted_in_steps_of_dt():
+    # adaptive steps lie between dt_min and dt_max: dt (1e-12 here) is not the run's step,
+    # and the implicit driver keeps no increments, so neither check may refuse on dt
+    pf = _pf()
+    sc = load_scenario("numerical").replace(dt=1e-12, horizon=0.5, record_every=0.5,
+                                            method="trapezoidal", adaptive=True)
+    plan = pf.preflight(sc, paths=1, seed=0)
+    assert plan.memory_bytes < 2 ** 30
+    # fixed implicit steps of dt are counted as before
+    with pytest.raises(ScenarioError, match="2e12 agent-steps per path"):
+        pf.preflight(sc.replace(adaptive=False), paths=1, seed=0)
+    # the fewest steps of an adaptive run: N x horizon / dt_max
+    with pytest.raises(ScenarioError, match=r"dt_max = 4 x 0.5 s / 1e-12 s = 2e12 agent-steps"):
+        pf.preflight(sc.replace(dt_min=1e-13, dt_max=1e-12), paths=1, seed=0)

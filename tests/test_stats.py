@@ -49,6 +49,26 @@ def test_status_codes_take_precedence_over_the_exit_times():
     assert float(stats.summarize(ds).max_abs_z_after_settling_mean[0]) == 1.0
 
 
+def test_the_summary_reports_the_step_underflow_probability_apart():
+    # 4 paths: ok, funnel exit, step underflow, step underflow: each kind its own probability
+    ds = _result([[1.0], [2.0], [4.0], [3.0]], [np.nan] * 4, [np.nan] * 4,
+                 status=[codes.OK, codes.FUNNEL_EXIT, codes.STEP_UNDERFLOW,
+                         codes.STEP_UNDERFLOW])
+    s = stats.summarize(ds)
+    assert float(s.step_underflow_probability) == 0.5
+    assert float(s.funnel_exit_probability) == 0.25
+    assert float(s.divergence_probability) == 0.0
+    lo, hi = stats.wilson_interval(2, 4)[1:]
+    assert float(s.step_underflow_probability_ci95_low) == lo
+    assert float(s.step_underflow_probability_ci95_high) == hi
+    # without statuses, from the stop times; a fixed-step result has no underflow column
+    ds2 = _result([[1.0], [2.0]], [np.nan, np.nan], [np.nan, np.nan])
+    ds2["step_underflow_time"] = ("path", [np.nan, 0.4])
+    assert float(stats.summarize(ds2).step_underflow_probability) == 0.5
+    assert float(stats.summarize(ds2.drop_vars("step_underflow_time"))
+                 .step_underflow_probability) == 0.0
+
+
 @pytest.mark.parametrize("k,n", [(0, 1), (0, 5), (1, 3), (7, 20), (20, 20)])
 def test_wilson_interval_is_the_closed_form(k, n):
     z = 1.959963984540054  # 0.975 quantile of N(0, 1) (tables)

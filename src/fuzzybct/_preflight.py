@@ -13,7 +13,10 @@ What is checked, in this order (the cheap arithmetic first):
 1. ``paths`` and ``seed`` (an integer in ``0 .. 2**63 - 1``: it is the root of
    ``numpy.random.SeedSequence`` and is stored as a 64-bit attribute).
 2. The step count: ``N x horizon / dt`` agent-steps per path above ``max_steps``
-   (default :data:`DEFAULT_MAX_STEPS`) is refused with the count.
+   (default :data:`DEFAULT_MAX_STEPS`) is refused with the count.  An adaptive
+   implicit run has no step count before it runs (its steps lie between ``dt_min``
+   and ``dt_max``): it is refused only when even its fewest steps,
+   ``N x horizon / dt_max``, are above the limit.
 3. Memory: an estimate of the peak (:func:`memory_estimate`) above the memory
    available now (:func:`available_memory`) is refused with the estimate, its
    parts and the options that reduce it.
@@ -189,18 +192,35 @@ def step_count(sc, max_steps: float | None = None) -> tuple[int, int]:
     Returns
     -------
     (int, int)
-        ``n_steps`` and ``N x n_steps``.
+        ``n_steps`` and ``N x n_steps`` (steps of ``dt``, the record grid's unit).
+        For an adaptive implicit run (``method`` implicit and ``adaptive``) the steps
+        are not known before the run and ``dt`` is not its step: the limit is applied
+        to its fewest steps, ``N x horizon / dt_max`` (``dt_max`` defaults to the
+        horizon, one step), and the counts returned are still those of ``dt``.
 
     Raises
     ------
     ScenarioError
     """
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
     limit = DEFAULT_MAX_STEPS if max_steps is None else max_steps
     if not (isinstance(limit, (int, float, np.integer, np.floating)) and limit > 0):
         raise ScenarioError("must be > 0 (agent-steps per path; inf lifts the limit)",
                             field="max_steps", value=max_steps)
     n_steps = int(round(sc.horizon / sc.dt))
     agent_steps = sc.n_agents * n_steps
+    if sc.method in IMPLICIT_METHODS and getattr(sc, "adaptive", False):
+        dt_max = float(sc.dt_max) if sc.dt_max is not None else float(sc.horizon)
+        fewest = sc.n_agents * max(1, math.ceil(sc.horizon / dt_max - 1e-9))
+        if fewest > limit:
+            raise ScenarioError(
+                f"N x horizon / dt_max = {sc.n_agents} x {sc.horizon:g} s / {dt_max:g} s = "
+                f"{_g(fewest)} agent-steps per path (the fewest an adaptive run can take) is "
+                f"above the limit of {_g(limit)}; raise dt_max or shorten the horizon, or "
+                f"pass --max-steps (API: max_steps=) {_g(fewest)} to run it anyway",
+                field="steps", value=fewest, source=sc.source)
+        return n_steps, agent_steps
     if agent_steps > limit:
         raise ScenarioError(
             f"N x horizon / dt = {sc.n_agents} x {sc.horizon:g} s / {sc.dt:g} s = "
@@ -257,12 +277,17 @@ def memory_estimate(sc, paths: int, *, brownian_substeps: int = 1, writes: bool 
     per_rec_ds = N * (nmax + (nmax - 1) + nmax + 3 + 2 * Mmax + 1)
     dataset = 8 * P * n_rec * per_rec_ds
     encoded = dataset + 8 * P * n_rec * 2 * N if writes else 0
-    # one chunk: ~32 MiB of increments, never less than one record interval
+    # one chunk: ~32 MiB of increments, never less than one record interval (the
+    # implicit driver reads each path's Brownian tree and keeps no increments)
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
     per_step = P * R * 8 * brownian_substeps
     chunk = max(rec_stride, (32 * 2 ** 20 // max(per_step, 1)) // rec_stride * rec_stride)
     chunk = min(chunk, max(rec_stride, 2_000_000 // (P * N) // rec_stride * rec_stride))
     chunk = min(chunk, max(rec_stride, (n_steps // rec_stride + 1) * rec_stride))
     chunk_bytes = per_step * chunk + 8 * P * (chunk // rec_stride + 1) * per_rec
+    if sc.method in IMPLICIT_METHODS:
+        chunk_bytes = 0
     overhead = _PER_PATH_OVERHEAD * P
     peak = overhead + max(samples + chunk_bytes, samples + dataset, dataset + encoded)
     parts = {"recorded samples": samples, "result dataset": dataset,

@@ -263,8 +263,10 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
         ``paths_past_settling`` (the number of paths averaged) and
         ``max_abs_u`` (max over every path and step of ``|u_ih|``, eq. (33):
         a stopped path's inputs before the stop count, they are what an
-        actuator saw).  Scalars: ``funnel_exit_probability`` and
-        ``divergence_probability`` with 95 % Wilson intervals, and
+        actuator saw).  Scalars: ``funnel_exit_probability``,
+        ``divergence_probability`` and ``step_underflow_probability`` (the
+        adaptive step fell below ``dt_min``: neither kind, the run decided
+        nothing; 0 for fixed steps), each with its 95 % Wilson interval, and
         ``wall_time_s``.  A NaN statistic carries a ``note`` attribute saying
         why; ``attrs["rule"]`` states the rule (:data:`RULE`).
     """
@@ -286,6 +288,7 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
                          for i in range(u.shape[1])])
     pe, pe_lo, pe_hi = wilson_interval(st["n_exited"], P)
     pd, pd_lo, pd_hi = wilson_interval(st["n_diverged"], P)
+    pu, pu_lo, pu_hi = wilson_interval(st["n_underflow"], P)
     from fuzzybct._metadata import _units
 
     note = _nan_note(ds, st)
@@ -327,6 +330,14 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
             "divergence_probability_ci95_low": ((), pd_lo, {
                 "long_name": f"{level} Wilson interval, low", "units": "1"}),
             "divergence_probability_ci95_high": ((), pd_hi, {
+                "long_name": f"{level} Wilson interval, high", "units": "1"}),
+            "step_underflow_probability": ((), pu, {
+                "long_name": "fraction of paths stopped because the adaptive step fell "
+                             "below dt_min (neither a funnel exit nor a divergence)",
+                "units": "1"}),
+            "step_underflow_probability_ci95_low": ((), pu_lo, {
+                "long_name": f"{level} Wilson interval, low", "units": "1"}),
+            "step_underflow_probability_ci95_high": ((), pu_hi, {
                 "long_name": f"{level} Wilson interval, high", "units": "1"}),
             "wall_time_s": ((), float(ds.attrs.get("wall_time_s", np.nan)), {
                 "long_name": "wall time of the simulation (compilation excluded)",

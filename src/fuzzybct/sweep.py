@@ -1013,7 +1013,8 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
     header : list of str
     rows : list of list of str
         ``E max |z|`` is the largest over agents of the per-agent mean (with that
-        agent's Student-t interval); the probabilities carry Wilson intervals.
+        agent's Student-t interval); the probabilities (left the funnel, diverged,
+        and step underflow where the result has it) carry Wilson intervals.
 
     Raises
     ------
@@ -1021,8 +1022,12 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
         If `ds` is not a sweep result.
     """
     keys = _grid_keys(ds)
-    header = keys + ["status", "paths", _STATS[0][1] + " [95 % CI]",
-                     "P(left the funnel) [95 % CI]", "P(diverged) [95 % CI]", "max abs(u)"]
+    probs = ["funnel_exit_probability", "divergence_probability"]
+    names = ["P(left the funnel) [95 % CI]", "P(diverged) [95 % CI]"]
+    if "step_underflow_probability" in ds:       # files of earlier versions lack it
+        probs.append("step_underflow_probability")
+        names.append("P(step underflow) [95 % CI]")
+    header = keys + ["status", "paths", _STATS[0][1] + " [95 % CI]", *names, "max abs(u)"]
     dims = [dim_name(k) for k in keys]  # the dataset's dimensions (identifiers)
     rows = []
     for index in np.ndindex(*(ds.sizes[d] for d in dims)):
@@ -1038,7 +1043,7 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
             row.append(f"{z[a]:.4g} [{lo:.4g}, {hi:.4g}] (agent {a + 1})")
         else:
             row.append("n/a")
-        for name in ("funnel_exit_probability", "divergence_probability"):
+        for name in probs:
             v = float(pt[name].values)
             row.append("n/a" if not math.isfinite(v) else
                        f"{v:.3g} [{float(pt[name + '_ci95_low']):.3g}, "
