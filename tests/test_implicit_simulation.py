@@ -177,8 +177,10 @@ def test_implicit_method_refuses_brownian_substeps():
         simulate("vehicles", horizon=0.001, method="trapezoidal", brownian_substeps=2)
 
 
-def _user_vehicles(bad_agent=None):
-    """vehicles with its dynamics given as a user function (a generated kernel package)."""
+def _user_vehicles(bad_agent=None, nan_below=None):
+    """vehicles with its dynamics given as a user function (a generated kernel package);
+    agent `bad_agent` (0-based) has a NaN drift, everywhere or where its position is
+    below `nan_below`."""
     import tomllib
 
     from fuzzybct.config import parse_scenario
@@ -188,7 +190,8 @@ def _user_vehicles(bad_agent=None):
     d["agents"]["model"] = "user_models:vehicle_copy"
     d["agents"]["order"] = 2
     d["agents"]["noise_dim"] = 1
-    d["agents"]["params"] = [[0.5, 0.5, 0.02, 10.0, 0.1, 1.0 if i == bad_agent else 0.0]
+    bad = 1.0 if nan_below is None else -float(nan_below)
+    d["agents"]["params"] = [[0.5, 0.5, 0.02, 10.0, 0.1, bad if i == bad_agent else 0.0]
                              for i in range(n)]
     return parse_scenario(d)
 
@@ -241,6 +244,13 @@ def test_user_model_runs_the_implicit_schemes():
     assert np.all(run.per_path("status") == kstatus.NONFINITE_DYNAMICS)
     assert np.all(run.per_path("stop_time") == 0.0)
     assert np.all(run.per_path("stop_agent") == 2)        # 0-based inside the kernel
+    # a drift that turns NaN only on the way (agent 3's position falls from 0.3 to 0.264
+    # over these 10 ms) is first met inside a Newton solve: the step reports status 5
+    # with the agent, which the dataset names (1-based), not agent 0 or none
+    late = simulate(_user_vehicles(bad_agent=2, nan_below=0.285), **kw)
+    assert late.status.values.tolist() == [kstatus.NONFINITE_DYNAMICS] * 2
+    assert np.all((late.stop_time.values > 0.0) & (late.stop_time.values < 0.01))
+    assert late.stop_agent.values.tolist() == [3, 3]
 
 
 def test_ctrl_c_keeps_the_finished_part(monkeypatch):

@@ -202,3 +202,36 @@ def test_in_kernel_tree_increments_are_the_trees_grid_increments():
                  first_path=1)
     np.testing.assert_array_equal(a.x.values[1:], c.x.values)
     assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
+
+
+def test_the_compile_notice_announces_the_last_measured_compile(tmp_path, monkeypatch):
+    """The spinner's "about N s" is the last first-compile measured here, per loop."""
+    from types import SimpleNamespace
+
+    from fuzzybct._kernel import compile as kcompile
+
+    monkeypatch.setenv("FUZZYBCT_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("FUZZYBCT_QUIET_COMPILE", raising=False)
+
+    def run_blocks():     # a loop without a disk cache: kernel_cached() is False
+        pass
+
+    mod = SimpleNamespace(run_chunk=run_blocks)
+    note = kcompile.compile_notice(mod)
+    assert note.estimate() == kcompile.compile_notice.ESTIMATE_S["run_blocks"]
+    clock = iter([100.0, 112.3])
+    monkeypatch.setattr(kcompile.time, "perf_counter", lambda: next(clock))
+    with kcompile.compile_notice(mod):
+        pass
+    assert kcompile.compile_notice(mod).estimate() == 15        # 12.3 s, rounded up to 5 s
+    other = SimpleNamespace(run_chunk=test_the_compile_notice_announces_the_last_measured_compile)
+    assert kcompile.compile_notice(other).estimate() == 60      # unknown loop: the default
+    # a compile that raised is not remembered; a corrupt file falls back to the default
+    clock2 = iter([0.0, 500.0])
+    monkeypatch.setattr(kcompile.time, "perf_counter", lambda: next(clock2))
+    with pytest.raises(RuntimeError):
+        with kcompile.compile_notice(mod):
+            raise RuntimeError("compile failed")
+    assert kcompile.compile_notice(mod).estimate() == 15
+    (tmp_path / "compile_seconds.json").write_text("not json")
+    assert kcompile.compile_notice(mod).estimate() == 45

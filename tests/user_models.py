@@ -7,10 +7,11 @@ import numba
 
 @numba.njit
 def vehicle_copy(x, p, f, g):
-    """The built-in vehicle (eq. 43) as a user model; ``p[5] > 0`` makes ``f`` NaN."""
+    """The built-in vehicle (eq. 43) as a user model; ``p[5] > 0`` makes ``f`` NaN, and
+    ``p[5] < 0`` makes it NaN where the position is below ``-p[5]``."""
     f[0] = 0.0
     f[1] = -(p[1] / p[0]) * x[1] - p[2] * p[3]
-    if p[5] > 0.0:
+    if p[5] > 0.0 or (p[5] < 0.0 and x[0] < -p[5]):
         f[1] = math.nan
     g[0, 0] = 0.0
     g[1, 0] = p[4] / p[0]

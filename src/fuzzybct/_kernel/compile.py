@@ -22,9 +22,11 @@ from __future__ import annotations
 import hashlib
 import importlib
 import inspect
+import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numba
@@ -178,30 +180,72 @@ def kernel_cached(module) -> bool:
 
 class compile_notice:
     """Context manager: a spinner "compiling the kernel (first run, about N s)" on
-    stderr while a kernel that is not in the disk cache compiles."""
+    stderr while a kernel that is not in the disk cache compiles.
 
-    ESTIMATE_S = 60
+    ``N`` is the duration of the last compile of the same loop measured on this machine
+    (kept in ``compile_seconds.json`` of :func:`cache_root`), else :attr:`ESTIMATE_S`.
+    """
+
+    ESTIMATE_S = {"run_chunk": 30, "run_blocks": 45}
+    """First-compile seconds when none was measured here yet: the explicit lane loop
+    (30 s CPU measured on the 2-core reference machine) and the implicit loop."""
 
     def __init__(self, module):
         self.module = module
         self.status = None
+        self.t0 = None
+        fn = getattr(module, "run_chunk", None)
+        self.key = getattr(_py_func(fn), "__name__", "run_chunk")
+
+    @staticmethod
+    def _file() -> Path:
+        return cache_root() / "compile_seconds.json"
+
+    def estimate(self) -> int:
+        """Seconds the spinner announces (rounded up to 5 s)."""
+        import json
+
+        try:
+            v = float(json.loads(self._file().read_text())[self.key])
+        except (OSError, ValueError, KeyError, TypeError):
+            v = float(self.ESTIMATE_S.get(self.key, 60))
+        return int(5 * math.ceil(max(v, 1.0) / 5))
 
     def __enter__(self):
         if kernel_cached(self.module) or os.environ.get("FUZZYBCT_QUIET_COMPILE"):
             return self
+        self.t0 = time.perf_counter()
         try:
             from rich.console import Console
             self.status = Console(stderr=True).status(
-                f"compiling the kernel (first run, about {self.ESTIMATE_S} s)")
+                f"compiling the kernel (first run, about {self.estimate()} s)")
             self.status.start()
         except Exception:  # noqa: BLE001 - the notice is cosmetic
             self.status = None
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, *exc):
         if self.status is not None:
             self.status.stop()
+        if self.t0 is not None and exc_type is None:
+            self._remember(time.perf_counter() - self.t0)
         return False
+
+    def _remember(self, seconds: float) -> None:
+        import json
+
+        f = self._file()
+        try:
+            data = json.loads(f.read_text()) if f.exists() else {}
+            if not isinstance(data, dict):
+                data = {}
+            data[self.key] = round(float(seconds), 1)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_name(f".{f.name}.{os.getpid()}")
+            tmp.write_text(json.dumps(data))
+            os.replace(tmp, f)
+        except (OSError, ValueError):  # the estimate is cosmetic: never fail a run
+            pass
 
 
 def warmup() -> None:

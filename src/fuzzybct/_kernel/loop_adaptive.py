@@ -67,7 +67,8 @@ from .brownian import DEPTH, T_TREE, increments, walker_init
 from .schemes.euler_maruyama import em_step
 from .schemes.problems import network_rhs
 from .schemes.theta import theta_core, theta_workspace_rows
-from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STEP_UNDERFLOW
+from .status import (DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STEP_UNDERFLOW,
+                     info_agent, info_status)
 from .stepsize import FMAX, breakpoints, pi_factor, reject_factor
 
 __all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_LIMIT"]
@@ -240,7 +241,8 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                     while kg[l] * dt <= t[l]:
                         kg[l] += 1
             elif inf >= INFO_STATUS_OFFSET:
-                status[l] = inf - INFO_STATUS_OFFSET
+                status[l] = info_status(inf)
+                stop_agent[l] = info_agent(inf)
                 stop_time[l] = t[l]
                 act[l] = 0
             else:

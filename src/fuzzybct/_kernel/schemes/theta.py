@@ -51,8 +51,8 @@ block Gauss-Seidel sweeps:
   there is one block).
 - A lane whose Newton or Gauss-Seidel iteration does not converge, or whose Newton
   matrix is singular, gets ``info = 2`` (the time loop rejects the step); a lane whose
-  stage evaluation leaves the funnel gets ``info = 1``; a non-finite user function
-  ``info = 10 + status``.  Lanes are never coupled: every decision is per lane, so a
+  stage evaluation leaves the funnel gets ``info = 1``; a non-finite leader or user function
+  ``info = 10 + status + 16 (agent + 1)`` (:data:`..status.INFO_AGENT_STRIDE`).  Lanes are never coupled: every decision is per lane, so a
   lane's result does not depend on the other lanes of its block.
 
 The ``-gamma sgn(eta)`` terms (eqs. 17, 23)
@@ -99,7 +99,8 @@ import numpy as np
 
 from ..newton import lu_factor, lu_solve
 from .problems import block_rhs, sign_rows
-from ..status import FUNNEL_EXIT, INFO_FUNNEL, INFO_NO_CONVERGENCE, INFO_STATUS_OFFSET
+from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVERGENCE,
+                      INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
            "GS_MAXIT", "REFRESH_RATE", "JAC_REUSE", "theta_jacobians"]
@@ -145,6 +146,14 @@ def theta_jacobians(ws, ns, rmax, lmax, nblk):
     """
     row = ns + 5 * lmax + 2 * lmax * rmax
     return ws[row:row + nblk * lmax * lmax].reshape((nblk, lmax, lmax, ws.shape[1]))
+
+
+@nb.njit(cache=True)
+def _info_status(code, i):
+    """``info`` of a lane whose evaluation in block `i` returned the path status `code`:
+    the agent is named for the dynamics, not for the leader (:mod:`..status`)."""
+    agent = i if code == NONFINITE_DYNAMICS else -1
+    return INFO_STATUS_OFFSET + code + INFO_AGENT_STRIDE * (agent + 1)
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -309,7 +318,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 nneed = 0
                 for l in range(L):
                     if work[l] and st[l] != 0:
-                        info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else INFO_STATUS_OFFSET + st[l]
+                        info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else _info_status(st[l], i)
                         alive[l] = 0
                         work[l] = 0
                     first = sweep == 0 and it == 0
@@ -488,7 +497,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         count[0] += 1
         for l in range(L):
             if alive[l] and st[l] != 0:
-                info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else INFO_STATUS_OFFSET + st[l]
+                info[l] = INFO_FUNNEL if st[l] == FUNNEL_EXIT else _info_status(st[l], i)
                 alive[l] = 0
         for r in range(nb_):
             for l in range(L):
