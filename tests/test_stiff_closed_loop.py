@@ -80,16 +80,23 @@ def test_newton_converges_in_the_high_gain_zone_at_large_steps(vehicles):
     # refreshed only when an iteration contracted by less than 2, 10 iterations) left 7 of
     # these 8 steps unsolved at h = 2^-13 (it contracted by 0.1-0.25 and ran out of
     # iterations).
-    from fuzzybct._kernel.rhs import rhs_network
-    from fuzzybct._kernel.schemes.theta import NEWTON_ATOL, NEWTON_RTOL, theta_jacobians
-
     m, x0 = vehicles
     s = _states_in_the_high_gain_zone(m, x0, paths=8)
-    ns, L = s.shape
+    L = s.shape[1]
     t0, h = 1.0, 2.0 ** -13
     dW = np.sqrt(h) * np.random.default_rng(1).standard_normal((m.R, L))
     x1, info, count, f, g, ws = _theta_step(m, s, t0, h, dW)
     assert np.all(info == 0)
+    _assert_solved(m, s, x1, f, g, dW, t0, h, ws)
+
+
+def _assert_solved(m, s, x1, f, g, dW, t0, h, ws):
+    """X1 of one trapezoidal step from (t0, s) solves the coupled equation (*) of
+    :mod:`fuzzybct._kernel.schemes.theta` to the Newton tolerance in every block."""
+    from fuzzybct._kernel.rhs import rhs_network
+    from fuzzybct._kernel.schemes.theta import NEWTON_ATOL, NEWTON_RTOL, theta_jacobians
+
+    ns, L = s.shape
     # X1 solves the trapezoidal equation (*) of the scheme to the Newton tolerance
     t1 = np.full(L, t0 + h) * (1 - 2.0 ** -52)
     f1 = np.zeros((ns, L))
@@ -185,3 +192,46 @@ def test_the_kernels_difference_jacobian_matches_a_second_order_reference(vehicl
             # is good to ~3e-8 (two steps agree); 1e-5 leaves a margin of 15 and would
             # still catch a wrong column (an error of order 1)
             assert rel < 1e-5, (i, l, rel)
+
+
+def test_one_sweep_solves_an_acyclic_network_in_topological_order():
+    """Where nobody reads a block after it (acyclic eq. (11) digraph), one Gauss-Seidel
+    sweep in topological order solves the coupled step: agent 1 reads agent 3, agent 3
+    reads agent 4, so the order is 2, 4, 3, 1 (0-based 1, 3, 2, 0), and the step solves
+    (*) in every block with the neighbours at their final values."""
+    import tomllib
+
+    import numba
+
+    from fuzzybct._kernel.schemes.problems import sweep_order
+    from fuzzybct.config import parse_scenario
+
+    @numba.njit
+    def order(m):
+        perm = np.zeros(m.N, np.int64)
+        one = sweep_order(m, perm)
+        return perm, one
+
+    d = tomllib.loads(load_scenario("vehicles").to_toml())
+    d["graph"]["adjacency"] = [[0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]]
+    d["graph"].pop("edges", None)
+    sc = parse_scenario(d)
+    m = pack(sc, noise_scale=1.0, mu_clip=1.0)
+    perm, one = order(m)
+    assert perm.tolist() == [1, 3, 2, 0] and one
+    # a cycle (numerical: agents 3 and 4 read each other) keeps the index order and sweeps
+    cyc = pack(load_scenario("numerical"), noise_scale=1.0, mu_clip=1.0)
+    perm, one = order(cyc)
+    assert perm.tolist() == [0, 1, 2, 3] and not one
+    # states after 0.02 s of the adaptive trapezoidal rule (with the neighbours' outputs
+    # in eq. (11) this loop is as stiff at t = 0 as vehicles-cooperative: EM diverges)
+    r = simulate_lanes(m._replace(rtol=1e-3), path_keys(0, 4), initial_state(sc), 0.02,
+                       "trapezoidal", adaptive=True, lanes=4)
+    assert np.all(r["status"] == 0)
+    s = np.ascontiguousarray(r["x"])
+    t0, h = 0.02, 2.0 ** -13
+    dW = np.sqrt(h) * np.random.default_rng(2).standard_normal((m.R, 4))
+    x1, info, count, f, g, ws = _theta_step(m, s, t0, h, dW)
+    assert np.all(info == 0)
+    assert np.any(x1 != s)
+    _assert_solved(m, s, x1, f, g, dW, t0, h, ws)

@@ -10,10 +10,11 @@ source, compiled and cached on disk once per problem type.
 
 from __future__ import annotations
 
+import numpy as np
 from numba import types
 from numba.extending import overload
 
-__all__ = ["block_rhs", "network_rhs", "sign_rows"]
+__all__ = ["block_rhs", "network_rhs", "sign_rows", "sweep_order"]
 
 
 def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced by numba
@@ -78,4 +79,58 @@ def _sign_rows(m, i):
         # closed loop: eta_1 .. eta_n (eqs. 17, 23) follow x_1..x_n, alphastar_1..alphastar_{n-1}
         n = m.order[i]
         return 2 * n - 1, n
+    return impl
+
+
+def sweep_order(m, perm):  # pragma: no cover - replaced by numba
+    """Order the blocks for the Gauss-Seidel sweeps; returns whether one sweep is exact.
+
+    In the closed loop block ``i`` reads other blocks only through its in-neighbours
+    ``m.indices[m.indptr[i]:m.indptr[i + 1]]`` (eq. (11), the neighbours' outputs).  If
+    that digraph is acyclic, `perm` receives a topological order (Kahn's algorithm,
+    smallest index first): every block is then solved after the blocks it reads, which
+    hold their final values, so a single sweep solves the coupled step.  Otherwise (a
+    cycle; the linear test SDE, whose coupling is its dense matrix) `perm` is
+    ``0 .. N - 1`` and the sweeps repeat to convergence (one block: one sweep).
+    """
+    raise NotImplementedError("sweep_order is only callable from compiled code")
+
+
+@overload(sweep_order, jit_options={"cache": True})
+def _sweep_order(m, perm):
+    from ..testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        def impl(m, perm):
+            for i in range(m.N):
+                perm[i] = i
+            return m.N == 1
+        return impl
+
+    def impl(m, perm):
+        N = m.N
+        for i in range(N):
+            perm[i] = i
+        indeg = np.zeros(N, np.int64)
+        placed = np.zeros(N, np.uint8)
+        for i in range(N):
+            for e in range(m.indptr[i], m.indptr[i + 1]):
+                indeg[i] += 1 if m.indices[e] != i else 0
+        for k in range(N):
+            nxt = -1
+            for i in range(N):
+                if placed[i] == 0 and indeg[i] == 0:
+                    nxt = i
+                    break
+            if nxt < 0:            # a cycle: keep the index order
+                for i in range(N):
+                    perm[i] = i
+                return N == 1
+            perm[k] = nxt
+            placed[nxt] = 1
+            for j in range(N):
+                for e in range(m.indptr[j], m.indptr[j + 1]):
+                    if m.indices[e] == nxt and j != nxt:
+                        indeg[j] -= 1
+        return True
     return impl

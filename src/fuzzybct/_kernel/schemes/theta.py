@@ -32,10 +32,18 @@ block Gauss-Seidel sweeps:
   stored raw in the workspace and kept for the first iteration of the lane's next step
   (the Newton matrix ``I - theta h J`` is refactored for the new ``h``, which costs no
   evaluation); it is differenced afresh, per lane, at the lane's first step (or after an
-  unsolved attempt, or when the workspace column last served another state), and after
-  every iteration whose contraction exceeds ``REFRESH_RATE`` (0: every iteration that
-  has not converged, i.e. Newton proper) or that converges too slowly to finish within the
-  iterations left (``dn rho^(left) > 1 - rho``; matters only for ``REFRESH_RATE > 0``).  The
+  unsolved attempt, or when the workspace column last served another state).  After
+  every iteration that has not converged (``REFRESH_RATE`` 0) it is renewed: by Broyden's
+  secant update ``J += (df - J dx) dx^T / |dx|^2`` from the last two iterates (no
+  evaluation; :func:`_broyden`) while the iteration contracted by at least
+  ``BROYDEN_RATE`` and at most ``BROYDEN_MAX`` updates follow each other in the block's
+  solve, never across a sign change of an ``eta`` row (the jump of ``sgn``, below), and
+  else by a fresh difference Jacobian.  Measured on ``vehicles`` at the printed noise,
+  16 paths over 0.5 s, against differencing afresh every time (same machine, medians of
+  2-3): fixed ``h = 2^-13`` 1.70e5 block evaluations instead of 3.63e5 and 0.89 s
+  instead of 1.29 s, the same solutions to 1e-10; adaptive, ``rtol = 1e-2``, 1.00e5
+  instead of 1.56e5 and 0.53 s instead of 0.64 s with as many rejected steps (217 against
+  212).  The
   iteration converges to the root of the exact residual whatever the Jacobian's accuracy
   (so long as it contracts): the Jacobian moves the number of iterations, not the
   converged ``X_1`` (beyond the Newton tolerance).  Why the refresh rule matters
@@ -44,11 +52,16 @@ block Gauss-Seidel sweeps:
   the Jacobian at the predictor is stale at the root: the chord contracts by only 0.1-0.25
   per iteration and needs 11-17 iterations from the first correction
   (``dn ~ 1e7 .. 3e8``), while Newton with the Jacobian refreshed converges quadratically
-  in 4-5 (8-12 at ``h = 2^-11``).  Newton's full step is taken (no damping): with the
+  in 4-5 (8-12 at ``h = 2^-11``); the secant update captures the same change along the
+  iteration's direction at no evaluation.  Newton's full step is taken (no damping): with the
   refreshed Jacobian every traced step converged without it.
 - Gauss-Seidel: sweeps over the blocks until a sweep in which no block's first Newton
-  correction exceeds the Newton tolerance (at most ``GS_MAXIT`` sweeps; one sweep when
-  there is one block).
+  correction exceeds the Newton tolerance (at most ``GS_MAXIT`` sweeps).  One sweep when
+  there is one block, or when the closed loop's digraph of who reads whom (eq. (11)) is
+  acyclic: the blocks are then solved in a topological order, each after the blocks it
+  reads (:func:`.problems.sweep_order`), which makes the single sweep exact (``vehicles``, where
+  every follower reads only the leader, and the chains; measured on ``vehicles`` at the
+  printed noise, 16 paths over 0.5 s, adaptive ``rtol = 1e-2``: 4.8 sweeps a step before).
 - A lane whose Newton or Gauss-Seidel iteration does not converge, or whose Newton
   matrix is singular, gets ``info = 2`` (the time loop rejects the step); a lane whose
   stage evaluation leaves the funnel gets ``info = 1``; a non-finite leader or user function
@@ -87,9 +100,9 @@ Kept between steps (workspace rows): each block's raw Jacobian ``J_i`` and, per 
 
 Orders (Ito, general multiplicative noise): strong 0.5, weak 1 for both; strong 1 for
 additive noise; without noise, order 1 (backward Euler) and 2 (trapezoidal).  Cost per
-step: per block and Newton iteration one block evaluation and one ``n x n`` solve, per
-Jacobian ``n`` block evaluations and one LU, plus one evaluation of every block at the end (Jacobians mostly reused from the previous
-step).
+step: per block and Newton iteration one block evaluation, one ``n x n`` solve and (after a
+secant update) one LU, per difference Jacobian ``n`` block evaluations and one LU, plus one
+evaluation of every block at the end (Jacobians mostly reused from the previous step).
 """
 
 from __future__ import annotations
@@ -98,12 +111,13 @@ import numba as nb
 import numpy as np
 
 from ..newton import lu_factor, lu_solve
-from .problems import block_rhs, sign_rows
+from .problems import block_rhs, sign_rows, sweep_order
 from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVERGENCE,
                       INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
-           "GS_MAXIT", "REFRESH_RATE", "JAC_REUSE", "theta_jacobians"]
+           "GS_MAXIT", "REFRESH_RATE", "BROYDEN_MAX", "BROYDEN_RATE", "JAC_REUSE",
+           "theta_jacobians"]
 
 NEWTON_RTOL = 1e-10
 """Newton stops when every correction (or its estimated remaining error) is below
@@ -122,6 +136,12 @@ converged) was measured cheapest on the lane blocks, because a refresh in any la
 the block's evaluations for all lanes: on 16 lanes of ``vehicles`` at the printed noise,
 block evaluations per step at h = 2^-11 / 2^-13 / 2^-15: 718 / 188 / 148 with 0,
 643 / 240 / 249 with 0.05, 885 / 283 / 245 with 0.12, 944 / 323 / - with 0.25."""
+BROYDEN_MAX = 8
+"""Secant (Broyden) updates of a block's Jacobian in a row before it is differenced afresh
+(0: a fresh difference Jacobian for every stale one)."""
+BROYDEN_RATE = 0.5
+"""A secant update follows only an iteration that contracted by at least this; after a
+slower one the Jacobian is differenced afresh."""
 JAC_REUSE = True
 """Keep each block's Jacobian from one step of a lane to its next (chord across steps)."""
 _FD = 1.4901161193847656e-08
@@ -146,6 +166,33 @@ def theta_jacobians(ws, ns, rmax, lmax, nblk):
     """
     row = ns + 5 * lmax + 2 * lmax * rmax
     return ws[row:row + nblk * lmax * lmax].reshape((nblk, lmax, lmax, ws.shape[1]))
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _broyden(J, nb_, s_new, o, xprev, fb, fprev, sel, w, wsum):
+    """Broyden's ("good") secant update of the raw block Jacobians ``J (lmax, lmax, L)``
+    in the lanes of `sel`: with ``dx = X_k - X_{k-1}`` (rows ``o:o + nb_`` of `s_new`
+    against `xprev`) and ``df = f(X_k) - f(X_{k-1})`` (`fb` against `fprev`),
+    ``J += (df - J dx) dx^T / (dx^T dx)``, so that ``J dx = df`` afterwards and ``J`` is
+    unchanged on directions orthogonal to ``dx``.  (Weighting ``dx`` by ``1 / |x|``, the
+    relative scaling, was measured worse: more unsolved steps.)  `w`, `wsum` are ``(L,)``
+    scratch rows.  A lane with ``dx = 0`` is left as it is."""
+    L = sel.shape[0]
+    for l in range(L):
+        wsum[l] = 0.0
+    for q in range(nb_):
+        for l in range(L):
+            dx = s_new[o + q, l] - xprev[q, l]
+            wsum[l] += dx * dx
+    for r in range(nb_):
+        for l in range(L):
+            v = fb[r, l] - fprev[r, l]
+            for q in range(nb_):
+                v -= J[r, q, l] * (s_new[o + q, l] - xprev[q, l])
+            w[l] = v / wsum[l] if (sel[l] and wsum[l] > 0.0) else 0.0
+        for q in range(nb_):
+            for l in range(L):
+                J[r, q, l] += w[l] * (s_new[o + q, l] - xprev[q, l])
 
 
 @nb.njit(cache=True)
@@ -256,6 +303,11 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     refac = np.zeros(L, np.uint8)
     repin = np.zeros(L, np.uint8)
     pin = np.zeros((N, lmax, L), np.uint8)
+    bro = np.zeros(L, np.uint8)
+    brok = np.zeros(L, np.uint8)
+    nbro = np.zeros(L, np.int64)
+    xprev = np.zeros((lmax, L))
+    fprev = np.zeros((lmax, L))
     nsc = m.noise_scale
     for l in range(L):
         alive[l] = 1 if active[l] else 0
@@ -291,6 +343,8 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                     inc = nsc * g[a, rr, l] * dW[r0 + rr, l]
                     c[a, l] += inc
                     s_new[a, l] += inc
+    perm = np.zeros(N, np.int64)
+    one_sweep = sweep_order(m, perm)
     for sweep in range(GS_MAXIT):
         nleft = 0
         for l in range(L):
@@ -298,13 +352,16 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
             nleft += 1 if (alive[l] and not done[l]) else 0
         if nleft == 0:
             break
-        for i in range(N):
+        for ii in range(N):
+            i = perm[ii]
             o = m.boff[i]
             nb_ = m.boff[i + 1] - o
             sr0, sn = sign_rows(m, i)
             for l in range(L):
                 work[l] = 1 if (alive[l] and not done[l]) else 0
                 dnp[l] = np.inf
+                nbro[l] = 0
+                brok[l] = 0
             for it in range(NEWTON_MAXIT):
                 nw = 0
                 for l in range(L):
@@ -322,10 +379,35 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         alive[l] = 0
                         work[l] = 0
                     first = sweep == 0 and it == 0
-                    need[l] = 1 if (work[l] and ((first and not valid[l]) or refresh[l])) else 0
-                    refac[l] = 1 if (work[l] and (need[l] or (first and valid[l]) or repin[l])) else 0
+                    # a stale Jacobian is updated by Broyden's secant rule (no evaluation)
+                    # while that keeps contracting, else differenced afresh
+                    bro[l] = 1 if (work[l] and refresh[l] and it >= 1 and brok[l]
+                                   and nbro[l] < BROYDEN_MAX) else 0
+                    need[l] = 1 if (work[l] and ((first and not valid[l])
+                                                 or (refresh[l] and not bro[l]))) else 0
+                    refac[l] = 1 if (work[l] and (need[l] or bro[l] or (first and valid[l])
+                                                  or repin[l])) else 0
                     repin[l] = 0
                     nneed += refac[l]
+                nbr = 0
+                for l in range(L):
+                    nbr += bro[l]
+                if nbr > 0:
+                    # sgn rows (eqs. 17, 23): never a secant across the jump at 0
+                    for q in range(sr0, sr0 + sn):
+                        for l in range(L):
+                            if bro[l] and not (xprev[q, l] * s_new[o + q, l] > 0.0):
+                                bro[l] = 0
+                                need[l] = 1
+                    _broyden(Jst[i], nb_, s_new, o, xprev, fb, fprev, bro, dpert, esum)
+                    for l in range(L):
+                        nbro[l] += bro[l]
+                for l in range(L):
+                    nbro[l] = 0 if need[l] else nbro[l]
+                for r in range(nb_):
+                    for l in range(L):
+                        xprev[r, l] = s_new[o + r, l]
+                        fprev[r, l] = fb[r, l]
                 for r in range(nb_):
                     for l in range(L):
                         v = -(s_new[o + r, l] - c[o + r, l] - theta * h[l] * fb[r, l])
@@ -429,6 +511,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             work[l] = 0
                         else:
                             rate = dn[l] / dnp[l]          # contraction of this iteration
+                            brok[l] = 1 if rate < BROYDEN_RATE else 0
                             est = dnp[l] < np.inf and rate < 1.0 and rate / (1.0 - rate) * dn[l] <= 1.0
                             if dn[l] <= 1.0 or est:
                                 work[l] = 0                # converged (estimated remaining error)
@@ -459,7 +542,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                     info[l] = INFO_NO_CONVERGENCE
                     alive[l] = 0
         for l in range(L):
-            if alive[l] and not done[l] and (N == 1 or (sweep > 0 and moved[l] <= 1.0)):
+            if alive[l] and not done[l] and (one_sweep or (sweep > 0 and moved[l] <= 1.0)):
                 done[l] = 1
     for l in range(L):
         if alive[l] and not done[l]:                   # Gauss-Seidel did not converge
