@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fuzzybct import cli
+from fuzzybct.simulation import simulate
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
 from fuzzybct.graph import SignedDigraph
@@ -193,6 +194,36 @@ def test_noise_study_passes_method_and_tolerances(monkeypatch):
     assert [r["simulate"]["noise_scale"] for r in seen] == [0.1, 1.0]
     assert all(r["simulate"]["method"] == "trapezoidal" and r["simulate"]["rtol"] == 1e-4
                and r["simulate"]["atol"] == 1e-7 for r in seen)
+
+
+def test_noise_study_reads_the_tree_and_whole_records_when_asked(monkeypatch):
+    # the EM rows of docs/results/noise_numerical.md read the Brownian tree at 2^-17 s,
+    # which does not divide 0.01 s: the default sampling is 0.01 s in whole steps
+    from fuzzybct import _cluster
+
+    seen = []
+    monkeypatch.setattr(_cluster, "simulate_paths", lambda ex, runs, **kw: seen.extend(runs) or [])
+    ns.noise_study("numerical", [0.3], paths=2, dt=2.0 ** -17, horizon=1.0, noise="tree",
+                   executor=object())
+    kw = seen[0]["simulate"]
+    assert kw["noise"] == "tree"
+    assert kw["record_every"] == 1310 * 2.0 ** -17          # floor(0.01 / 2^-17) steps
+    seen.clear()
+    ns.noise_study("numerical", [0.3], paths=2, horizon=1.0, executor=object())
+    assert seen[0]["simulate"]["noise"] == "pcg64"
+    assert seen[0]["simulate"]["record_every"] == pytest.approx(0.01, rel=1e-12)
+    with pytest.raises(ScenarioError, match="--noise = 'philox'"):
+        ns.noise_study("numerical", [0.3], noise="philox", executor=object())
+
+
+def test_tiny_noise_study_on_the_tree_reproduces_simulate():
+    res = ns.noise_study("numerical", [0.3], paths=2, dt=2.0 ** -16, horizon=0.25,
+                         noise="tree", record_every=2.0 ** -7)
+    ref = simulate("numerical", paths=2, dt=2.0 ** -16, horizon=0.25, noise_scale=0.3,
+                   noise="tree", record_every=2.0 ** -7, progress=False)
+    np.testing.assert_array_equal(res[0].x.values, ref.x.values)
+    assert res[0].attrs["noise"] == "tree"
+    assert "Brownian tree" in ns._step_text(ns.noise_row(res[0]))
 
 
 def test_parse_scales():

@@ -649,6 +649,11 @@ def study_noise(
     atol: Optional[float] = typer.Option(None, help="Absolute tolerance of the adaptive "
                                                     "implicit methods."),
     seed: int = typer.Option(0, help="Root seed (the same Brownian paths at every scale)."),
+    noise: str = typer.Option("pcg64", help="Brownian increments of explicit EM: pcg64, or "
+                                            "tree (each path's virtual Brownian tree, as the "
+                                            "implicit methods read)."),
+    record_every: Optional[float] = typer.Option(None, help="Sampling interval [s] (default: "
+                                                            "0.01 s in whole steps)."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("noise"), help="Output folder."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
@@ -676,7 +681,8 @@ def study_noise(
             console.print(line, markup=False, highlight=False)
 
         results = noise_study(scenario, grid, paths=paths, dt=dt, horizon=horizon, seed=seed,
-                              method=method, rtol=rtol, atol=atol, threads=threads, log=log, workers=workers,
+                              method=method, rtol=rtol, atol=atol, record_every=record_every,
+                              noise=noise, threads=threads, log=log, workers=workers,
                               scheduler=scheduler, paths_per_task=paths_per_task)
         files = write_noise(results, out, overwrite=overwrite)
     except ScenarioError as err:

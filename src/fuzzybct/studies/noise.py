@@ -68,6 +68,9 @@ class NoiseRow:
     steps : float
         Mean accepted steps per path (a fixed-step explicit run: the time each
         path ran, to its stop or the horizon, over ``dt``; NaN when unknown).
+    noise : str
+        Source of the Brownian increments: ``"pcg64"`` or ``"tree"`` (each path's
+        virtual Brownian tree, which the implicit methods always read).
     exited, diverged, underflow : int
         Paths that left the funnel / diverged / hit the step floor.
     p_exit, p_div, p_under : tuple of float
@@ -102,6 +105,7 @@ class NoiseRow:
     rtol: float = float("nan")
     atol: float = float("nan")
     steps: float = float("nan")
+    noise: str = "pcg64"
 
 
 def parse_scales(text: str) -> list[float]:
@@ -190,7 +194,8 @@ def noise_row(ds: xr.Dataset) -> NoiseRow:
                     median_exit=fe["median_exit_time"], median_div=fe["median_div_time"],
                     median_under=fe["median_under_time"],
                     rtol=float(ds.attrs["rtol"]) if implicit else nan,
-                    atol=float(ds.attrs["atol"]) if implicit else nan, steps=steps)
+                    atol=float(ds.attrs["atol"]) if implicit else nan, steps=steps,
+                    noise=str(ds.attrs.get("noise", "pcg64")))
 
 
 def noise_rows(datasets: Sequence[xr.Dataset]) -> list[NoiseRow]:
@@ -213,7 +218,8 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
                 dt: float | None = None, horizon: float | None = None, seed: int = 0,
                 method: str | None = None, rtol: float | None = None,
                 atol: float | None = None, record_every: float | None = None,
-                threads: int | None = None, progress: bool | None = None,
+                noise: str = "pcg64", threads: int | None = None,
+                progress: bool | None = None,
                 log: Callable[[str], None] | None = None, workers: int = 1,
                 scheduler: str | None = None, paths_per_task: int | None = None,
                 executor=None) -> list[xr.Dataset]:
@@ -243,7 +249,13 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     seed : int
         Root seed; every scale uses it.
     record_every : float, optional
-        Sampling interval (default ``max(dt, 0.01)``).
+        Sampling interval (default ``max(dt, 0.01)``, rounded down to a whole number of
+        steps of ``dt``).
+    noise : {"pcg64", "tree"}
+        Brownian increments of explicit EM (:func:`fuzzybct.simulation.simulate`):
+        ``"tree"`` reads each path's virtual Brownian tree, the paths that the implicit
+        methods and the stiff convergence study read, so EM rows and implicit rows of
+        one study share their Brownian paths.
     threads : int, optional
         Kernel threads of each task (default: all in this process, the worker's
         share on a cluster).
@@ -281,8 +293,11 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
         Ts = sc.performance.settling_time or 0.0
         horizon = min(sc.horizon, float(Ts) + 2.0)
     dt_used = float(dt if dt is not None else sc.dt)
+    if noise not in ("pcg64", "tree"):
+        raise ScenarioError("must be 'pcg64' or 'tree'", field="--noise", value=noise)
     if record_every is None:
-        record_every = max(dt_used, 0.01)
+        # 0.01 s rounded down to whole steps (a dyadic dt such as 2^-17 s does not divide it)
+        record_every = dt_used * max(1, math.floor(0.01 / dt_used + 1e-9))
     if isinstance(paths, bool) or int(paths) != paths or paths < 1:
         raise ScenarioError("must be an integer >= 1", field="--paths", value=paths)
     blocks(paths, paths_per_task)   # checks --paths-per-task before anything starts
@@ -291,7 +306,7 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
              "simulate": {"seed": seed, "dt": dt, "horizon": horizon,
                           "noise_scale": float(s), "method": method,
                           "record_every": record_every, "rtol": rtol,
-                          "atol": atol}} for s in scales]
+                          "atol": atol, "noise": noise}} for s in scales]
     count = [0]
 
     def done(k, ds):
@@ -322,7 +337,7 @@ def _step_text(r: NoiseRow) -> str:
     """``dt = ...`` for a fixed step, ``rtol = ..., atol = ...`` for an adaptive run."""
     if math.isfinite(r.rtol):
         return f"rtol = {fmt(r.rtol)}, atol = {fmt(r.atol)}"
-    return f"dt = {fmt(r.dt)}"
+    return f"dt = {fmt(r.dt)}" + (", Brownian tree" if r.noise == "tree" else "")
 
 
 def _kind(count: int, r: NoiseRow, p, med: float) -> str:
