@@ -87,7 +87,9 @@ Error estimate (embedded)
 -------------------------
 ``E = (I - theta h J)^{-1} [h/2 (f(t_1^-, X_1) - f_0) + noise_scale/2 (g(t_1^-, X_1) - g_0) dW]``
 per block (the difference between the Ito-Heun and Euler-Maruyama increments, filtered by
-the Newton matrix so that resolved stiff modes do not inflate it), scaled
+the Newton matrix so that resolved stiff modes do not inflate it; its ``J`` is the block
+Jacobian the last Newton iteration used, a difference Jacobian or its secant update, so
+the filter is approximate in the same way), scaled
 ``err = sqrt(mean_r (E_r / (atol + rtol max(|X_0r|, |X_1r|)))^2)`` with ``m.rtol``,
 ``m.atol``.  It needs one more evaluation of every block at ``X_1``, which also tells
 whether the accepted point is inside the funnel.  ``E`` is ``O(h^2)`` without noise and
