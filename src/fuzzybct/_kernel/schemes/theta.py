@@ -40,10 +40,12 @@ block Gauss-Seidel sweeps:
   solve, never across a sign change of an ``eta`` row (the jump of ``sgn``, below), and
   else by a fresh difference Jacobian.  Measured on ``vehicles`` at the printed noise,
   16 paths over 0.5 s, against differencing afresh every time (same machine, medians of
-  2-3): fixed ``h = 2^-13`` 1.70e5 block evaluations instead of 3.63e5 and 0.89 s
-  instead of 1.29 s, the same solutions to 1e-10; adaptive, ``rtol = 1e-2``, 1.00e5
-  instead of 1.56e5 and 0.53 s instead of 0.64 s with as many rejected steps (217 against
-  212).  The
+  2-3; the secant updates alone, before the one-sweep solve below): fixed ``h = 2^-13``
+  1.70e5 block evaluations instead of 3.63e5 and 0.89 s instead of 1.29 s (the states
+  after 0.125 s equal to 1e-10 relative); adaptive, ``rtol = 1e-2``, 1.00e5 instead of
+  1.56e5 and 0.53 s instead of 0.64 s with as many rejected steps (217 against 212).
+  Over 2 s, where the loop enters the high-gain zone of eq. (33) and the secant update
+  often gives way, the saving is 16-39 % (docs/results/stiff_convergence.md).  The
   iteration converges to the root of the exact residual whatever the Jacobian's accuracy
   (so long as it contracts): the Jacobian moves the number of iterations, not the
   converged ``X_1`` (beyond the Newton tolerance).  Why the refresh rule matters
@@ -61,7 +63,9 @@ block Gauss-Seidel sweeps:
   acyclic: the blocks are then solved in a topological order, each after the blocks it
   reads (:func:`.problems.sweep_order`), which makes the single sweep exact (``vehicles``, where
   every follower reads only the leader, and the chains; measured on ``vehicles`` at the
-  printed noise, 16 paths over 0.5 s, adaptive ``rtol = 1e-2``: 4.8 sweeps a step before).
+  printed noise, 16 paths over 0.5 s, adaptive ``rtol = 1e-2``: 4.8 sweeps a step before;
+  with the secant updates, block evaluations 1.32e5 at ``h = 2^-13`` and 9.3e4 at
+  ``rtol = 1e-2``).
 - A lane whose Newton or Gauss-Seidel iteration does not converge, or whose Newton
   matrix is singular, gets ``info = 2`` (the time loop rejects the step); a lane whose
   stage evaluation leaves the funnel gets ``info = 1``; a non-finite leader or user function
