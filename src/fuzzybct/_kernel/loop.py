@@ -17,7 +17,7 @@ import numpy as np
 from .brownian import DEPTH, increments, walker_init
 from .rhs import N_TMP, rhs_eval, scratch
 from .schemes.euler_maruyama import em_step
-from .status import DIVERGED, FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_STATUS_OFFSET
+from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, info_status
 
 __all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "rhs_once", "DIVERGENCE_LIMIT"]
 
@@ -127,7 +127,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             on = act[l] == 1
             inf = info[l]
             code = DIVERGED
-            code = (inf - INFO_STATUS_OFFSET) % INFO_AGENT_STRIDE if inf >= INFO_STATUS_OFFSET else code
+            code = info_status(inf) if inf >= INFO_STATUS_OFFSET else code
             code = FUNNEL_EXIT if inf == INFO_FUNNEL else code
             stop = on and (bad[l] != 0.0 or inf != 0)
             status[l] = code if stop else status[l]
