@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from fuzzybct.cli import app
 from fuzzybct.config import load_scenario
-from fuzzybct.diagnosis import (diagnose, drift_jacobian, em_growth_rate,
+from fuzzybct.diagnosis import (coupling_modes, diagnose, drift_jacobian, em_growth_rate,
                                 explicit_stability_limit)
 from fuzzybct.simulation import closed_loop_rhs, initial_state
 
@@ -104,3 +104,73 @@ def test_check_prints_the_diagnosis():
     assert "dt <= 1e-09 s" in res.output
     res = CliRunner().invoke(app, ["check", "vehicles", "--no-diagnose"])
     assert res.exit_code == 0 and "stiffness diagnosis" not in res.output
+
+
+def test_a_graph_without_follower_edges_has_no_coupling_mode():
+    """`vehicles`: every follower sees only the leader, so the network's Jacobian is block
+    diagonal and its modes are the blocks' own (agent 3 grows at t = 0, alone)."""
+    sc = load_scenario("vehicles")
+    s0 = initial_state(sc)
+    assert coupling_modes(sc, s0, 0.0) == []
+
+
+def test_the_coupled_vehicles_oscillate_at_the_coupling_mode():
+    """`vehicles-cooperative` (a_34 = a_43 = 1), noise off: the diagnosis after 1 s finds
+    a growing mode of agents 3 and 4 that their own blocks do not have, and the run shows
+    it: |z_31| oscillates with the half period pi / Im(lambda) and growing peaks, while
+    `vehicles` (the same agents, no coupling) stays at 1e-3 of sigma."""
+    from fuzzybct.simulation import simulate
+
+    sc = load_scenario("vehicles-cooperative").replace(horizon=1.0)
+    d = diagnose(sc, after_settling=True)
+    assert d.late_time == pytest.approx(1.0)
+    assert "trapezoidal" in d.late_note
+    assert d.coupling_run, d.late_note
+    cm = d.coupling_run[0]
+    assert cm.agents == (3, 4)
+    assert 1.0 < cm.eigenvalue.real < 20.0 and cm.own_rate < 0.0
+    assert any("agents 3, 4" in r and "coupling" in r for r in d.recommendations)
+    # at t = 0 agent 3 grows on its own: a growing mode, but not the coupling's
+    assert d.agents[2].growing0 > 0 and d.coupling0 == ()
+
+    ds = simulate("vehicles-cooperative", paths=1, dt=2**-17, horizon=1.25, noise_scale=0.0,
+                  method="trapezoidal", rtol=1e-3, record_every=2**-10, progress=False)
+    t = ds.time.values
+    r = np.abs(ds.z.values[0, :, 2]) / ds.sigma.values
+    w = np.nonzero((t >= 0.95) & (t <= 1.25))[0]
+    peaks = [k for k in w if r[k] > r[k - 1] and r[k] >= r[k + 1] and r[k] > 0.1]
+    assert len(peaks) >= 6
+    half = np.median(np.diff(t[peaks]))
+    assert half == pytest.approx(math.pi / cm.eigenvalue.imag, rel=0.15)
+    assert np.all(np.diff(r[peaks]) > 0)
+    base = simulate("vehicles", paths=1, dt=2**-17, horizon=1.25, noise_scale=0.0,
+                    method="trapezoidal", rtol=1e-3, record_every=2**-10, progress=False)
+    rb = np.abs(base.z.values[0, :, 2]) / base.sigma.values
+    assert np.nanmax(rb[w]) < 0.02 < r[peaks[0]]
+
+
+def test_only_fast_and_persistent_coupling_modes_are_recommended_on():
+    from fuzzybct.diagnosis import COUPLING_RATE_WARN, CouplingMode, _persistent_coupling
+
+    def cm(t, rate, agents):
+        return CouplingMode(time=t, eigenvalue=complex(rate, 50.0), agents=agents,
+                            weights=(1.0, 1.0), own_rate=-0.2)
+
+    fast = COUPLING_RATE_WARN * 5
+    assert _persistent_coupling((), (cm(0.4, fast, (1, 2)),)) == []          # seen once
+    assert _persistent_coupling((), (cm(0.4, 0.7, (3, 4)), cm(0.8, 0.7, (3, 4)))) == []
+    run = (cm(0.8, 4.0, (3, 4)), cm(0.6, 3.0, (3, 4)), cm(0.6, fast, (1, 2)))
+    got = _persistent_coupling((), tuple(sorted(run, key=lambda c: -c.eigenvalue.real)))
+    assert [(c.agents, c.eigenvalue.real) for c, _ in got] == [((3, 4), 4.0)]
+    assert "2 of the run's 8 samples" in got[0][1]
+    assert _persistent_coupling((cm(0.0, fast, (1, 2)),), ())[0][0].time == 0.0
+
+
+def test_check_names_the_coupling_mode_of_numerical_antagonistic():
+    """It loses the funnel at about 0.65 s with the printed gains; its antagonistic pair
+    1-2 carries a growing mode of the network along the short run."""
+    res = CliRunner().invoke(app, ["check", "numerical-antagonistic"])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "coupling mode (short run" in text
+    assert re.search(r"on agents 1, 2 .*the coupling between them makes it", text)

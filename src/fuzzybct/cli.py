@@ -168,6 +168,15 @@ def _print_diagnosis(d) -> None:
         console.print(f"network at t = 0: fastest mode {_mode(d.network_fastest0)} 1/s, "
                       f"EM limit {d.network_limit0:.2g} s")
     console.print(f"late Jacobian: {d.late_note}", markup=False, highlight=False)
+    for when, modes in (("t = 0", d.coupling0), ("short run", d.coupling_run)):
+        for cm in modes[:3]:
+            who = ", ".join(str(a) for a in cm.agents)
+            console.print(f"coupling mode ({when}, t = {cm.time:.4g} s): "
+                          f"{_mode(cm.eigenvalue)} 1/s on agents {who} (their own blocks: "
+                          f"at most {cm.own_rate:.3g} 1/s)", markup=False, highlight=False)
+        if len(modes) > 3:
+            console.print(f"  ... and {len(modes) - 3} slower ones ({when})",
+                          markup=False, highlight=False)
     for r in d.recommendations:
         console.print(f"  - {r}", markup=False, highlight=False)
 

@@ -10,6 +10,9 @@ measures, per follower and for the whole network,
   ``t = 0`` and, optionally, after a short noise-free run past ``T_s``;
 * the step below which explicit Euler-Maruyama is linearly stable for those modes,
   ``h < min_k -2 Re(lambda_k) / |lambda_k|^2``;
+* growing modes of the whole network that the followers' own blocks do not have
+  (:func:`coupling_modes`): an instability made by the coupling between followers,
+  which no per-agent figure shows;
 
 and turns them into one-line recommendations, each with its reason.
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,10 +36,24 @@ import numpy as np
 from fuzzybct.config import Scenario, initial_consensus_error, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["AgentDiagnosis", "Diagnosis", "diagnose", "drift_jacobian", "em_growth_rate",
-           "explicit_stability_limit"]
+__all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "coupling_modes", "diagnose",
+           "drift_jacobian", "em_growth_rate", "explicit_stability_limit"]
 
 _FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differences
+
+_RUN_SAMPLES = 8  # records of the short run at which coupling modes are looked for
+
+COUPLING_RATE_WARN = 2.0
+"""Growth rate [1/s] (e-folding 0.5 s) from which a coupling mode gets a recommendation
+(in the short run: when the same followers carry one at 2 or more of its samples).
+
+Calibrated on the built-in scenarios, noise off (``docs/results/coupled_vehicles_noise_off.md``):
+the loops that fail had coupling modes of 3.7 .. 5.1 1/s at 3 or more samples
+(``vehicles-cooperative``, ``vehicles-antagonistic``, ``numerical-antagonistic``), while
+``numerical``, which holds over 20 s, shows 0.5 .. 0.72 1/s, ``numerical-antagonistic``
+with k = 12 (which holds) 0.72 1/s, and with tau = 1e-3 (which holds) one mode of
+10.6 1/s at a single sample.  Slower ones are still listed
+(:attr:`Diagnosis.coupling_run`, the `check` output)."""
 
 
 def _block_offsets(sc: Scenario) -> np.ndarray:
@@ -147,6 +165,116 @@ def em_growth_rate(eigenvalue, dt: float) -> float:
 
 
 @dataclass(frozen=True)
+class CouplingMode:
+    """A growing mode of the network's Jacobian made by the coupling (see
+    :func:`coupling_modes`).
+
+    Attributes
+    ----------
+    time : float
+        Time of the Jacobian [s].
+    eigenvalue : complex
+        The network's mode [1/s]; ``Re > 0`` (growing).
+    agents : tuple of int
+        1-based followers that carry it (eigenvector weight >= `min_weight` of the
+        largest).
+    weights : tuple of float
+        Per follower, the norm of its block of the eigenvector over the largest one.
+    own_rate : float
+        Largest real part among those followers' own-block modes at the same state
+        (neighbours frozen) [1/s]: smaller than ``eigenvalue.real`` by the margin of
+        :func:`coupling_modes`.
+    """
+
+    time: float
+    eigenvalue: complex
+    agents: tuple
+    weights: tuple
+    own_rate: float
+
+    @property
+    def e_folding(self) -> float:
+        """``1 / Re(lambda)`` [s]."""
+        return 1.0 / self.eigenvalue.real
+
+    def describe(self) -> str:
+        """One line: the mode, where it lives and why it is the coupling's."""
+        lam = self.eigenvalue
+        per = (f", period {2.0 * math.pi / abs(lam.imag):.2g} s" if lam.imag else "")
+        who = ", ".join(str(a) for a in self.agents)
+        return (f"at t = {self.time:.4g} s the network has a growing mode "
+                f"{lam.real:.3g}{lam.imag:+.3g}j 1/s (e-folding {self.e_folding:.2g} s{per}) "
+                f"on agents {who}, whose own blocks grow at most at {self.own_rate:.3g} 1/s: "
+                f"the coupling between them makes it")
+
+
+def coupling_modes(scenario, state, t: float, *, margin: float = 2.0,
+                   min_weight: float = 0.1) -> list:
+    """Growing modes of the network that its followers' own blocks do not have.
+
+    The frozen-time Jacobian of the whole network (the ``-lambda sgn(eta)`` terms left
+    out, as :func:`drift_jacobian`) is compared with each follower's own block
+    (neighbours frozen).  A network mode ``lambda`` with ``Re(lambda) > 0`` is a
+    coupling mode when ``Re(lambda) > margin * max(0, r)``, ``r`` the largest growth
+    rate of the blocks of the followers that carry it.  On a graph without edges
+    between followers the network's Jacobian is block diagonal and there is none.
+
+    A frozen-time linearisation of a time-varying loop is a local indication, not a
+    proof of instability; it explains a failure that a simulation shows (an
+    oscillation of the named followers that grows at about ``Re(lambda)``).
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+    state : ndarray, shape (n_state,)
+        A path's state vector (as :func:`drift_jacobian`).
+    t : float
+        Time [s].
+    margin : float
+        How much faster than the followers' own blocks the mode must grow.
+    min_weight : float
+        Eigenvector weight (relative to the largest block) above which a follower
+        carries the mode.
+
+    Returns
+    -------
+    list of CouplingMode
+        Fastest growing first; one entry per complex-conjugate pair.
+    """
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    smooth = _without_sign_terms(sc)
+    return _coupling_modes(smooth, np.asarray(state, dtype=float), float(t), margin,
+                           min_weight)
+
+
+def _coupling_modes(smooth: Scenario, s, t, margin, min_weight, J=None) -> list:
+    boff = _block_offsets(smooth)
+    N = len(boff) - 1
+    if J is None:
+        J = _jacobian(smooth, s.copy(), t, None)
+    ev, V = np.linalg.eig(J)
+    own = [float(np.max(np.linalg.eigvals(J[boff[i]:boff[i + 1], boff[i]:boff[i + 1]]).real))
+           for i in range(N)]
+    out = []
+    for k in np.argsort(-ev.real):
+        lam = complex(ev[k])
+        if not lam.real > 0:
+            break
+        if lam.imag < 0:
+            continue  # one of each conjugate pair
+        v = np.abs(V[:, k])
+        w = np.array([np.linalg.norm(v[boff[i]:boff[i + 1]]) for i in range(N)])
+        w = w / w.max()
+        carriers = [i for i in range(N) if w[i] >= min_weight]
+        rate = max(own[i] for i in carriers)
+        if lam.real > margin * max(0.0, rate):
+            out.append(CouplingMode(time=t, eigenvalue=lam,
+                                    agents=tuple(i + 1 for i in carriers),
+                                    weights=tuple(float(x) for x in w), own_rate=rate))
+    return out
+
+
+@dataclass(frozen=True)
 class AgentDiagnosis:
     """The diagnosis of one follower.
 
@@ -210,6 +338,11 @@ class Diagnosis:
         Time of the late Jacobian [s] (None when the short run was not made).
     late_note : str
         Why the short run was skipped or how it ended.
+    coupling0, coupling_run : tuple of CouplingMode
+        Growing modes made by the coupling between followers (:func:`coupling_modes`)
+        at ``t = 0``, and at 8 samples of the short run spread evenly up to
+        ``late_time`` (fastest first; empty when none, or when the network is too
+        large for a dense Jacobian).  A run that fails is sampled before it fails.
     recommendations : tuple of str
         One line each: what to do and why.
     """
@@ -222,6 +355,8 @@ class Diagnosis:
     network_limit0: float | None
     late_time: float | None = None
     late_note: str = ""
+    coupling0: tuple = field(default_factory=tuple)
+    coupling_run: tuple = field(default_factory=tuple)
     recommendations: tuple = field(default_factory=tuple)
 
 
@@ -267,12 +402,12 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
     scenario : str, Path or Scenario
         A built-in name, a TOML file or a loaded scenario.
     after_settling : bool
-        Also make a short noise-free run with explicit Euler-Maruyama to
-        ``min(T_s + 0.25, horizon)`` and take the Jacobian at its last sample
-        (skipped when that run would need more than `max_steps` steps at a stable
-        step, or leaves the funnel before; the reason is in ``late_note``).
+        Also make a short noise-free run to ``min(T_s + 0.25, horizon)`` and take the
+        Jacobian at its last finite sample: explicit Euler-Maruyama at a stable step,
+        or, when that would need more than `max_steps` steps, the adaptive
+        trapezoidal rule (rtol 1e-3; the run and how it ended are in ``late_note``).
     max_steps : int
-        Step budget of that run.
+        Step budget of the explicit run.
     max_dense : int
         Largest ``n_state`` for which the whole network's Jacobian is formed.
 
@@ -302,9 +437,12 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
             continue
         blocks0.append(np.linalg.eigvals(_jacobian(smooth, s0, 0.0, i)))
     net_fast = net_lim = None
+    coupling0 = coupling_run = ()
     if rhs0["status"] != 1 and boff[-1] <= max_dense:
-        eig = np.linalg.eigvals(_jacobian(smooth, s0, 0.0, None))
+        J0 = _jacobian(smooth, s0, 0.0, None)
+        eig = np.linalg.eigvals(J0)
         net_fast, net_lim = _fastest(eig), explicit_stability_limit(eig)
+        coupling0 = tuple(_coupling_modes(smooth, s0, 0.0, 2.0, 0.1, J=J0))
 
     # ---- the short run past T_s (noise off, explicit EM at a stable step)
     late_eigs = [None] * sc.n_agents
@@ -317,30 +455,33 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
         t_end = min((float(ts) if ts else 0.0) + 0.25, sc.horizon)
         h = min(sc.dt, 0.5 * lim)
         n = int(math.ceil(t_end / h))
-        if n > max_steps:
-            late_note = (f"skipped: explicit EM would need {n:.3g} steps at the stable step "
-                         f"{h:.2g} s (budget {max_steps:.3g})")
-        else:
-            from fuzzybct.simulation import simulate
-
-            h = t_end / n
-            rec = max(1, n // 50)
-            ds = simulate(sc, paths=1, dt=h, horizon=n * h, noise_scale=0.0,
-                          method="euler-maruyama", record_every=rec * h, progress=False)
-            ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
-            k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
-            late_time = float(ds["time"].values[k])
-            stop = [f"left the funnel at {float(ds.funnel_exit_time[0]):.4g} s"
-                    if np.isfinite(ds.funnel_exit_time[0]) else "",
-                    f"diverged at {float(ds.diverged_time[0]):.4g} s"
-                    if np.isfinite(ds.diverged_time[0]) else ""]
-            stop = " and ".join(x for x in stop if x)
-            late_note = (f"noise-free explicit EM at dt = {h:.3g} s to t = {late_time:.4g} s"
-                         + (f" ({stop})" if stop else ""))
-            s_late = _state_at(ds, sc, k)
-            if closed_loop_rhs(sc, s_late, late_time)["status"] != 1:
-                for i in range(sc.n_agents):
-                    late_eigs[i] = np.linalg.eigvals(_jacobian(smooth, s_late, late_time, i))
+        ds, how = _short_run(sc, t_end, n, h, max_steps)
+        ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
+        k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
+        late_time = float(ds["time"].values[k])
+        stop = [f"{what} at {float(ds[var][0]):.4g} s" for var, what in (
+            ("funnel_exit_time", "left the funnel"), ("diverged_time", "diverged"),
+            ("step_underflow_time", "step underflow")) if var in ds
+            and np.isfinite(ds[var][0])]
+        stop = " and ".join(stop)
+        late_note = f"{how} to t = {late_time:.4g} s" + (f" ({stop})" if stop else "")
+        s_late = _state_at(ds, sc, k)
+        if closed_loop_rhs(sc, s_late, late_time)["status"] != 1:
+            for i in range(sc.n_agents):
+                late_eigs[i] = np.linalg.eigvals(_jacobian(smooth, s_late, late_time, i))
+        if boff[-1] <= max_dense and k > 0:
+            found = []
+            for kk in sorted({max(1, round(k * j / _RUN_SAMPLES))
+                              for j in range(1, _RUN_SAMPLES + 1)}):
+                tk = float(ds["time"].values[kk])
+                sk = _state_at(ds, sc, kk)
+                if closed_loop_rhs(sc, sk, tk)["status"] == 1:
+                    continue
+                try:
+                    found += _coupling_modes(smooth, sk, tk, 2.0, 0.1)
+                except ScenarioError:  # a difference step leaves the funnel: no Jacobian
+                    continue
+            coupling_run = tuple(sorted(found, key=lambda c: -c.eigenvalue.real))
 
     agents = []
     for i, a in enumerate(sc.agents):
@@ -360,9 +501,58 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
                         if late_eigs[i] is not None else None),
             manifold_gap=float(gap)))
     recs = _recommend(sc, agents, net_lim, net_fast, METHODS)
+    for cm, seen in _persistent_coupling(coupling0, coupling_run):
+        recs.append(f"{cm.describe()}{seen}; expect an oscillation of agents "
+                    f"{', '.join(str(a) for a in cm.agents)} that grows at about that rate "
+                    f"whatever the integrator: weaken those edges or retune those agents "
+                    f"('fuzzybct tune'), and confirm with a run")
     return Diagnosis(scenario=sc.name, dt=float(sc.dt), method=sc.method, agents=tuple(agents),
                      network_fastest0=net_fast, network_limit0=net_lim, late_time=late_time,
-                     late_note=late_note, recommendations=tuple(recs))
+                     late_note=late_note, coupling0=coupling0, coupling_run=coupling_run,
+                     recommendations=tuple(recs))
+
+
+def _persistent_coupling(at0, run):
+    """The coupling modes worth a recommendation: the fastest at ``t = 0`` if it grows
+    at :data:`COUPLING_RATE_WARN` or more, and per set of carrying followers the fastest
+    of the run if that set carries such a mode at 2 or more of the run's samples (a
+    mode seen once is often a passing state of the adaptive parameters)."""
+    out = []
+    if at0 and at0[0].eigenvalue.real >= COUPLING_RATE_WARN:
+        out.append((at0[0], ""))
+    groups: dict = {}
+    for cm in run:  # fastest first
+        if cm.eigenvalue.real >= COUPLING_RATE_WARN:
+            groups.setdefault(cm.agents, []).append(cm)
+    for agents, modes in groups.items():
+        times = {m.time for m in modes}
+        if len(times) >= 2:
+            out.append((modes[0], f" (such a mode at {len(times)} of the run's "
+                                  f"{_RUN_SAMPLES} samples)"))
+    return out
+
+
+def _short_run(sc: Scenario, t_end: float, n: int, h: float, max_steps: int):
+    """The noise-free run of :func:`diagnose` to `t_end`: explicit EM in `n` steps of
+    about `h`, or the adaptive trapezoidal rule when `n` exceeds `max_steps`."""
+    from fuzzybct._preflight import PreflightWarning
+    from fuzzybct.simulation import simulate
+
+    with warnings.catch_warnings():
+        # the run ends at T_s + 0.25: say nothing of faults that start after it
+        warnings.simplefilter("ignore", PreflightWarning)
+        if n <= max_steps:
+            h = t_end / n
+            rec = max(1, n // 50)
+            ds = simulate(sc, paths=1, dt=h, horizon=n * h, noise_scale=0.0,
+                          method="euler-maruyama", record_every=rec * h, progress=False)
+            return ds, f"noise-free explicit EM at dt = {h:.3g} s"
+        nrec = 64  # explicit EM is out of budget: the adaptive trapezoidal rule
+        ds = simulate(sc, paths=1, dt=t_end / (nrec * 64), horizon=t_end, noise_scale=0.0,
+                      method="trapezoidal", adaptive=True, rtol=1e-3,
+                      record_every=t_end / nrec, progress=False)
+        return ds, (f"noise-free adaptive trapezoidal rule, rtol 1e-3 (explicit EM would "
+                    f"need {n:.3g} steps at the stable step {h:.2g} s)")
 
 
 def _recommend(sc: Scenario, agents, net_lim, net_fast, methods) -> list[str]:
