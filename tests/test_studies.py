@@ -101,6 +101,52 @@ def test_leader_only_candidate_holds_and_a_coupled_vehicle_one_is_too_stiff():
     assert "dt = 1e-05 diverged" in r.retry and "dt = 1e-06: diverged" in r.retry
 
 
+def test_implicit_topology_runs_name_the_coupling_mode():
+    """The adaptive trapezoidal rule runs the vehicle graph that explicit EM finds "too
+    stiff" (a_34 = a_43 = 1) and names the growing mode its edge makes; the built-in
+    `numerical` graph holds with none above the threshold."""
+    veh = tp.candidates_for("vehicles")
+    coop = next(c for c in veh if c.edges == "a_34 = +1, a_43 = +1")
+    r = tp.simulate_candidate("vehicles", coop, horizon=1.0, method="trapezoidal")
+    assert r.status == "holds" and r.extra["steps"] > 0
+    assert "on agents 3, 4" in r.extra["coupling"]
+    num = tp.candidates_for("numerical")
+    r = tp.simulate_candidate("numerical", next(c for c in num if c.index == 89),
+                              horizon=1.0, method="trapezoidal")
+    assert r.status == "holds" and r.extra["coupling"] == ""
+    with pytest.raises(ScenarioError, match="multiple"):
+        tp.simulate_candidate("numerical", num[0], horizon=0.1 + 1e-6, method="trapezoidal")
+    with pytest.raises(ScenarioError, match="method"):
+        tp.simulate_candidate("numerical", num[0], horizon=0.1, method="rk4")
+
+
+def test_implicit_topology_markdown_and_graph_numbers(tmp_path):
+    from fuzzybct.cli import _graph_numbers
+
+    cands = tp.candidates_for("numerical")[:2]
+    res = [tp.TopologyResult(cands[0], "holds", float("nan"), 1e-3, 200.0, float("nan"),
+                             extra={"coupling": "", "steps": 10}),
+           tp.TopologyResult(cands[1], "step underflow", 0.7, float("nan"), 1e4, float("nan"),
+                             extra={"coupling": "6.9+59.8j 1/s on agents 1, 2 at 0.461 s",
+                                    "steps": 64819})]
+    meta = {"example": "numerical", "count": 152, "simulated": 2, "dt": 1e-5, "horizon": 1.5,
+            "retry_horizon": 1.5, "stiff_time": 0.05, "wall": 3.0, "method": "trapezoidal",
+            "rtol": 1e-3, "counts": {"holds": 1, "step underflow": 1}, "base": "numerical",
+            "leader_weight": 1.0, "hbar": 1.0}
+    files = tp.write_topologies(res, meta, tmp_path)
+    assert files["markdown"].name == "topologies_numerical_trapezoidal.md"
+    md = files["markdown"].read_text()
+    assert "| step underflow | 1 |" in md and "adaptive trapezoidal rule at rtol 0.001" in md
+    assert "of those that did not hold: 1 of 1" in md and "| 64819 | 6.9+59.8j" in md
+    assert _graph_numbers("3,5,9-11") == [3, 5, 9, 10, 11]
+    assert _graph_numbers(f"step underflow@{files['csv']}") == [2]
+    for bad in ("3,x", f"diverged@{files['csv']}", f"holds@{tmp_path / 'none.csv'}"):
+        with pytest.raises(ScenarioError, match="--only"):
+            _graph_numbers(bad)
+    with pytest.raises(ScenarioError, match="--only"):
+        tp.topology_study("numerical", indices=[999])
+
+
 def test_topology_markdown_counts(tmp_path):
     cands = tp.candidates_for("numerical")[:2]
     res = [tp.TopologyResult(cands[0], "holds", float("nan"), 1e-3, 200.0, 1e-5,

@@ -718,26 +718,37 @@ def study_topologies(
     scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
                                             help=_SCHEDULER_HELP),
     limit: Optional[int] = typer.Option(None, help="Simulate only the first N graphs."),
-    out: Path = typer.Option(Path("."), help="Output folder (topologies_<example>.md, .csv)."),
+    method: str = typer.Option("euler-maruyama", help="euler-maruyama (with retries at "
+                               "dt / 10) or an implicit method (one adaptive run per graph, "
+                               "with its coupling mode)."),
+    rtol: float = typer.Option(1e-3, help="Tolerance of the implicit method."),
+    only: Optional[str] = typer.Option(None, help="Simulate only these graph numbers, e.g. "
+                                       "'3,5,9-12' (or the numbers a study's CSV gives a "
+                                       "status: 'too stiff@topologies_numerical.csv')."),
+    out: Path = typer.Option(Path("."), help="Output folder (topologies_<example>.md, .csv; "
+                                             "_<method> added for an implicit method)."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
 ):
     """Enumerate the topologies consistent with the paper's text (R13) and simulate each."""
     from fuzzybct.io import check_output_path
-    from fuzzybct.studies.topologies import topology_study, write_topologies
+    from fuzzybct.studies.topologies import topology_stem, topology_study, write_topologies
 
     try:
         if out.exists() and not out.is_dir():
             raise ScenarioError("is a file, expected a folder", field="--out", value=str(out))
         for suffix in (".md", ".csv"):
             if out.is_dir():
-                check_output_path(out / f"topologies_{example}{suffix}", overwrite=overwrite)
+                check_output_path(out / f"{topology_stem(example, method)}{suffix}",
+                                  overwrite=overwrite)
 
         def log(line):
             console.print(line, markup=False, highlight=False)
 
         results, meta = topology_study(example, dt=dt, horizon=horizon,
                                        retry_horizon=retry_horizon, workers=workers,
-                                       limit=limit, log=log, scheduler=scheduler)
+                                       limit=limit, log=log, scheduler=scheduler,
+                                       method=method, rtol=rtol,
+                                       indices=None if only is None else _graph_numbers(only))
         files = write_topologies(results, meta, out, overwrite=overwrite)
     except ScenarioError as err:
         _fail(err)
@@ -746,6 +757,41 @@ def study_topologies(
         markup=False, highlight=False)
     for key in ("markdown", "csv"):
         console.print(f"wrote {files[key]}", markup=False, highlight=False)
+
+
+def _graph_numbers(spec: str) -> list[int]:
+    """``--only`` of `study topologies`: ``3,5,9-12`` or ``STATUS@CSV``."""
+    import csv as _csv
+
+    if "@" in spec:
+        status, path = spec.split("@", 1)
+        try:
+            with open(path, newline="", encoding="utf-8") as fh:
+                rows = list(_csv.DictReader(fh))
+        except OSError as exc:
+            raise ScenarioError(f"cannot read it ({exc.strerror})", field="--only",
+                                value=path) from None
+        if rows and ("status" not in rows[0] or "index" not in rows[0]):
+            raise ScenarioError("is not a topology study's CSV (no index, status columns)",
+                                field="--only", value=path)
+        nums = [int(r["index"]) for r in rows if r["status"] == status]
+        if not nums:
+            raise ScenarioError(f"no graph has the status {status!r} there", field="--only",
+                                value=spec)
+        return nums
+    out = []
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                a, b = (int(v) for v in part.split("-", 1))
+                out += list(range(a, b + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ScenarioError("must be numbers and ranges like 3,5,9-12, or STATUS@CSV",
+                                field="--only", value=spec) from None
+    return out
 
 
 @app.command()

@@ -26,6 +26,15 @@ weights ``a_im in {-1, 0, +1}`` and leader weights ``b_i in {-|b|, 0, +|b|}``
     diverged at ``dt`` and at ``dt / 10`` (later than ``stiff_time``), or at
     ``dt`` while a shortened retry survived: undecided.
 
+With ``method="trapezoidal"`` (or ``"backward-euler"``) each candidate is one noise-free
+run of that implicit method with adaptive steps (``rtol``; issue 10), no retry, and the
+outcomes are ``holds``, ``left the funnel`` (the crossing located by the adaptive loop),
+``step underflow`` (the step fell below dt_min: the loop stiffened past what the solver
+follows) and ``diverged``.  Every implicit run also names its *coupling mode*: the
+fastest growing mode of the network that the followers' own blocks do not have, seen at
+2 or more of 8 samples before the run stopped (:func:`fuzzybct.diagnosis.coupling_modes`),
+the mechanism by which the coupled built-in scenarios fail.
+
 A run that diverges at ``dt`` is retried at ``dt / 10``, by default over the
 whole horizon: at dt = 1e-5 nearly every coupled numerical graph diverges
 between 0.4 and 0.8 s (explicit EM's stability limit shrinks as sigma(t) does),
@@ -56,7 +65,7 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["Candidate", "TopologyResult", "enumerate_candidates", "candidates_for",
            "candidate_scenario", "simulate_candidate", "topology_study", "topology_markdown",
-           "write_topologies", "EXAMPLES", "PAPER_GAUGE"]
+           "write_topologies", "topology_stem", "EXAMPLES", "PAPER_GAUGE"]
 
 PAPER_GAUGE = (1, -1, 1, 1)
 """Lemma 2's S for V1 = {1, 3, 4}, V2 = {2} (Section VI)."""
@@ -314,7 +323,8 @@ def _summary(ds) -> tuple[float, float, float, float]:
 
 def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: float = 1.5,
                        retry_horizon: float | None = None, stiff_time: float = 0.05,
-                       record_every: float = 0.05, threads: int | None = 1) -> TopologyResult:
+                       record_every: float = 0.05, threads: int | None = 1,
+                       method: str = "euler-maruyama", rtol: float = 1e-3) -> TopologyResult:
     """Simulate one candidate (noise off, printed gains) and classify it.
 
     A run that diverges at `dt` is retried at ``dt / 10`` (same scenario, no
@@ -338,6 +348,13 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
         Sampling interval (coarse: only the running statistics are used).
     threads : int, optional
         Kernel threads (one path: 1 is enough).
+    method : str
+        ``"euler-maruyama"`` (with the retry above) or an implicit method of
+        :data:`fuzzybct.integrators.IMPLICIT_METHODS`: one adaptive run at `rtol`,
+        recorded every 2^-7 s (`dt`, `retry_horizon`, `stiff_time`, `record_every`
+        unused).
+    rtol : float
+        Relative tolerance of the implicit method's adaptive steps.
 
     Returns
     -------
@@ -345,12 +362,20 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
         ``status``: ``holds`` (at dt, or at dt / 10 when dt diverged: see
         ``retry``), ``left the funnel``, ``too stiff`` or ``diverged`` (at
         both steps, later than `stiff_time`, or at dt while the shorter retry
-        survived: undecided).
+        survived: undecided); implicit methods: ``holds``, ``left the funnel``,
+        ``step underflow``, ``diverged``, with ``extra["coupling"]`` (a one-line
+        description of the coupling mode, or empty) and ``extra["steps"]``.
     """
+    from fuzzybct.integrators import IMPLICIT_METHODS
     from fuzzybct.simulation import simulate
 
     t0 = time.perf_counter()
     sc = candidate_scenario(base, cand)
+    if method in IMPLICIT_METHODS:
+        return _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0)
+    if method != "euler-maruyama":
+        raise ScenarioError(f"must be euler-maruyama or one of {', '.join(IMPLICIT_METHODS)}",
+                            field="method", value=method)
     sc = sc.replace(method="euler-maruyama")
     rec = max(record_every, dt)
     ds = simulate(sc, paths=1, seed=0, dt=dt, horizon=horizon, noise_scale=0.0,
@@ -390,6 +415,72 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
                           dt=used, retry=retry, wall=time.perf_counter() - t0)
 
 
+IMPLICIT_DT = 2.0 ** -17
+"""Record grid of the implicit runs [s] (steps are adaptive; horizons are multiples)."""
+IMPLICIT_RECORD = 2.0 ** -7
+"""Record interval of the implicit runs [s]: the samples of the coupling modes."""
+
+
+def _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0) -> TopologyResult:
+    """One noise-free adaptive run of an implicit method, and its coupling mode."""
+    from fuzzybct.simulation import simulate
+
+    n = round(horizon / IMPLICIT_DT)
+    if abs(n * IMPLICIT_DT - horizon) > 1e-12 * horizon:
+        raise ScenarioError(f"must be a multiple of {IMPLICIT_DT:g} s for the implicit runs",
+                            field="--horizon", value=horizon)
+    ds = simulate(sc, paths=1, seed=0, dt=IMPLICIT_DT, horizon=horizon, noise_scale=0.0,
+                  method=method, adaptive=True, rtol=rtol, record_every=IMPLICIT_RECORD,
+                  threads=threads, progress=False)
+    ex, dv, zmax, umax = _summary(ds)
+    uf = float(ds.step_underflow_time.values[0])
+    if math.isfinite(ex):
+        status, stop = "left the funnel", ex
+    elif math.isfinite(dv):
+        status, stop = "diverged", dv
+    elif math.isfinite(uf):
+        status, stop = "step underflow", uf
+    else:
+        status, stop = "holds", float("nan")
+    coupling = _coupling_along(sc, ds)
+    return TopologyResult(candidate=cand, status=status, stop_time=stop, zmax=zmax,
+                          umax=umax, dt=float("nan"),
+                          retry=f"{method}, adaptive, rtol {rtol:g}",
+                          wall=time.perf_counter() - t0,
+                          extra={"coupling": coupling,
+                                 "steps": int(ds.attrs["accepted_steps"])})
+
+
+def _coupling_along(sc, ds) -> str:
+    """The persistent coupling mode of a one-path run (empty when none)."""
+    from fuzzybct.diagnosis import (_RUN_SAMPLES, _coupling_modes, _persistent_coupling,
+                                    _state_at, _without_sign_terms)
+    from fuzzybct.simulation import closed_loop_rhs
+
+    ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
+    k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
+    if k == 0:
+        return ""
+    smooth = _without_sign_terms(sc)
+    found = []
+    for kk in sorted({max(1, round(k * j / _RUN_SAMPLES)) for j in range(1, _RUN_SAMPLES + 1)}):
+        tk = float(ds["time"].values[kk])
+        sk = _state_at(ds, sc, kk)
+        if closed_loop_rhs(sc, sk, tk)["status"] == 1:
+            continue
+        try:
+            found += _coupling_modes(smooth, sk, tk, 2.0, 0.1)
+        except ScenarioError:
+            continue
+    found.sort(key=lambda c: -c.eigenvalue.real)
+    picks = [cm for cm, _ in _persistent_coupling((), tuple(found))]
+    if not picks:
+        return ""
+    cm = picks[0]
+    return (f"{cm.eigenvalue.real:.3g}{cm.eigenvalue.imag:+.3g}j 1/s on agents "
+            f"{', '.join(str(a) for a in cm.agents)} at {cm.time:.3g} s")
+
+
 def _builtin_graphs(example: str) -> dict:
     from fuzzybct.config import builtin_scenarios, load_scenario
 
@@ -427,7 +518,9 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
                    record_every: float = 0.05, workers: int = 1,
                    limit: int | None = None,
                    log: Callable[[str], None] | None = None, scheduler: str | None = None,
-                   executor=None) -> tuple[list[TopologyResult], dict]:
+                   executor=None, method: str = "euler-maruyama",
+                   rtol: float = 1e-3,
+                   indices: Sequence[int] | None = None) -> tuple[list[TopologyResult], dict]:
     """Enumerate the text-consistent topologies of an example and simulate each.
 
     Parameters
@@ -449,6 +542,9 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
         thread); 1 runs in this process.
     limit : int, optional
         Simulate only the first `limit` candidates (tests).
+    indices : sequence of int, optional
+        Simulate only the candidates with these (1-based) numbers, e.g. those an
+        earlier study left "too stiff".
     log : callable, optional
         Called with one progress line per candidate (and lines about the cluster).
     scheduler : str, optional
@@ -456,6 +552,11 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
         ``$FUZZYBCT_SCHEDULER``).
     executor : fuzzybct._cluster.Executor, optional
         An open executor to use instead (`workers`, `scheduler` ignored).
+    method : str
+        ``"euler-maruyama"`` (with retries) or an implicit method (one adaptive run
+        per candidate, see :func:`simulate_candidate`).
+    rtol : float
+        Tolerance of the implicit method.
 
     Returns
     -------
@@ -486,13 +587,32 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
     t0 = time.perf_counter()
     cands = candidates_for(example)
     todo = cands if limit is None else cands[:int(limit)]
-    if log is not None:
+    if indices is not None:
+        want = {int(i) for i in indices}
+        bad = sorted(want - {c.index for c in cands})
+        if bad:
+            raise ScenarioError(f"no such graph (1 .. {len(cands)})", field="--only",
+                                value=bad[0])
+        todo = [c for c in todo if c.index in want]
+    if log is not None and method != "euler-maruyama":
+        log(f"{example}: {len(cands)} text-consistent graphs; simulating {len(todo)} with "
+            f"the adaptive {method} rule (rtol {rtol:g}) over {horizon:g} s, "
+            f"{workers} worker(s)")
+    elif log is not None:
         rh = horizon if retry_horizon is None else min(retry_horizon, horizon)
         log(f"{example}: {len(cands)} text-consistent graphs; simulating {len(todo)} at "
             f"dt = {dt:g} s over {horizon:g} s (diverged runs retried at {dt / 10:g} s over "
             f"{rh:g} s), {workers} worker(s)")
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
+    if method != "euler-maruyama" and method not in IMPLICIT_METHODS:
+        raise ScenarioError(f"must be euler-maruyama or one of {', '.join(IMPLICIT_METHODS)}",
+                            field="--method", value=method)
+    if not (0 < rtol < 1):
+        raise ScenarioError("must lie in (0, 1)", field="--rtol", value=rtol)
     kw = {"dt": dt, "horizon": horizon, "retry_horizon": retry_horizon,
-          "stiff_time": stiff_time, "record_every": record_every}
+          "stiff_time": stiff_time, "record_every": record_every, "method": method,
+          "rtol": rtol}
     builtins = _builtin_graphs(example)
     results: dict[int, TopologyResult] = {}
 
@@ -529,7 +649,8 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
             "horizon": horizon, "stiff_time": stiff_time,
             "retry_horizon": horizon if retry_horizon is None else min(retry_horizon, horizon),
             "workers": int(workers),
-            "wall": time.perf_counter() - t0, "counts": counts,
+            "wall": time.perf_counter() - t0, "counts": counts, "method": method,
+            "rtol": rtol,
             "base": cfg["base"], "leader_weight": cfg["leader_weight"], "hbar": cfg["hbar"]}
     return ordered, meta
 
@@ -538,7 +659,7 @@ def _f(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.3g}"
 
 
-STATUS_ORDER = ("holds", "left the funnel", "diverged", "too stiff")
+STATUS_ORDER = ("holds", "left the funnel", "step underflow", "diverged", "too stiff")
 
 
 def topology_markdown(results: Sequence[TopologyResult], meta: dict) -> str:
@@ -564,12 +685,8 @@ def topology_markdown(results: Sequence[TopologyResult], meta: dict) -> str:
         f"partition V1 = {{1, 3, 4}}, V2 = {{2}}, hbar(L + B) = {meta['hbar']:g} to 1e-9, "
         f"Assumption 1, abs(z_i1(0)) < sigma(0) with the printed x0).",
         "",
-        f"Each was simulated with the printed gains of `{meta['base']}`, noise off, explicit "
-        f"Euler-Maruyama at dt = {meta['dt']:g} s over {meta['horizon']:g} s (one path); runs "
-        f"that diverged were retried at dt = {meta['dt'] / 10:g} s over "
-        f"{meta['retry_horizon']:g} s and the retry decides (too stiff: diverged before "
-        f"{meta.get('stiff_time', 0.05):g} s at both steps). Simulated: "
-        f"{meta['simulated']} of {meta['count']}; wall time {meta['wall']:.0f} s.",
+        _how(meta) + f" Simulated: {meta['simulated']} of {meta['count']}; wall time "
+        f"{meta['wall']:.0f} s.",
         "",
         "| outcome | graphs |",
         "|---|---|",
@@ -585,17 +702,50 @@ def topology_markdown(results: Sequence[TopologyResult], meta: dict) -> str:
         f"#{r.candidate.index} ({r.candidate.edges}"
         + (f"; built-in `{r.builtin}`" if r.builtin else "") + f"; max abs(z) after T_s "
         f"{_f(r.zmax)}, max abs(u) {_f(r.umax)})" for r in holds) or "none") + ".", ""]
-    lines += ["| # | follower edges | b | q | hbar | outcome | stop [s] | "
-              "max abs(z_i1) after T_s | max abs(u) | dt [s] | retry at dt/10 | built-in |",
-              "|" + "---|" * 12]
+    implicit = meta.get("method", "euler-maruyama") != "euler-maruyama"
+    if implicit:
+        with_mode = [r for r in results if r.extra.get("coupling")]
+        lines += [f"Coupling mode (a growing mode of the network that the followers' own "
+                  f"blocks do not have, >= 2 1/s at 2 or more of 8 samples before the run "
+                  f"stopped): {len(with_mode)} of {len(results)} graphs; of those that did "
+                  f"not hold: {sum(r.status != 'holds' for r in with_mode)} of "
+                  f"{sum(r.status != 'holds' for r in results)}.", ""]
+        lines += ["| # | follower edges | b | q | hbar | outcome | stop [s] | "
+                  "max abs(z_i1) after T_s | max abs(u) | accepted steps | coupling mode | "
+                  "built-in |", "|" + "---|" * 12]
+    else:
+        lines += ["| # | follower edges | b | q | hbar | outcome | stop [s] | "
+                  "max abs(z_i1) after T_s | max abs(u) | dt [s] | retry at dt/10 | built-in |",
+                  "|" + "---|" * 12]
     for r in results:
         c = r.candidate
+        mid = (f"{r.extra.get('steps', '')} | {r.extra.get('coupling', '')}" if implicit
+               else f"{r.dt:g} | {r.retry}")
         lines.append(
             f"| {c.index} | {c.edges} | [{', '.join(f'{v:g}' for v in c.leader)}] | "
             f"[{', '.join(f'{v:g}' for v in c.q)}] | {c.hbar:.6g} | {r.status} | "
-            f"{_f(r.stop_time)} | {_f(r.zmax)} | {_f(r.umax)} | {r.dt:g} | {r.retry} | "
+            f"{_f(r.stop_time)} | {_f(r.zmax)} | {_f(r.umax)} | {mid} | "
             f"{r.builtin} |")
     return "\n".join(lines) + "\n"
+
+
+def _how(meta: dict) -> str:
+    if meta.get("method", "euler-maruyama") != "euler-maruyama":
+        return (f"Each was simulated with the printed gains of `{meta['base']}`, noise off, "
+                f"by the adaptive {meta['method']} rule at rtol {meta['rtol']:g} over "
+                f"{meta['horizon']:g} s (one path, no retry; step underflow: the step fell "
+                f"below dt_min, the loop stiffened past what the solver follows).")
+    return (f"Each was simulated with the printed gains of `{meta['base']}`, noise off, "
+            f"explicit Euler-Maruyama at dt = {meta['dt']:g} s over {meta['horizon']:g} s (one "
+            f"path); runs that diverged were retried at dt = {meta['dt'] / 10:g} s over "
+            f"{meta['retry_horizon']:g} s and the retry decides (too stiff: diverged before "
+            f"{meta.get('stiff_time', 0.05):g} s at both steps).")
+
+
+def topology_stem(example: str, method: str = "euler-maruyama") -> str:
+    """File stem of a study: ``topologies_<example>`` (explicit EM) or
+    ``topologies_<example>_<method>``."""
+    return f"topologies_{example}" + ("" if method == "euler-maruyama" else f"_{method}")
 
 
 def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
@@ -609,7 +759,7 @@ def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
     out : path
         Folder (created if missing).
     stem : str, optional
-        Default ``topologies_<example>``.
+        Default :func:`topology_stem`.
     overwrite : bool
 
     Returns
@@ -630,17 +780,18 @@ def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
     except OSError as exc:
         raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
                             value=str(out)) from None
-    stem = stem or f"topologies_{meta['example']}"
+    stem = stem or topology_stem(meta["example"], meta.get("method", "euler-maruyama"))
     md = check_output_path(out / f"{stem}.md", overwrite=overwrite)
     cp = check_output_path(out / f"{stem}.csv", overwrite=overwrite)
     md.write_text(topology_markdown(results, meta), encoding="utf-8")
     with open(cp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["index", "edges", "b", "q", "hbar", "status", "stop_time", "zmax_after_Ts",
-                    "umax", "dt", "retry", "builtin"])
+                    "umax", "dt", "retry", "builtin", "accepted_steps", "coupling_mode"])
         for r in results:
             c = r.candidate
             w.writerow([c.index, c.edges, " ".join(f"{v:g}" for v in c.leader),
                         " ".join(f"{v:g}" for v in c.q), c.hbar, r.status, r.stop_time, r.zmax,
-                        r.umax, r.dt, r.retry, r.builtin])
+                        r.umax, r.dt, r.retry, r.builtin, r.extra.get("steps", ""),
+                        r.extra.get("coupling", "")])
     return {"markdown": md, "csv": cp}
