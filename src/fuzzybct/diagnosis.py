@@ -36,7 +36,8 @@ import numpy as np
 from fuzzybct.config import Scenario, initial_consensus_error, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "coupling_modes", "diagnose",
+__all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "coupling_modes",
+           "coupling_modes_along", "diagnose",
            "drift_jacobian", "em_growth_rate", "explicit_stability_limit"]
 
 _FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differences
@@ -469,19 +470,8 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
         if closed_loop_rhs(sc, s_late, late_time)["status"] != 1:
             for i in range(sc.n_agents):
                 late_eigs[i] = np.linalg.eigvals(_jacobian(smooth, s_late, late_time, i))
-        if boff[-1] <= max_dense and k > 0:
-            found = []
-            for kk in sorted({max(1, round(k * j / _RUN_SAMPLES))
-                              for j in range(1, _RUN_SAMPLES + 1)}):
-                tk = float(ds["time"].values[kk])
-                sk = _state_at(ds, sc, kk)
-                if closed_loop_rhs(sc, sk, tk)["status"] == 1:
-                    continue
-                try:
-                    found += _coupling_modes(smooth, sk, tk, 2.0, 0.1)
-                except ScenarioError:  # a difference step leaves the funnel: no Jacobian
-                    continue
-            coupling_run = tuple(sorted(found, key=lambda c: -c.eigenvalue.real))
+        if boff[-1] <= max_dense:
+            coupling_run = tuple(coupling_modes_along(sc, ds))
 
     agents = []
     for i, a in enumerate(sc.agents):
@@ -510,6 +500,45 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
                      network_fastest0=net_fast, network_limit0=net_lim, late_time=late_time,
                      late_note=late_note, coupling0=coupling0, coupling_run=coupling_run,
                      recommendations=tuple(recs))
+
+
+def coupling_modes_along(scenario, ds, *, samples: int = _RUN_SAMPLES) -> list:
+    """The coupling modes of path 0 of a result at `samples` records spread evenly up to
+    its last finite one (so a run that failed is sampled before it failed).
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        The scenario the result was simulated from.
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulation.simulate` (path 0 is used).
+    samples : int
+        How many records to look at.
+
+    Returns
+    -------
+    list of CouplingMode
+        Fastest growing first (:func:`coupling_modes` at each sample).
+    """
+    from fuzzybct.simulation import closed_loop_rhs
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
+    k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
+    if k == 0:
+        return []
+    smooth = _without_sign_terms(sc)
+    found = []
+    for kk in sorted({max(1, round(k * j / samples)) for j in range(1, samples + 1)}):
+        tk = float(ds["time"].values[kk])
+        sk = _state_at(ds, sc, kk)
+        if closed_loop_rhs(sc, sk, tk)["status"] == 1:
+            continue
+        try:
+            found += _coupling_modes(smooth, sk, tk, 2.0, 0.1)
+        except ScenarioError:  # a difference step leaves the funnel: no Jacobian there
+            continue
+    return sorted(found, key=lambda c: -c.eigenvalue.real)
 
 
 def _persistent_coupling(at0, run):

@@ -453,27 +453,9 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0) -> Topology
 
 def _coupling_along(sc, ds) -> str:
     """The persistent coupling mode of a one-path run (empty when none)."""
-    from fuzzybct.diagnosis import (_RUN_SAMPLES, _coupling_modes, _persistent_coupling,
-                                    _state_at, _without_sign_terms)
-    from fuzzybct.simulation import closed_loop_rhs
+    from fuzzybct.diagnosis import _persistent_coupling, coupling_modes_along
 
-    ok = np.isfinite(ds["z"].values[0]).all(axis=-1)
-    k = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
-    if k == 0:
-        return ""
-    smooth = _without_sign_terms(sc)
-    found = []
-    for kk in sorted({max(1, round(k * j / _RUN_SAMPLES)) for j in range(1, _RUN_SAMPLES + 1)}):
-        tk = float(ds["time"].values[kk])
-        sk = _state_at(ds, sc, kk)
-        if closed_loop_rhs(sc, sk, tk)["status"] == 1:
-            continue
-        try:
-            found += _coupling_modes(smooth, sk, tk, 2.0, 0.1)
-        except ScenarioError:
-            continue
-    found.sort(key=lambda c: -c.eigenvalue.real)
-    picks = [cm for cm, _ in _persistent_coupling((), tuple(found))]
+    picks = [cm for cm, _ in _persistent_coupling((), tuple(coupling_modes_along(sc, ds)))]
     if not picks:
         return ""
     cm = picks[0]
