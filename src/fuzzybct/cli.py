@@ -722,6 +722,7 @@ def study_topologies(
                                "dt / 10) or an implicit method (one adaptive run per graph, "
                                "with its coupling mode)."),
     rtol: float = typer.Option(1e-3, help="Tolerance of the implicit method."),
+    dt_min: float = typer.Option(1e-14, help="Smallest step of the implicit method [s]."),
     only: Optional[str] = typer.Option(None, help="Simulate only these graph numbers, e.g. "
                                        "'3,5,9-12' (or the numbers a study's CSV gives a "
                                        "status: 'too stiff@topologies_numerical.csv')."),
@@ -747,7 +748,7 @@ def study_topologies(
         results, meta = topology_study(example, dt=dt, horizon=horizon,
                                        retry_horizon=retry_horizon, workers=workers,
                                        limit=limit, log=log, scheduler=scheduler,
-                                       method=method, rtol=rtol,
+                                       method=method, rtol=rtol, dt_min=dt_min,
                                        indices=None if only is None else _graph_numbers(only))
         files = write_topologies(results, meta, out, overwrite=overwrite)
     except ScenarioError as err:

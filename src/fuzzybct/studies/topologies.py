@@ -321,10 +321,22 @@ def _summary(ds) -> tuple[float, float, float, float]:
     return ex, dv, zmax, umax
 
 
+IMPLICIT_DT = 2.0 ** -17
+"""Record grid of the implicit runs [s] (steps are adaptive; horizons are multiples)."""
+IMPLICIT_RECORD = 2.0 ** -7
+"""Record interval of the implicit runs [s]: the samples of the coupling modes."""
+IMPLICIT_DT_MIN = 1e-14
+"""Smallest step of the implicit runs [s], below the scenarios' 1e-10: most coupled
+vehicle graphs start with a mode near 3e9 rad/s and a growing one of 7e3 1/s (|u(0)| ~
+1e7), which the error test follows only with steps of ~1e-12 s; at 1e-10 those runs stop
+with step underflow at t = 0."""
+
+
 def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: float = 1.5,
                        retry_horizon: float | None = None, stiff_time: float = 0.05,
                        record_every: float = 0.05, threads: int | None = 1,
-                       method: str = "euler-maruyama", rtol: float = 1e-3) -> TopologyResult:
+                       method: str = "euler-maruyama", rtol: float = 1e-3,
+                       dt_min: float = IMPLICIT_DT_MIN) -> TopologyResult:
     """Simulate one candidate (noise off, printed gains) and classify it.
 
     A run that diverges at `dt` is retried at ``dt / 10`` (same scenario, no
@@ -355,6 +367,8 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
         unused).
     rtol : float
         Relative tolerance of the implicit method's adaptive steps.
+    dt_min : float
+        Its smallest step [s] (:data:`IMPLICIT_DT_MIN`).
 
     Returns
     -------
@@ -372,7 +386,7 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
     t0 = time.perf_counter()
     sc = candidate_scenario(base, cand)
     if method in IMPLICIT_METHODS:
-        return _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0)
+        return _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads, t0)
     if method != "euler-maruyama":
         raise ScenarioError(f"must be euler-maruyama or one of {', '.join(IMPLICIT_METHODS)}",
                             field="method", value=method)
@@ -415,13 +429,8 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
                           dt=used, retry=retry, wall=time.perf_counter() - t0)
 
 
-IMPLICIT_DT = 2.0 ** -17
-"""Record grid of the implicit runs [s] (steps are adaptive; horizons are multiples)."""
-IMPLICIT_RECORD = 2.0 ** -7
-"""Record interval of the implicit runs [s]: the samples of the coupling modes."""
-
-
-def _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0) -> TopologyResult:
+def _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads,
+                       t0) -> TopologyResult:
     """One noise-free adaptive run of an implicit method, and its coupling mode."""
     from fuzzybct.simulation import simulate
 
@@ -430,8 +439,8 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0) -> Topology
         raise ScenarioError(f"must be a multiple of {IMPLICIT_DT:g} s for the implicit runs",
                             field="--horizon", value=horizon)
     ds = simulate(sc, paths=1, seed=0, dt=IMPLICIT_DT, horizon=horizon, noise_scale=0.0,
-                  method=method, adaptive=True, rtol=rtol, record_every=IMPLICIT_RECORD,
-                  threads=threads, progress=False)
+                  method=method, adaptive=True, rtol=rtol, dt_min=dt_min,
+                  record_every=IMPLICIT_RECORD, threads=threads, progress=False)
     ex, dv, zmax, umax = _summary(ds)
     uf = float(ds.step_underflow_time.values[0])
     if math.isfinite(ex):
@@ -445,7 +454,7 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, threads, t0) -> Topology
     coupling = _coupling_along(sc, ds)
     return TopologyResult(candidate=cand, status=status, stop_time=stop, zmax=zmax,
                           umax=umax, dt=float("nan"),
-                          retry=f"{method}, adaptive, rtol {rtol:g}",
+                          retry=f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}",
                           wall=time.perf_counter() - t0,
                           extra={"coupling": coupling,
                                  "steps": int(ds.attrs["accepted_steps"])})
@@ -501,7 +510,7 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
                    limit: int | None = None,
                    log: Callable[[str], None] | None = None, scheduler: str | None = None,
                    executor=None, method: str = "euler-maruyama",
-                   rtol: float = 1e-3,
+                   rtol: float = 1e-3, dt_min: float = IMPLICIT_DT_MIN,
                    indices: Sequence[int] | None = None) -> tuple[list[TopologyResult], dict]:
     """Enumerate the text-consistent topologies of an example and simulate each.
 
@@ -539,6 +548,8 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
         per candidate, see :func:`simulate_candidate`).
     rtol : float
         Tolerance of the implicit method.
+    dt_min : float
+        Smallest step of the implicit method [s].
 
     Returns
     -------
@@ -592,9 +603,11 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
                             field="--method", value=method)
     if not (0 < rtol < 1):
         raise ScenarioError("must lie in (0, 1)", field="--rtol", value=rtol)
+    if not (0 < dt_min < 1e-3):
+        raise ScenarioError("must lie in (0, 1e-3) s", field="--dt-min", value=dt_min)
     kw = {"dt": dt, "horizon": horizon, "retry_horizon": retry_horizon,
           "stiff_time": stiff_time, "record_every": record_every, "method": method,
-          "rtol": rtol}
+          "rtol": rtol, "dt_min": dt_min}
     builtins = _builtin_graphs(example)
     results: dict[int, TopologyResult] = {}
 
@@ -632,7 +645,7 @@ def topology_study(example: str, *, dt: float = 1e-5, horizon: float | None = No
             "retry_horizon": horizon if retry_horizon is None else min(retry_horizon, horizon),
             "workers": int(workers),
             "wall": time.perf_counter() - t0, "counts": counts, "method": method,
-            "rtol": rtol,
+            "rtol": rtol, "dt_min": dt_min,
             "base": cfg["base"], "leader_weight": cfg["leader_weight"], "hbar": cfg["hbar"]}
     return ordered, meta
 
@@ -714,9 +727,10 @@ def topology_markdown(results: Sequence[TopologyResult], meta: dict) -> str:
 def _how(meta: dict) -> str:
     if meta.get("method", "euler-maruyama") != "euler-maruyama":
         return (f"Each was simulated with the printed gains of `{meta['base']}`, noise off, "
-                f"by the adaptive {meta['method']} rule at rtol {meta['rtol']:g} over "
-                f"{meta['horizon']:g} s (one path, no retry; step underflow: the step fell "
-                f"below dt_min, the loop stiffened past what the solver follows).")
+                f"by the adaptive {meta['method']} rule at rtol {meta['rtol']:g}, dt_min "
+                f"{meta.get('dt_min', IMPLICIT_DT_MIN):g} s, over {meta['horizon']:g} s "
+                f"(one path, no retry; step underflow: the step fell below dt_min, the loop "
+                f"stiffened past what the solver follows).")
     return (f"Each was simulated with the printed gains of `{meta['base']}`, noise off, "
             f"explicit Euler-Maruyama at dt = {meta['dt']:g} s over {meta['horizon']:g} s (one "
             f"path); runs that diverged were retried at dt = {meta['dt'] / 10:g} s over "
