@@ -722,7 +722,8 @@ def study_topologies(
                                "dt / 10) or an implicit method (one adaptive run per graph, "
                                "with its coupling mode)."),
     rtol: float = typer.Option(1e-3, help="Tolerance of the implicit method."),
-    dt_min: float = typer.Option(1e-14, help="Smallest step of the implicit method [s]."),
+    dt_min: float = typer.Option(1e-10, help="Smallest step of the implicit method [s] "
+                                 "(coupled vehicle graphs need 1e-14 to start)."),
     only: Optional[str] = typer.Option(None, help="Simulate only these graph numbers, e.g. "
                                        "'3,5,9-12' (or the numbers a study's CSV gives a "
                                        "status: 'too stiff@topologies_numerical.csv')."),

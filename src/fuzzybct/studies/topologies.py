@@ -325,11 +325,13 @@ IMPLICIT_DT = 2.0 ** -17
 """Record grid of the implicit runs [s] (steps are adaptive; horizons are multiples)."""
 IMPLICIT_RECORD = 2.0 ** -7
 """Record interval of the implicit runs [s]: the samples of the coupling modes."""
-IMPLICIT_DT_MIN = 1e-14
-"""Smallest step of the implicit runs [s], below the scenarios' 1e-10: most coupled
-vehicle graphs start with a mode near 3e9 rad/s and a growing one of 7e3 1/s (|u(0)| ~
-1e7), which the error test follows only with steps of ~1e-12 s; at 1e-10 those runs stop
-with step underflow at t = 0."""
+IMPLICIT_DT_MIN = 1e-10
+"""Smallest step of the implicit runs [s] (the scenarios' default).  Most coupled vehicle
+graphs start with a mode near 3e9 rad/s and a growing one of 7e3 1/s (|u(0)| ~ 1e7),
+which the error test follows only with steps of ~1e-12 s: at 1e-10 those runs stop with
+step underflow at t = 0, so the vehicle study is run with ``dt_min = 1e-14``.  A smaller
+floor costs much more where a run ends in a stiffening it cannot follow (the numerical
+graphs: several minutes each at 1e-14), so it is not the default."""
 
 
 def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: float = 1.5,
