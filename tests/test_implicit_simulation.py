@@ -294,3 +294,20 @@ def test_cli_run_and_check_take_the_implicit_flags(tmp_path):
                                    "1e-4", "--atol", "1e-8", "--dt-max", "1e-3",
                                    "--no-diagnose"])
     assert res.exit_code == 0, res.output
+
+
+@pytest.mark.slow  # about a minute: one path of a coupled network over 1 s at the printed noise
+def test_a_sliding_row_of_an_antagonistic_cycle_does_not_stop_the_solver():
+    """`vehicles-antagonistic` at the printed noise, path 14 of seed 0: with the pinned
+    sgn rows tested exactly at the converged point, this path stopped with step underflow
+    at 0.957 s while the loop was calm (|z_i1| / sigma <= 0.16, |u| <= 104), eta_11 of the
+    antagonistic cycle 1 <-> 2 on its sgn surface.  Tested to within the Newton tolerance
+    it runs on, and eta_11 keeps sliding (docs/results/coupled_vehicles_noise_off.md)."""
+    ds = simulate("vehicles-antagonistic", paths=1, first_path=14, seed=0, dt=2**-17,
+                  horizon=1.0, method="trapezoidal", rtol=1e-3, record_every=2**-10,
+                  progress=False)
+    assert np.isnan(ds.step_underflow_time.values[0])
+    assert np.isnan(ds.funnel_exit_time.values[0]) and np.isnan(ds.diverged_time.values[0])
+    assert np.isfinite(ds.z.values[0, -1]).all()
+    late = ds.time.values > 0.9
+    assert np.abs(ds.eta.values[0, late, 0, 0]).min() < 1e-4   # agent 1 on its sgn surface

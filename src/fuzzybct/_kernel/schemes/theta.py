@@ -82,7 +82,10 @@ step is solved in the set-valued sense instead (``sgn(0)`` is ``[-1, 1]``, the i
 discretisation of sliding modes of Acary and Brogliato): when a Newton iterate of such a row
 straddles 0, :func:`_pin_rows` tests whether ``eta = 0`` satisfies the row's inclusion and, if
 so, pins it at 0 (the row becomes ``delta = 0``) while the other rows converge; at the end
-every pinned row is tested again at the converged point (failure: ``info = 2``).  The
+every pinned row is tested again at the converged point, to within the Newton tolerance of
+its residual (failure: ``info = 2``; an exact test there failed on every step size where a
+row leaves its sliding mode, and stopped every path of `vehicles-antagonistic` at the
+printed noise with step underflow at 0.96-1.08 s, the loop calm).  The
 Jacobian column of such a row is differenced away from 0 (one-sided between ``+d`` and
 ``+2d`` at exactly 0), so the jump never enters it.  Explicit EM instead chatters around 0
 with an amplitude of order ``h gamma``; both tend to the same (Filippov) solution as ``h -> 0``.
@@ -210,14 +213,18 @@ def _info_status(code, i):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count):
+def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count,
+              slack=0.0):
     """Pin ``eta = X[o + r] = 0`` in the lanes of `cand` where 0 is the set-valued root.
 
     The row's residual ``R(eta) = eta - c - theta h f_r(eta)`` jumps up by
     ``2 theta h gamma`` at 0 (the ``-gamma sgn(eta)`` term, nondecreasing); ``eta = 0``
     solves the inclusion ``0 in R(0)`` iff ``R(-d0) <= 0 <= R(+d0)`` (``d0 = 1e-250``, far
-    below any scale of the smooth part).  Lanes where it holds get ``pin = 1`` and
-    ``X[o + r] = 0``; the others keep their value.  Returns the number pinned.
+    below any scale of the smooth part), to within ``slack`` times the Newton tolerance
+    of the residual, ``NEWTON_ATOL + NEWTON_RTOL (|c| + theta h (|f_r(+d0)| + |f_r(-d0)|))``
+    (0 while Newton decides; 1 for the test at the converged point, see
+    :func:`theta_core`).  Lanes where it holds get ``pin = 1`` and ``X[o + r] = 0``; the
+    others keep their value.  Returns the number pinned.
     """
     L = s_new.shape[1]
     lr = r
@@ -235,7 +242,9 @@ def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin
     for l in range(L):
         rp = _D0 - c[o + lr, l] - theta * h[l] * fp[lr, l]
         rm = -_D0 - c[o + lr, l] - theta * h[l] * fm[lr, l]
-        ok = cand[l] == 1 and rm <= 0.0 <= rp
+        tol = slack * (NEWTON_ATOL + NEWTON_RTOL * (abs(c[o + lr, l]) + theta * h[l] * (
+            abs(fp[lr, l]) + abs(fm[lr, l]))))
+        ok = cand[l] == 1 and rm <= tol and -tol <= rp
         pin[i, lr, l] = 1 if ok else pin[i, lr, l]
         s_new[o + lr, l] = 0.0 if ok else xs[0, l]
         npin += 1 if ok else 0
@@ -554,7 +563,12 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         if alive[l] and not done[l]:                   # Gauss-Seidel did not converge
             info[l] = INFO_NO_CONVERGENCE
             alive[l] = 0
-    # pinned sgn rows: eta = 0 must still be the set-valued root at the converged point
+    # pinned sgn rows: eta = 0 must still be the set-valued root at the converged point,
+    # to within the Newton tolerance of the row's residual: the other rows and the
+    # neighbours moved by up to that tolerance since the pin was decided, and where a
+    # row leaves its sliding mode (the inclusion marginal) an exact test fails on every
+    # step size (measured: vehicles-antagonistic at the printed noise, 16/16 paths
+    # stopped with step underflow at 0.96-1.08 s, eta_11 on its sgn surface at each stop)
     for i in range(N):
         o = m.boff[i]
         sr0, sn = sign_rows(m, i)
@@ -567,7 +581,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 for l in range(L):
                     pin[i, r, l] = 0
                 _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin,
-                          xs, count)
+                          xs, count, 1.0)
                 for l in range(L):
                     if cand[l] and not pin[i, r, l]:
                         info[l] = INFO_NO_CONVERGENCE
