@@ -741,8 +741,20 @@ def _how(meta: dict) -> str:
 
 
 def topology_stem(example: str, method: str = "euler-maruyama") -> str:
-    """File stem of a study: ``topologies_<example>`` (explicit EM) or
-    ``topologies_<example>_<method>``."""
+    """File stem of a study's outputs.
+
+    Parameters
+    ----------
+    example : str
+        ``"numerical"`` or ``"vehicles"``.
+    method : str
+        The study's method.
+
+    Returns
+    -------
+    str
+        ``topologies_<example>`` (explicit EM) or ``topologies_<example>_<method>``.
+    """
     return f"topologies_{example}" + ("" if method == "euler-maruyama" else f"_{method}")
 
 
