@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from fuzzybct.cli import app
 from fuzzybct.config import load_scenario
-from fuzzybct.diagnosis import (coupling_modes, diagnose, drift_jacobian, em_growth_rate,
+from fuzzybct.diagnosis import (diagnose, drift_jacobian, em_growth_rate,
                                 explicit_stability_limit)
 from fuzzybct.simulation import closed_loop_rhs, initial_state
 
@@ -106,12 +106,26 @@ def test_check_prints_the_diagnosis():
     assert res.exit_code == 0 and "stiffness diagnosis" not in res.output
 
 
-def test_a_graph_without_follower_edges_has_no_coupling_mode():
-    """`vehicles`: every follower sees only the leader, so the network's Jacobian is block
-    diagonal and its modes are the blocks' own (agent 3 grows at t = 0, alone)."""
-    sc = load_scenario("vehicles")
-    s0 = initial_state(sc)
-    assert coupling_modes(sc, s0, 0.0) == []
+def test_coupling_modes_are_the_networks_not_the_blocks():
+    """On a given Jacobian: a growing mode of one block alone is not a coupling mode;
+    two decaying blocks coupled into a growing pair are, carried by both."""
+    from fuzzybct.diagnosis import _coupling_modes, _without_sign_terms
+
+    sc = _without_sign_terms(load_scenario("vehicles"))
+    n = 8                                           # 3 n_i + 2 states per follower
+    J = -np.eye(4 * n)
+    J[2 * n, 2 * n] = 5.0                           # agent 3 grows on its own
+    assert _coupling_modes(sc, None, 0.0, 2.0, 0.1, J=J) == []
+    J[2 * n, 2 * n] = -1.0
+    # agents 3 and 4: each block decays at -1, the pair x' = [[-1, 3], [3, -1]] x grows at +2
+    J[2 * n, 3 * n] = J[3 * n, 2 * n] = 3.0
+    modes = _coupling_modes(sc, None, 0.5, 2.0, 0.1, J=J)
+    assert len(modes) == 1
+    cm = modes[0]
+    assert cm.agents == (3, 4) and cm.time == 0.5
+    assert cm.eigenvalue.real == pytest.approx(2.0) and cm.own_rate == pytest.approx(-1.0)
+    assert cm.weights[0] == 0.0 and cm.weights[2] == pytest.approx(1.0)
+    assert _coupling_modes(sc, None, 0.5, 2.0, 0.1, J=J * np.where(J > 0, 0.3, 1.0)) == []
 
 
 def test_the_coupled_vehicles_oscillate_at_the_coupling_mode():
