@@ -230,3 +230,39 @@ def test_frozen_and_docstring():
         b.width = 2.0
     assert "Eq. (8)" in GaussianBasis.__doc__
     assert "Eq. (8)" in basis_norm_sq.__doc__
+
+
+def test_halfgrid_polynomial_norms_match_eq8_and_the_kernel():
+    """The half-grid form Q(G^2) / P(G)^2 (controller.halfgrid_norm_sq, the kernel's
+    _norms) against eq. (8) written out, over the whole range where it is used."""
+    from fuzzybct._kernel.fastmath import fexp
+    from fuzzybct._kernel.rhs import _norms, scratch
+    from fuzzybct.config import load_scenario
+    from fuzzybct.controller import HALFGRID_LOG_LIMIT, halfgrid_norm_sq
+    from fuzzybct.simulation import _kernel_model
+
+    _, m = _kernel_model(load_scenario("numerical"), noise_scale=1.0, mu_clip=1.0)
+    assert m.halfgrid == 1
+    rng = np.random.default_rng(8)
+    L = 512
+    for d in range(1, m.k1tab.shape[0]):
+        # inputs x (d,) whose sum covers |S1| / (2 w^2) * hmax up to the limit
+        smax = HALFGRID_LOG_LIMIT / (m.hmax * m.inv2w2)
+        s1 = rng.uniform(-0.999, 0.999, L) * smax
+        X = rng.normal(size=(L, d))
+        X += ((s1 - X.sum(axis=1)) / d)[:, None]
+        o1, o2 = np.zeros(L), np.zeros(L)
+        tmp = scratch(m, L)[0]
+        _norms(m, X.sum(axis=1), d, True, True, o1, o2, tmp)
+        for which, (cent, out) in enumerate(((m.c1, o1), (m.c2, o2))):
+            want = np.array([np.sum(direct(x, cent, 1.0 / np.sqrt(2 * m.inv2w2)) ** 2)
+                             for x in X])
+            hs, tab = (m.h1, m.k1tab) if which == 0 else (m.h2, m.k2tab)
+            ref = np.array([halfgrid_norm_sq(np.exp(m.inv2w2 * v), tab[d], hs)
+                            for v in X.sum(axis=1)])
+            assert_allclose(ref, want, rtol=1e-12)
+            assert_allclose(out, want, rtol=1e-12)
+            # bit for bit with the kernel at the kernel's G
+            same = np.array([halfgrid_norm_sq(fexp(m.inv2w2 * v), tab[d], hs)
+                             for v in X.sum(axis=1)])
+            np.testing.assert_array_equal(out, same)

@@ -15,17 +15,42 @@ import pytest
 import fuzzybct.simulation as simmod
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.integrators import brownian_increments
+from fuzzybct.controller import block_layout
 from fuzzybct.simulation import initial_state, on_manifold, _pack, simulate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_controller import _mixed_scenario, oracle_network  # noqa: E402
 
 
+def _oracle_filters(sc, s):
+    """R10 on the oracle's own drift: ``alphastar_j(0) = alpha_j(0)``, step by step, each
+    filter moved by ``tau_j`` times its drift until that drift is exactly 0.
+
+    The oracle must start from its own filter values: at ``t = 0`` (``eta = 0``) the
+    difference ``alphastar_1 - alpha_1`` alone decides ``sgn(eta_1)`` in eq. (17) after
+    the first step (DESIGN.md section 4), so a start computed by the package's ``alpha``
+    (one ulp off the oracle's) would couple the two sides through a sign."""
+    pk = _pack(sc)
+    s = s.copy()
+    for j in range(max(a.order for a in sc.agents) - 1):
+        for _ in range(5):
+            drift, _, _ = oracle_network(sc, s, 0.0)
+            moved = False
+            for i, a in enumerate(sc.agents):
+                if j < a.order - 1:
+                    r = pk.block_off[i] + block_layout(a.order)["alpha_star"].start + j
+                    moved |= drift[r] != 0.0
+                    s[r] += sc.controller[i].tau[j] * drift[r]
+            if not moved:
+                break
+    return s
+
+
 def _oracle_em(sc, paths, seed, n_steps, dt):
     """Euler-Maruyama in NumPy on the oracle drift, the kernel's diffusion rows, and the
-    same increments as simulate()."""
+    same increments as simulate(), from the oracle's own filter start (R10)."""
     pk = _pack(sc)
-    s0 = initial_state(sc)
+    s0 = _oracle_filters(sc, initial_state(sc))
     gens = simmod._generators(seed, 0, paths)
     dW = brownian_increments(gens, n_steps, pk.n_noise, dt)
     out = np.empty((paths, n_steps + 1, pk.n_state))

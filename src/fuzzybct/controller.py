@@ -38,6 +38,7 @@ import math
 import numba
 import numpy as np
 
+from fuzzybct._kernel.fastmath import _fma
 from fuzzybct.fuzzy import basis_norm_sq_from_sums
 
 __all__ = [
@@ -355,6 +356,13 @@ def halfgrid_norm_sq(g, krow, hs):
     ``|h_r| <= 4`` the rule weights factor as ``G^(h_r) K_r`` with
     ``G = exp(S1 / (2 w^2))`` (one ``exp``, shared by every basis on the same
     input) and ``K_r = exp(-d c_r^2 / (2 w^2))`` (a table per input dimension ``d``).
+    So ``sum_r K_r G^(h_r) = G^-4 P(G)`` and ``sum_r K_r^2 G^(2 h_r) = G^-8 Q(G^2)``
+    with the degree-8 polynomials ``P_j = sum_{h_r = j - 4} K_r``,
+    ``Q_j = sum_{h_r = j - 4} K_r^2``, and ``||Phi||^2 = Q(G^2) / P(G)^2``: Horner's
+    rule with fused multiply-adds, positive terms only, no negative powers.  The
+    kernel evaluates the same polynomials with coefficients tabulated once
+    (:func:`fuzzybct._kernel.layout.halfgrid_polys`), in the same order, so the two
+    agree bit for bit at the same ``G``.
 
     Parameters
     ----------
@@ -369,40 +377,27 @@ def halfgrid_norm_sq(g, krow, hs):
     -------
     float
     """
-    p1 = g
-    p2 = g * g
-    p3 = p2 * g
-    p4 = p2 * p2
-    ig = 1.0 / g
-    q2 = ig * ig
-    q3 = q2 * ig
-    q4 = q2 * q2
-    se = 0.0
-    se2 = 0.0
+    pc = np.zeros(9)
+    qc = np.zeros(9)
     for r in range(hs.shape[0]):
-        h = hs[r]
-        if h == 0:
-            w = 1.0
-        elif h == 1:
-            w = p1
-        elif h == -1:
-            w = ig
-        elif h == 2:
-            w = p2
-        elif h == -2:
-            w = q2
-        elif h == 3:
-            w = p3
-        elif h == -3:
-            w = q3
-        elif h == 4:
-            w = p4
-        else:
-            w = q4
-        w *= krow[r]
-        se += w
-        se2 += w * w
-    return se2 / (se * se)
+        j = hs[r] + 4
+        pc[j] += krow[r]
+        qc[j] += krow[r] ** 2
+    return horner9(qc, g * g) / horner9(pc, g) ** 2
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def horner9(c, x):
+    """``sum_j c[j] x^j``, ``j = 0 .. 8``, by Horner's rule with fused multiply-adds."""
+    p = c[8]
+    p = _fma(p, x, c[7])
+    p = _fma(p, x, c[6])
+    p = _fma(p, x, c[5])
+    p = _fma(p, x, c[4])
+    p = _fma(p, x, c[3])
+    p = _fma(p, x, c[2])
+    p = _fma(p, x, c[1])
+    return _fma(p, x, c[0])
 
 
 HALFGRID_LOG_LIMIT = 60.0

@@ -413,17 +413,19 @@ def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
         list(ex.map(part, range(workers)))
 
 
-LANES_MIN, LANES_MAX = 1, 64
+LANES_MIN, LANES_MAX, LANES_MAX_IMPLICIT = 1, 128, 64
 """Lanes per block of the kernel (contract section 1): the smallest power of two that
-gives every thread one block, within these bounds (64 is fastest per lane here, a few
-paths use fewer lanes rather than computing padding; results
-do not depend on it)."""
+gives every thread one block, within these bounds (results do not depend on it).  A
+few paths use fewer lanes rather than computing padding.  For the explicit loop 128
+lanes a block are fastest per lane here (1.53e7 against 1.41e7 agent-steps/s at 64 and
+1.22e7 at 32, vehicles, one thread: the fixed cost of each lane loop is spread over
+more lanes while a block's rows still fit the caches); the implicit steps keep 64."""
 
 
-def _lanes_for(paths: int) -> int:
+def _lanes_for(paths: int, cap: int = LANES_MAX) -> int:
     per_thread = -(-paths // max(1, numba.get_num_threads()))
     L = LANES_MIN
-    while L < per_thread and L < LANES_MAX:
+    while L < per_thread and L < cap:
         L *= 2
     return L
 
@@ -585,7 +587,7 @@ def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, 
     n_threads_before = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(int(threads))
-    L = _lanes_for(paths) if lanes is None else int(lanes)
+    L = _lanes_for(paths, LANES_MAX_IMPLICIT) if lanes is None else int(lanes)
     keys = path_keys(seed, first_path, first_path + paths)
     s_init = _initial_state(pk, sc)
     run = la.LaneRun(m, keys, s_init, sc.horizon, sc.method, adaptive=bool(sc.adaptive),

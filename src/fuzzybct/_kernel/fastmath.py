@@ -186,7 +186,11 @@ def ftan(x):
     y = (_PIO2_HI - ax) + _PIO2_LO
     yy = y if big else ax
     sn, cs = _sincos_small(yy)
-    t = cs / sn if big else sn / cs
+    # one division of selected operands (not a select of two divisions): the same bits,
+    # half the divider's work
+    num = cs if big else sn
+    den = sn if big else cs
+    t = num / den
     return t if x >= 0.0 else -t
 
 

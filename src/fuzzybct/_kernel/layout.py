@@ -30,7 +30,7 @@ _FIELDS = (
     # actuators: sgn(l_ih), l_ih; dynamics parameters (flat)
     "sgn_l", "l_gain", "pflat",
     # fuzzy bases (eq. 8): centres, 1/(2w^2), half-grid tables
-    "c1", "c2", "inv2w2", "halfgrid", "h1", "h2", "k1tab", "k2tab", "hmax",
+    "c1", "c2", "inv2w2", "halfgrid", "h1", "h2", "k1tab", "k2tab", "hmax", "hpoly",
     # faults (eq. 10) as piecewise-constant segments
     "bp", "rho", "nu",
     # performance function and leader
@@ -63,6 +63,33 @@ def _f(a, ndim=1):
 
 
 _EMPTY2 = np.zeros((1, 1))
+_EMPTY_POLY = np.zeros((2, 1, 2, 9))
+
+
+def halfgrid_polys(h1, h2, k1tab, k2tab):
+    """Coefficients of the half-grid fuzzy norms as two polynomials (R5, eq. (8)).
+
+    With ``G = exp(S1 / (2 w^2))`` the basis sums are ``sum_r K_r G^(h_r) = G^-4 P(G)`` and
+    ``sum_r K_r^2 G^(2 h_r) = G^-8 Q(G^2)``, ``P`` and ``Q`` of degree 8 with the
+    coefficients ``P_j = sum_{h_r = j - 4} K_r`` and ``Q_j = sum_{h_r = j - 4} K_r^2``; so
+    ``||Phi||^2 = Q(G^2) / P(G)^2``: two Horner evaluations and one division per basis,
+    no negative powers (the kernel's ``_norms``).  Positive coefficients and ``G > 0``
+    make every term positive (no cancellation); the kernel uses this form while
+    ``4 |log G| < 60``, so ``P(G)^2`` and ``Q(G^2)`` stay below ``e^240``.
+
+    Returns
+    -------
+    ndarray, shape (2, D, 2, 9)
+        ``[basis (X_i1 / X_i2 centres), dimension d, P / Q, power j]``.
+    """
+    D = k1tab.shape[0]
+    out = np.zeros((2, D, 2, 9))
+    for which, (hs, tab) in enumerate(((h1, k1tab), (h2, k2tab))):
+        for d in range(D):
+            for r, h in enumerate(np.asarray(hs, np.int64)):
+                out[which, d, 0, h + 4] += tab[d, r]
+                out[which, d, 1, h + 4] += tab[d, r] ** 2
+    return out
 _EMPTY3 = np.zeros((1, 1, 1))
 
 
@@ -109,6 +136,7 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel
         sgn_l=_f(sgn_l), l_gain=_f(l_all), pflat=_f(pflat),
         c1=_f(c1), c2=_f(c2), inv2w2=float(inv2w2), halfgrid=int(bool(halfgrid)),
         h1=_i(h1), h2=_i(h2), k1tab=_f(k1tab, 2), k2tab=_f(k2tab, 2), hmax=float(hmax),
+        hpoly=halfgrid_polys(h1, h2, k1tab, k2tab) if halfgrid else _EMPTY_POLY,
         bp=_f(pk.breakpoints), rho=_f(pk.rho, 2), nu=_f(pk.nu, 2),
         perf_kind=int(pk.perf_kind), perf_params=_f(pk.perf_params),
         leader_kind=int(pk.leader_kind), leader_params=_f(pk.leader_params),
@@ -151,7 +179,7 @@ def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
         soff=_i([0]), model=_i([0]), indptr=_i([0, 0]), indices=zi, weights=z1, q=z1, b=z1,
         k=z1, w=np.zeros((1, 4)), lam=z1, tau=np.ones(1), adapt=np.zeros((1, 8)),
         sgn_l=z1, l_gain=z1, pflat=z1, c1=z1, c2=z1, inv2w2=1.0, halfgrid=0, h1=zi, h2=zi,
-        k1tab=_EMPTY2, k2tab=_EMPTY2, hmax=0.0, bp=_f([0.0, np.inf]), rho=np.ones((1, 1)),
+        k1tab=_EMPTY2, k2tab=_EMPTY2, hmax=0.0, hpoly=_EMPTY_POLY, bp=_f([0.0, np.inf]), rho=np.ones((1, 1)),
         nu=np.zeros((1, 1)), perf_kind=3, perf_params=_f([1.0, 1.0, np.inf, 0.0, 0.0]),
         leader_kind=1, leader_params=np.zeros(4), noise_scale=1.0, mu_clip=1.0,
         ts_settle=0.0, rtol=float(rtol), atol=float(atol),

@@ -22,7 +22,7 @@ import math
 import numba
 import numpy as np
 
-from fuzzybct.controller import (HALFGRID_LOG_LIMIT, KAPPA, adaptive_laws, command_filter,
+from fuzzybct.controller import (HALFGRID_LOG_LIMIT, KAPPA, horner9, adaptive_laws, command_filter,
                                  compensator_last, compensator_middle, fault_tolerant_law,
                                  virtual_control_middle)
 from fuzzybct.fuzzy import basis_norm_sq_from_sums
@@ -43,7 +43,9 @@ _HALF_PI = 0.5 * math.pi
 
 # scratch rows per block (tmp array of shape (N_TMP + 9 + 4, L))
 (_SIG, _DSIG, _YR, _YDR, _SUMAY, _S1N, _S1N2, _MU, _XI, _XIQ, _ES, _DSUM, _ADOT, _SX1,
- _UBAR, _TANH, _ZBN, _ABAR, _INP, _N1, _N2, _T1, _EXIT, _SAT, _SEG) = range(25)
+ _UBAR, _TANH, _ZBN, _ABAR, _INP, _N1, _N2, _T1, _EXIT, _SAT, _SEG, _UNIF) = range(26)
+# _UNIF[0] is 1 when every lane has the same time (one fault segment for the block);
+# row 34 holds the fuzzy bases' G per lane (rows 26-33, 35-37 are spare)
 N_TMP = 25 + 9 + 4
 
 
@@ -86,6 +88,7 @@ def time_functions(m, t, tmp, status):
         tmp[_YR, l] = yr
         tmp[_YDR, l] = ydr
         tmp[_SEG, l] = _segment(m.bp, t[l])
+    tmp[_UNIF, 0] = 1.0 if same else 0.0
     if same:
         for row in (_SIG, _DSIG, _YR, _YDR, _SEG):
             v = tmp[row, 0]
@@ -105,10 +108,12 @@ def time_functions(m, t, tmp, status):
 def _norms(m, s1, d, want1, want2, o1, o2, tmp):
     """``||Phi_1||^2`` and ``||Phi_2||^2`` of eq. (8) on one input per lane (R5).
 
-    Half-grid centres: one ``exp`` per lane (see
-    :func:`fuzzybct.controller.halfgrid_norm_sq`), vectorised; lanes outside its
-    range (and every lane when the centres are not on the half grid) take the
-    log-domain evaluation of :func:`fuzzybct.fuzzy.basis_norm_sq_from_sums`.
+    Half-grid centres: one ``exp`` per lane and ``Q(G^2) / P(G)^2`` with the two
+    degree-8 polynomials of :func:`fuzzybct._kernel.layout.halfgrid_polys` (Horner,
+    vectorised; the same value as :func:`fuzzybct.controller.halfgrid_norm_sq` to a few
+    ulps); lanes outside its range (and every lane when the centres are not on the
+    half grid) take the log-domain evaluation of
+    :func:`fuzzybct.fuzzy.basis_norm_sq_from_sums`.
     """
     L = s1.shape[0]
     inv2w2 = m.inv2w2
@@ -116,44 +121,21 @@ def _norms(m, s1, d, want1, want2, o1, o2, tmp):
     nbad = 0
     if use_grid:
         hmax = m.hmax
-        pw = tmp[25:34]
+        gr = tmp[34]
         for l in range(L):
             a = inv2w2 * s1[l]
             ok = abs(a) * hmax < HALFGRID_LOG_LIMIT
             nbad += 0 if ok else 1
-            g = fexp(a if ok else 0.0)
-            p2 = g * g
-            ig = 1.0 / g
-            q2 = ig * ig
-            pw[0, l] = q2 * q2
-            pw[1, l] = q2 * ig
-            pw[2, l] = q2
-            pw[3, l] = ig
-            pw[4, l] = 1.0
-            pw[5, l] = g
-            pw[6, l] = p2
-            pw[7, l] = p2 * g
-            pw[8, l] = p2 * p2
+            gr[l] = fexp(a if ok else 0.0)
         for which in range(2):
             if (which == 0 and not want1) or (which == 1 and not want2):
                 continue
-            hs = m.h1 if which == 0 else m.h2
-            krow = m.k1tab[d] if which == 0 else m.k2tab[d]
             out = o1 if which == 0 else o2
-            se = tmp[34]
-            se2 = tmp[35]
+            pc = m.hpoly[which, d, 0]
+            qc = m.hpoly[which, d, 1]
             for l in range(L):
-                se[l] = 0.0
-                se2[l] = 0.0
-            for r in range(hs.shape[0]):
-                pr = pw[hs[r] + 4]
-                kr = krow[r]
-                for l in range(L):
-                    w = pr[l] * kr
-                    se[l] += w
-                    se2[l] += w * w
-            for l in range(L):
-                out[l] = se2[l] / (se[l] * se[l])
+                g = gr[l]
+                out[l] = horner9(qc, g * g) / horner9(pc, g) ** 2
     if not use_grid or nbad > 0:
         for l in range(L):
             a = inv2w2 * s1[l]
@@ -363,6 +345,7 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         abar[l] = fault_tolerant_law(zbn_r[l], phr[l], ubar_r[l], eps_u)
         inp[l] = 0.0
     M = m.M
+    uniform = tmp[_UNIF, 0] != 0.0
     for a in range(m.aoff[i], m.aoff[i + 1]):
         sg = m.sgn_l[a]
         lg = m.l_gain[a]
@@ -370,6 +353,17 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         wo = out[2 * N + M + a]
         rho = m.rho
         nu = m.nu
+        if uniform:  # one segment for the block: no per-lane gather of rho, nu
+            s0 = numba.int64(seg[0])
+            ra = rho[s0, a]
+            na = nu[s0, a]
+            for l in range(L):
+                uh = sg * abar[l]
+                wh = ra * uh + na
+                uo[l] = uh
+                wo[l] = wh
+                inp[l] += lg * wh
+            continue
         for l in range(L):
             sgi = numba.int64(seg[l])
             uh = sg * abar[l]
