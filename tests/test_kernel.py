@@ -229,6 +229,71 @@ def test_in_kernel_tree_increments_are_the_trees_grid_increments():
     assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
 
 
+def test_in_kernel_philox_increments_are_sqrt_dt_times_the_grid_normals():
+    from fuzzybct._kernel.rng import grid_normals, path_keys
+
+    sc = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
+    kw = dict(paths=3, seed=9, progress=False)
+    a = simulate(sc, noise="philox", **kw)
+    assert a.attrs["noise"] == "philox"
+    keys = path_keys(9, 0, 3)
+    R = _pack(sc).n_noise
+
+    def philox_increments(k0, nsteps):
+        out = np.zeros((3, nsteps, R))
+        z = np.zeros((R + R % 2, 3))
+        k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
+        for kk in range(nsteps):
+            grid_normals(k0w, k1w, k0 + kk, 1, z)
+            out[:, kk] = (np.sqrt(sc.dt) * z[:R]).T
+        return out
+
+    common = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
+                  brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
+    b = simmod._simulate_lanes(sc, paths=3, increments=philox_increments, **common)
+    np.testing.assert_array_equal(a.x.values, b.x.values)
+    # threads, lanes, chunks and the path offset do not matter
+    c = simulate(sc, noise="philox", threads=1, chunk_steps=100, **{**kw, "paths": 2},
+                 first_path=1)
+    np.testing.assert_array_equal(a.x.values[1:], c.x.values)
+    d = simmod._simulate_lanes(sc, paths=3, noise="philox", lanes=2,
+                               **{**common, "threads": 2, "chunk_steps": 64})
+    np.testing.assert_array_equal(a.x.values, d.x.values)
+    # a path of its own: not the PCG64 draws nor the tree of the same seed
+    assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
+    assert not np.array_equal(a.x.values, simulate(sc, noise="tree", **kw).x.values)
+
+
+def test_philox_substeps_add_up_to_the_finer_runs_increments():
+    # brownian_substeps = 2 at dt sums the normals that a run at dt / 2 draws one a step,
+    # so the two runs see one Brownian path (to rounding)
+    from fuzzybct._kernel.rng import grid_normals, path_keys
+
+    keys = path_keys(4, 0, 5)
+    k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
+    coarse = np.zeros((4, 5))
+    fine_a = np.zeros((4, 5))
+    fine_b = np.zeros((4, 5))
+    for k in (0, 7, 123456):
+        grid_normals(k0w, k1w, k, 2, coarse)
+        grid_normals(k0w, k1w, 2 * k, 1, fine_a)
+        grid_normals(k0w, k1w, 2 * k + 1, 1, fine_b)
+        np.testing.assert_allclose(coarse, (fine_a + fine_b) / np.sqrt(2.0), rtol=0,
+                                   atol=1e-15 * np.abs(fine_a).max() * 4)
+    sc = load_scenario("numerical").replace(horizon=0.002, noise_scale=0.5)
+    a = simulate(sc, paths=2, seed=4, dt=1e-5, noise="philox", brownian_substeps=2,
+                 progress=False)
+    b = simulate(sc, paths=2, seed=4, dt=1e-5, noise="philox", progress=False)
+    assert not np.array_equal(a.x.values, b.x.values)
+
+
+def test_simulate_names_the_noise_sources():
+    from fuzzybct.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match="noise.*'pcg64', 'philox', 'tree'"):
+        simulate("numerical", paths=1, horizon=1e-3, noise="sobol", progress=False)
+
+
 def test_the_compile_notice_announces_the_last_measured_compile(tmp_path, monkeypatch):
     """The spinner's "about N s" is the last first-compile measured here, per loop."""
     from types import SimpleNamespace

@@ -7,10 +7,12 @@ check either always passes or always fails for this code.
 
 import math
 
+import numba as nb
 import numpy as np
 import pytest
 
-from fuzzybct._kernel.rng import fill_normals, normal, normal_pair, path_keys, philox4x32
+from fuzzybct._kernel.rng import (fill_normals, grid_normals, normal, normal_pair,
+                                  normal_pair_lanes, path_keys, philox4x32, sincos_2pi)
 
 U = np.uint64
 N = 1_000_000
@@ -108,3 +110,76 @@ def test_pure_function_of_key_stream_counter():
     # a block of lanes gives what single lanes give
     for l in range(4):
         assert np.array_equal(_draws(keys[l:l + 1], 7, 1000, 64)[:, 0], a[:, l])
+
+
+@nb.njit
+def _sincos_many(u, s, c):
+    for i in range(u.shape[0]):
+        s[i], c[i] = sincos_2pi(u[i])
+
+
+def test_sincos_2pi_against_libm():
+    rng = np.random.default_rng(5)
+    u = np.concatenate([rng.uniform(0.0, 1.0, 200_000), np.arange(0, 4097) / 4096.0,
+                        [1e-300, 0.125 - 1e-17, 0.875 + 1e-16, 1.0 - 2.0 ** -53]])
+    s = np.empty_like(u)
+    c = np.empty_like(u)
+    _sincos_many(u, s, c)
+    # absolute error (the values are in [-1, 1]; 2 pi u itself is rounded, ~4.4e-16 at u ~ 1)
+    assert np.max(np.abs(s - np.sin(2 * np.pi * u))) < 2e-15
+    assert np.max(np.abs(c - np.cos(2 * np.pi * u))) < 2e-15
+    assert s[-4] == pytest.approx(2 * np.pi * 1e-300, rel=1e-15)
+
+
+@nb.njit
+def _pairs(keys, stream, n, fast):
+    out = np.empty((n, keys.shape[0], 2))
+    for j in range(n):
+        for l in range(keys.shape[0]):
+            if fast:
+                out[j, l, 0], out[j, l, 1] = normal_pair_lanes(keys[l, 0], keys[l, 1], stream,
+                                                               np.uint64(j))
+            else:
+                out[j, l, 0], out[j, l, 1] = normal_pair(keys[l, 0], keys[l, 1], stream,
+                                                         np.uint64(j))
+    return out
+
+
+def test_vectorisable_normals_are_the_libm_normals_to_rounding():
+    keys = path_keys(11, 8)
+    a = _pairs(keys, U(3), 20_000, True)
+    b = _pairs(keys, U(3), 20_000, False)
+    # same Philox words and uniforms; only log, sin and cos are evaluated differently
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-14 * np.maximum(1.0, np.abs(b)).max())
+
+
+def _grid(keys, k0, n, R, sub=1):
+    z = np.zeros((R + R % 2, keys.shape[0]))
+    out = np.empty((n, R, keys.shape[0]))
+    k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
+    for k in range(n):
+        grid_normals(k0w, k1w, k0 + k, sub, z)
+        out[k] = z[:R]
+    return out
+
+
+def test_grid_normals_moments_independence_and_purity():
+    keys = path_keys(2027, 4)
+    z = _grid(keys, 0, 250_000, 3)                 # (steps, columns, lanes)
+    x = z[:, 0, 0]
+    n = x.size
+    assert abs(x.mean()) < 5 / math.sqrt(n)
+    assert abs(x.var() - 1.0) < 5 * math.sqrt(2.0 / n)
+    assert abs(np.mean(x ** 3)) < 5 * math.sqrt(15.0 / n)
+    assert abs(np.mean(x ** 4) - 3.0) < 5 * math.sqrt(96.0 / n)
+    assert math.sqrt(n) * _ks_normal(x[:200_000]) < 1.95
+    bound = 5 / math.sqrt(n)
+    assert abs(_corr(z[:, 0, 0], z[:, 1, 0])) < bound     # the two halves of a pair
+    assert abs(_corr(z[:, 0, 0] ** 2, z[:, 1, 0] ** 2)) < bound
+    assert abs(_corr(z[:, 0, 0], z[:, 2, 0])) < bound     # across column pairs (streams)
+    assert abs(_corr(z[:, 0, 0], z[:, 0, 1])) < bound     # across paths
+    assert abs(_corr(z[:-1, 0, 0], z[1:, 0, 0])) < bound  # across steps
+    # a pure function of (key, column, step): any window, any subset of lanes
+    np.testing.assert_array_equal(_grid(keys[2:3], 1000, 50, 3)[:, :, 0], z[1000:1050, :, 2])
+    # the third column is the first half of the second pair, whatever R is
+    np.testing.assert_array_equal(_grid(keys, 0, 20, 4)[:, :3], z[:20])

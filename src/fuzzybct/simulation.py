@@ -270,11 +270,16 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         Root of ``numpy.random.SeedSequence``; path ``p`` uses
         ``SeedSequence(seed, spawn_key=(first_path + p,))``, which is
         ``SeedSequence(seed).spawn(n)[first_path + p]`` for any ``n``.
-    noise : {"pcg64", "tree"}
+    noise : {"pcg64", "philox", "tree"}
         Source of the Brownian increments (explicit schemes).  ``"pcg64"``: drawn in
         NumPy from each path's ``PCG64`` generator (as every earlier version).
-        ``"tree"``: drawn inside the kernel from each path's virtual Brownian tree
-        (counter-based normals keyed by the path's ``SeedSequence``), the path that
+        ``"philox"``: drawn inside the kernel, ``sqrt(dt)`` times counter-based normals
+        (Philox4x32-10 and a vectorised Box-Muller, :func:`fuzzybct._kernel.rng.grid_normals`)
+        keyed by the path's ``SeedSequence``, the noise column and the step index: no
+        serial draws in Python, the fastest source for fixed steps (a different path
+        from ``"pcg64"`` for the same seed; results do not depend on threads, lanes or
+        chunks).  ``"tree"``: drawn inside the kernel from each path's virtual Brownian
+        tree (counter-based normals keyed by the path's ``SeedSequence``), the path that
         runs at any step size or adaptive steps read; ``brownian_substeps`` must be 1.
         The implicit methods always read the tree (this option is for explicit EM).
     first_path : int
@@ -369,8 +374,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         raise ScenarioError("must be an integer >= 0", field="first_path", value=first_path)
     first_path = int(first_path)
     mu_clip = 1.0 - saturation_margin if on_funnel_exit == "saturate" else 1.0
-    if noise not in ("pcg64", "tree"):
-        raise ScenarioError("must be 'pcg64' or 'tree'", field="noise", value=noise)
+    if noise not in NOISE_SOURCES:
+        raise ScenarioError("must be one of " + ", ".join(map(repr, NOISE_SOURCES)),
+                            field="noise", value=noise)
     if noise == "tree" and brownian_substeps != 1:
         raise ScenarioError("the Brownian tree needs brownian_substeps = 1", field="noise",
                             value=noise)
@@ -382,6 +388,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     return _simulate_implicit(sc, paths=paths, seed=seed, first_path=first_path,
                               mu_clip=mu_clip, on_funnel_exit=on_funnel_exit, threads=threads,
                               progress=progress)
+
+
+NOISE_SOURCES = ("pcg64", "philox", "tree")
+"""Sources of the Brownian increments of the explicit schemes (:func:`simulate`'s `noise`)."""
 
 
 def _generators(seed, first_path, paths):
@@ -468,9 +478,11 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     stats[:, 0] = -1.0  # "no step after T_s yet": becomes NaN in the dataset
     count = np.zeros((nb, 4), np.int64)
     tree = noise == "tree" and increments is None
-    gens = _generators(seed, first_path, paths) if (increments is None and not tree) else None
+    grid = noise == "philox" and increments is None
+    gens = (_generators(seed, first_path, paths)
+            if (increments is None and not (tree or grid)) else None)
     keys = np.zeros((Pp, 2), np.uint64)
-    if tree:
+    if tree or grid:
         from fuzzybct._kernel.rng import path_keys
         keys[:paths] = path_keys(seed, first_path, first_path + paths)
     per_step = Pp * max(R, 1) * 8 * brownian_substeps
@@ -487,8 +499,8 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
         k0 = 0
         while k0 <= n_steps and active.any():
             nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
-            dW = np.zeros((Pp if not tree else 1, nsteps, max(R, 1)))
-            if tree:
+            dW = np.zeros((Pp if not (tree or grid) else 1, nsteps, max(R, 1)))
+            if tree or grid:
                 pass
             elif increments is None:
                 _draw_increments(dW, gens, nsteps, max(R, 1), dt, brownian_substeps)
@@ -500,7 +512,8 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
             mod.run_chunk_threaded(numba.get_num_threads(), m, scheme.id, S, active, status,
                                    stop_time, stop_agent, sat, stats, count, k0, nsteps,
                                    n_steps, dt, dW, rec_stride, rs, ro, ws_rows,
-                                   1 if tree else 0, keys)
+                                   1 if tree else (2 if grid else 0), keys,
+                                   int(brownian_substeps))
             r0 = k0 // rec_stride
             out_s[:, r0:r0 + nrec_chunk] = rs[:paths]
             out_o[:, r0:r0 + nrec_chunk] = ro[:paths]
@@ -528,7 +541,8 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     _add_status(ds, st, tstop, stop_agent.reshape(-1)[:paths])
     ds.attrs["method"] = scheme.name
     ds.attrs["first_path"] = int(first_path)
-    ds.attrs["noise"] = "tree" if tree else ("external" if increments is not None else "pcg64")
+    ds.attrs["noise"] = ("external" if increments is not None
+                         else ("tree" if tree else ("philox" if grid else "pcg64")))
     ds.attrs["rhs_evaluations"] = int(count[:, 0].sum())
     return annotate(ds)  # again: the status variables and their notes
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from .brownian import DEPTH, increments, walker_init
 from .rhs import N_TMP, rhs_eval, scratch
+from .rng import grid_normals
 from .schemes.euler_maruyama import em_step
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, info_status
 
@@ -37,7 +38,8 @@ def scheme_step(sid, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
 def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
              n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
-             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep):
+             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep, kt, zb,
+             substeps):
     """The steps of one block (no allocation: compiled without reference counting)."""
     ns = s.shape[0]
     L = s.shape[1]
@@ -110,6 +112,14 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             for l in range(L):
                 tb[l] = (k + 1) * dt
             increments(kb, t, tb, act, widx, wval, wdep, dWb)
+        elif noise_mode == 2:  # counter-based normals on the grid (rng.grid_normals)
+            grid_normals(kt[0], kt[1], k, substeps, zb)
+            sq = np.sqrt(dt)
+            for r in range(R):
+                zr = zb[r]
+                dr = dWb[r]
+                for l in range(L):
+                    dr[l] = sq * zr[l]
         else:  # external increments
             for l in range(L):
                 p = p0 + l
@@ -144,7 +154,8 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
-              nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys):
+              nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys,
+              substeps=1):
     """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`, one block
     after the other, without the GIL (:func:`run_chunk_threaded` runs slices of the blocks
     in threads).
@@ -178,7 +189,11 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
     noise_mode : int
         0: increments from `dW`; 1: drawn in the kernel from each path's virtual
         Brownian tree (:mod:`fuzzybct._kernel.brownian`, keys ``keys (nb L, 2)``
-        uint64), ``W(t_{k+1}) - W(t_k)`` on the grid ``t_k = k dt``.
+        uint64), ``W(t_{k+1}) - W(t_k)`` on the grid ``t_k = k dt``; 2: ``sqrt(dt)``
+        times the counter-based normals of step ``k`` (:func:`fuzzybct._kernel.rng.grid_normals`,
+        the same keys), each the normalised sum of `substeps` normals.
+    substeps : int
+        Normals per increment of ``noise_mode`` 2 (``brownian_substeps``).
     """
     nb = S.shape[0]
     ns = S.shape[1]
@@ -213,17 +228,22 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
         wval = np.zeros((2, DEPTH + 1, nw, L))
         wdep = np.zeros((nw, L), np.int64)
         kb = keys[b * L:(b + 1) * L]
+        kt = np.zeros((2, L), np.uint64)  # lane-contiguous key words (vectorise)
+        for l in range(L):
+            kt[0, l] = kb[l, 0]
+            kt[1, l] = kb[l, 1]
+        zb = np.zeros((R + (R & 1), L))
         if noise_mode == 1:
             walker_init(kb, widx, wval, wdep)
         _advance(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
                  stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, f,
                  g, out, s_new, err, info, st, t, h, dWb, ws, bad, tmp, xb, fb, gb, noise_mode,
-                 kb, tb, widx, wval, wdep)
+                 kb, tb, widx, wval, wdep, kt, zb, substeps)
 
 
 def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent, sat, stats,
                        count, k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows,
-                       noise_mode, keys):
+                       noise_mode, keys, substeps=1):
     """:func:`run_chunk` with the blocks split into `threads` contiguous slices, each run by
     one Python thread (``run_chunk`` releases the GIL).
 
@@ -239,7 +259,8 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
     workers = max(1, min(int(threads), nb))
     if workers == 1:
         run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
-                  nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys)
+                  nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys,
+                  substeps)
         return
     from concurrent.futures import ThreadPoolExecutor
 
@@ -248,10 +269,10 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
     def part(w):
         a, b = edges[w], edges[w + 1]
         pa, pb = a * L, b * L
-        dw = dW if noise_mode == 1 else dW[pa:pb]
+        dw = dW if noise_mode != 0 else dW[pa:pb]
         run_chunk(m, sid, S[a:b], active[a:b], status[a:b], stop_time[a:b], stop_agent[a:b],
                   sat[a:b], stats[a:b], count[a:b], k0, nsteps, n_total, dt, dw, rec_stride,
-                  rec_s[pa:pb], rec_o[pa:pb], ws_rows, noise_mode, keys[pa:pb])
+                  rec_s[pa:pb], rec_o[pa:pb], ws_rows, noise_mode, keys[pa:pb], substeps)
 
     with ThreadPoolExecutor(workers) as ex:
         for fut in [ex.submit(part, w) for w in range(workers)]:

@@ -35,7 +35,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["philox4x32", "normal_pair", "normal", "fill_normals", "path_keys"]
+from .fastmath import _fma, _sincos_small, flog
+
+__all__ = ["philox4x32", "normal_pair", "normal", "fill_normals", "path_keys",
+           "sincos_2pi", "normal_pair_lanes", "GRID_TAG", "grid_normals"]
 
 _M0 = np.uint64(0xD2511F53)
 _M1 = np.uint64(0xCD9E8D57)
@@ -136,6 +139,96 @@ def fill_normals(keys, stream, counter0, out):
             out[j, l] = z0
             if j + 1 < n:
                 out[j + 1, l] = z1
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def sincos_2pi(u):
+    """``(sin 2 pi u, cos 2 pi u)`` for ``0 <= u <= 1``, branch-free (vectorisable).
+
+    ``v = u - round(4 u) / 4`` is exact, ``r = 2 pi v`` lies in ``[-pi/4, pi/4]``;
+    the quadrant ``round(4 u) mod 4`` rotates ``(sin r, cos r)`` by selects.
+    """
+    k = np.floor(4.0 * u + 0.5)
+    v = u - 0.25 * k
+    r = _fma(_TWOPI_HI, v, _TWOPI_LO * v)
+    sn, cs = _sincos_small(r)
+    q = np.int64(k)
+    swap = (q & 1) == 1
+    a = cs if swap else sn
+    b = sn if swap else cs
+    # quadrants 0..3: (sn, cs), (cs, -sn), (-sn, -cs), (-cs, sn)
+    return a * (1.0 - np.float64(q & 2)), b * (1.0 - np.float64((q + 1) & 2))
+
+
+_TWOPI_HI = 6.283185307179586
+_TWOPI_LO = 2.4492935982947064e-16  # 2 pi - _TWOPI_HI
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def normal_pair_lanes(key0, key1, stream, counter):
+    """:func:`normal_pair`'s construction with vectorisable ``log`` and ``sin``/``cos``
+    (:mod:`fuzzybct._kernel.fastmath`, :func:`sincos_2pi`) instead of libm's.
+
+    The same Philox block and uniforms as :func:`normal_pair`, so the two functions
+    agree to a few ulps (not bit for bit); a loop over lanes calling this one
+    vectorises.  Used for the kernel's ``"philox"`` increments (:func:`grid_normals`).
+    """
+    w = key1 ^ stream
+    r0, r1, r2, r3 = philox4x32(counter & _MASK32, counter >> _S32, w & _MASK32, w >> _S32,
+                                key0 & _MASK32, key0 >> _S32)
+    u1 = ((r0 >> _S5) * _TWO26 + (r1 >> _S6) + 0.5) * _INV53
+    u2 = ((r2 >> _S5) * _TWO26 + (r3 >> _S6) + 0.5) * _INV53
+    rad = np.sqrt(-2.0 * flog(u1))
+    sn, cs = sincos_2pi(u2)
+    return rad * cs, rad * sn
+
+
+GRID_TAG = np.uint64(0x47) << np.uint64(56)
+"""Stream tag of the fixed-grid increments (``"philox"``); the Brownian tree uses 0x42."""
+
+
+@nb.njit(cache=True, error_model="numpy", _nrt=False)
+def grid_normals(k0, k1, k, sub, out):
+    """The standard normals of step `k` of the ``"philox"`` increments, every lane.
+
+    ``out[r, l] = sum_j Z_r(k sub + j) / sqrt(sub)`` over the `sub` substeps ``j``, where
+    ``Z_r(c)`` is half ``r % 2`` of :func:`normal_pair_lanes` of lane ``l``'s key, stream
+    ``GRID_TAG | (r // 2)`` and counter ``c``: a pure function of (path key, noise
+    column, step), so results do not depend on threads, lanes, blocks or chunks, and
+    ``sub`` substeps of ``dt / sub`` add up to the increments of a run at ``dt`` with the
+    same keys and ``sub`` times the steps (to rounding).
+
+    Parameters
+    ----------
+    k0, k1 : ndarray of uint64, shape (L,)
+        The two words of each lane's key, each contiguous (a strided ``(L, 2)`` key
+        array keeps the lane loop from vectorising: 13 against 4 ns a normal).
+    k : int
+        Step index (``t_k = k dt``).
+    sub : int
+        Substeps per step (``brownian_substeps``).
+    out : ndarray, shape (R', L)
+        ``R'`` even (the noise columns rounded up to even: the second half of the last
+        pair is written to the extra row).
+    """
+    R, L = out.shape
+    for r in range(R):
+        for l in range(L):
+            out[r, l] = 0.0
+    inv = 1.0 / np.sqrt(np.float64(sub))
+    for c in range(0, R - 1, 2):
+        stream = GRID_TAG | np.uint64(c // 2)
+        oa = out[c]
+        ob = out[c + 1]
+        for j in range(sub):
+            cnt = np.uint64(k * sub + j)
+            for l in range(L):
+                z0, z1 = normal_pair_lanes(k0[l], k1[l], stream, cnt)
+                oa[l] += z0
+                ob[l] += z1
+    for r in range(R):
+        for l in range(L):
+            out[r, l] *= inv
 
 
 def path_keys(seed: int, start: int, stop: int | None = None) -> np.ndarray:
