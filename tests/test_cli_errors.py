@@ -173,3 +173,9 @@ def _error_of(path: str) -> ScenarioError:
     finally:
         os.chdir(cwd)
     raise AssertionError(f"{path} loaded without an error")
+
+
+def test_the_cli_knows_the_noise_sources_of_simulate():
+    from fuzzybct import cli
+
+    assert cli._NOISE_SOURCES == simmod.NOISE_SOURCES

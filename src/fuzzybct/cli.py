@@ -38,6 +38,12 @@ app.add_typer(study_app, name="study")
 console = Console()
 err_console = Console(stderr=True)
 _STATE = {"debug": False}
+_NOISE_SOURCES = ("pcg64", "philox", "tree")  # fuzzybct.simulation.NOISE_SOURCES (not
+# imported here: the simulation module's imports take a second, after the checks)
+_NOISE_HELP = ("Brownian increments of explicit EM: pcg64 (each path's NumPy generator, "
+               "as earlier versions), philox (drawn inside the kernel from counter-based "
+               "normals: fastest, a different path for the same seed) or tree (each path's "
+               "virtual Brownian tree, as the implicit methods read).")
 _SCHEDULER_HELP = ("Address of a running Dask scheduler (tcp://host:8786) to run on "
                    "instead of a local cluster; default $FUZZYBCT_SCHEDULER.")
 _PPT_HELP = "Paths of one task (a block of a point); the results do not depend on it."
@@ -231,6 +237,7 @@ def run(
     on_funnel_exit: str = typer.Option("stop", help="stop (a path ends when |z_i1| >= "
                                                     "sigma) or saturate (|z / sigma| is "
                                                     "clipped and the path goes on)."),
+    noise: str = typer.Option("pcg64", help=_NOISE_HELP),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("result.nc"), help="netCDF output file (.nc)."),
     mat: Optional[Path] = typer.Option(None, help="Also write a MATLAB .mat file."),
@@ -267,6 +274,9 @@ def run(
         if on_funnel_exit not in ("stop", "saturate"):
             raise ScenarioError("must be 'stop' or 'saturate'", field="on_funnel_exit",
                                 value=on_funnel_exit)
+        if noise not in _NOISE_SOURCES:
+            raise ScenarioError("must be one of " + ", ".join(map(repr, _NOISE_SOURCES)),
+                                field="--noise", value=noise)
         inputs = [scenario] if Path(scenario).is_file() else []
         check_outputs(out, mat=mat, inputs=inputs, overwrite=overwrite)
         sc = load_scenario(scenario).replace(dt=dt, horizon=horizon, noise_scale=noise_scale,
@@ -298,7 +308,7 @@ def run(
                     warnings.simplefilter("ignore", _preflight.PreflightWarning)
                     ds = simmod.simulate(sc, paths=paths, seed=seed,
                                          on_funnel_exit=on_funnel_exit, threads=threads,
-                                         max_steps=max_steps)
+                                         max_steps=max_steps, noise=noise)
                 sig.disarm()  # a signal from now on is held until the files are written
                 save_dataset(ds, out, overwrite=overwrite)
                 if mat is not None:
@@ -658,9 +668,7 @@ def study_noise(
     atol: Optional[float] = typer.Option(None, help="Absolute tolerance of the adaptive "
                                                     "implicit methods."),
     seed: int = typer.Option(0, help="Root seed (the same Brownian paths at every scale)."),
-    noise: str = typer.Option("pcg64", help="Brownian increments of explicit EM: pcg64, or "
-                                            "tree (each path's virtual Brownian tree, as the "
-                                            "implicit methods read)."),
+    noise: str = typer.Option("pcg64", help=_NOISE_HELP),
     record_every: Optional[float] = typer.Option(None, help="Sampling interval [s] (default: "
                                                             "0.01 s in whole steps)."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),

@@ -69,8 +69,9 @@ class NoiseRow:
         Mean accepted steps per path (a fixed-step explicit run: the time each
         path ran, to its stop or the horizon, over ``dt``; NaN when unknown).
     noise : str
-        Source of the Brownian increments: ``"pcg64"`` or ``"tree"`` (each path's
-        virtual Brownian tree, which the implicit methods always read).
+        Source of the Brownian increments: ``"pcg64"``, ``"philox"`` (in-kernel
+        counter-based normals) or ``"tree"`` (each path's virtual Brownian tree, which
+        the implicit methods always read).
     exited, diverged, underflow : int
         Paths that left the funnel / diverged / hit the step floor.
     p_exit, p_div, p_under : tuple of float
@@ -251,9 +252,9 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
     record_every : float, optional
         Sampling interval (default ``max(dt, 0.01)``, rounded down to a whole number of
         steps of ``dt``).
-    noise : {"pcg64", "tree"}
+    noise : {"pcg64", "philox", "tree"}
         Brownian increments of explicit EM (:func:`fuzzybct.simulation.simulate`):
-        ``"tree"`` reads each path's virtual Brownian tree, the paths that the implicit
+        ``"philox"`` draws them inside the kernel (fastest); ``"tree"`` reads each path's virtual Brownian tree, the paths that the implicit
         methods and the stiff convergence study read, so EM rows and implicit rows of
         one study share their Brownian paths.
     threads : int, optional
@@ -293,8 +294,11 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
         Ts = sc.performance.settling_time or 0.0
         horizon = min(sc.horizon, float(Ts) + 2.0)
     dt_used = float(dt if dt is not None else sc.dt)
-    if noise not in ("pcg64", "tree"):
-        raise ScenarioError("must be 'pcg64' or 'tree'", field="--noise", value=noise)
+    from fuzzybct.simulation import NOISE_SOURCES
+
+    if noise not in NOISE_SOURCES:
+        raise ScenarioError("must be one of " + ", ".join(map(repr, NOISE_SOURCES)),
+                            field="--noise", value=noise)
     if record_every is None:
         # 0.01 s rounded down to whole steps (a dyadic dt such as 2^-17 s does not divide it)
         record_every = dt_used * max(1, math.floor(0.01 / dt_used + 1e-9))
@@ -337,7 +341,8 @@ def _step_text(r: NoiseRow) -> str:
     """``dt = ...`` for a fixed step, ``rtol = ..., atol = ...`` for an adaptive run."""
     if math.isfinite(r.rtol):
         return f"rtol = {fmt(r.rtol)}, atol = {fmt(r.atol)}"
-    return f"dt = {fmt(r.dt)}" + (", Brownian tree" if r.noise == "tree" else "")
+    return f"dt = {fmt(r.dt)}" + {"tree": ", Brownian tree", "philox": ", Philox increments"}.get(
+        r.noise, "")
 
 
 def _kind(count: int, r: NoiseRow, p, med: float) -> str:
