@@ -445,7 +445,7 @@ def _rel_dev(a, b, axes) -> float:
 
 
 def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
-                noise_scale=None, seed=0, record_every=None):
+                noise_scale=None, seed=0, record_every=None, noise="pcg64"):
     """One simulate() call; returns (loop seconds, call seconds, dataset)."""
     from fuzzybct.simulation import simulate
 
@@ -455,7 +455,7 @@ def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
     fixed = {} if method == "euler-maruyama" else {"adaptive": False}  # implicit: at dt
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt, method=method,
                   noise_scale=noise_scale, record_every=rec, threads=threads, progress=False,
-                  **fixed)
+                  noise=noise, **fixed)
     call = time.perf_counter() - t0
     ds.attrs["bench_cpu_s"] = _cpu_s() - c0
     return float(ds.attrs["wall_time_s"]), call, ds
@@ -474,7 +474,10 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
     for each of ``profile.throughput_paths``.  Within one repetition the NumPy
     peer, the JAX peer, the kernel with one thread and with two are timed in
     turn, so that a change of the machine's load affects them alike.  The JAX
-    chunk is compiled ahead (``compile_s``, not part of the timings).
+    chunk is compiled ahead (``compile_s``, not part of the timings).  The kernel
+    runs twice per thread count: with the default increments (``noise="pcg64"``,
+    drawn in NumPy like the peers' draws) and with ``noise="philox"`` (drawn inside
+    the kernel), keys ``kernel_1thread_philox`` and ``kernel_2threads_philox``.
 
     Parameters
     ----------
@@ -504,14 +507,15 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
     two = min(2, numba.config.NUMBA_NUM_THREADS)
     pp = peer.NumpyPeer(sc)
     jp = jmod.JaxPeer(sc) if jmod is not None else None
+    kernels = ("kernel_1thread", "kernel_2threads", "kernel_1thread_philox",
+               "kernel_2threads_philox")
     steps = {"peer_numpy": profile.throughput_steps_peer, "peer_jax": profile.throughput_steps_jax,
-             "kernel_1thread": profile.throughput_steps_kernel,
-             "kernel_2threads": profile.throughput_steps_kernel}
-    threads = {"peer_numpy": 1, "peer_jax": 1, "kernel_1thread": 1, "kernel_2threads": two}
+             **{k: profile.throughput_steps_kernel for k in kernels}}
+    threads = {"peer_numpy": 1, "peer_jax": 1, "kernel_1thread": 1, "kernel_2threads": two,
+               "kernel_1thread_philox": 1, "kernel_2threads_philox": two}
     by_paths = {}
     for P in profile.throughput_paths:
-        keys = ["peer_numpy"] + (["peer_jax"] if jp is not None else []) + [
-            "kernel_1thread", "kernel_2threads"]
+        keys = ["peer_numpy"] + (["peer_jax"] if jp is not None else []) + list(kernels)
         rates = {k: [] for k in keys}
         cores = {k: [] for k in keys}
         compile_s = None
@@ -532,11 +536,12 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
                                            record=False, chunk_steps=steps["peer_jax"])
                 cores["peer_jax"].append((_cpu_s() - c0) / (time.perf_counter() - t0))
                 rates["peer_jax"].append(P * N * steps["peer_jax"] / r.wall_s)
-            for key in ("kernel_1thread", "kernel_2threads"):
+            for key in kernels:
                 t0 = time.perf_counter()
                 loop, _, ds = _kernel_run(sc, paths=P, nsteps=steps[key], dt=dt,
                                           threads=threads[key], noise_scale=1.0,
-                                          seed=profile.seed)
+                                          seed=profile.seed,
+                                          noise="philox" if key.endswith("philox") else "pcg64")
                 cores[key].append(ds.attrs["bench_cpu_s"] / (time.perf_counter() - t0))
                 rates[key].append(P * N * steps[key] / loop)
             log(f"  {P} paths, repeat {rep + 1}/{profile.repeats}: "
@@ -549,7 +554,9 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
                         "cpu_cores_used": _median(cores[key]),
                         "paths": P, "agents": N, "steps": steps[key], "dt": dt,
                         "scenario": "vehicles", "method": "euler-maruyama",
-                        "noise_scale": 1.0, "threads": threads[key]}
+                        "noise_scale": 1.0, "threads": threads[key],
+                        "noise": ("philox" if key.endswith("philox") else
+                                  ("pcg64" if key.startswith("kernel") else "numpy pcg64"))}
         if jp is None:
             row["peer_jax"] = {"available": False, "reason": jax_why}
         else:
@@ -571,6 +578,14 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
             "jax_over_numpy_per_core": ratio("peer_jax", "peer_numpy", "per_core_repeats"),
             "kernel_2threads_over_1thread_wall": ratio("kernel_2threads", "kernel_1thread",
                                                        "repeats"),
+            "kernel_1thread_philox_over_numpy_per_core": ratio(
+                "kernel_1thread_philox", "peer_numpy", "per_core_repeats"),
+            "kernel_1thread_philox_over_jax_per_core": ratio(
+                "kernel_1thread_philox", "peer_jax", "per_core_repeats"),
+            "kernel_2threads_philox_over_1thread_wall": ratio(
+                "kernel_2threads_philox", "kernel_1thread_philox", "repeats"),
+            "philox_over_pcg64_1thread_wall": ratio("kernel_1thread_philox", "kernel_1thread",
+                                                    "repeats"),
             "definition": "median over the repeats of the ratio of the two rates measured "
                           "in the same repeat; per_core = agent-steps/s divided by the CPU "
                           "cores the call kept busy (process CPU s / wall s)"}
@@ -733,6 +748,9 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
 
     choice = accuracy_matched(scenario, noise, step_cost=step_cost)
     dt, method = choice["dt"], choice["method"]
+    # explicit EM with the increments drawn inside the kernel (the fastest source; the
+    # implicit methods always read each path's Brownian tree)
+    source = "philox" if method == "euler-maruyama" else "tree"
     steps = int(round(HORIZON / dt))
     N = sc.n_agents
     p_run, s_run = _plan(paths, N, steps, profile)
@@ -744,7 +762,7 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
         with PeakRSS() as mem:
             loop, call, ds = _kernel_run(sc, paths=p_run, nsteps=s_run, dt=dt, method=method,
                                          noise_scale=noise, seed=profile.seed,
-                                         record_every=rec)
+                                         record_every=rec, noise=source)
         loops.append(loop)
         calls.append(call)
         rss.append(mem.peak_mb)
@@ -764,7 +782,8 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
     exact = (p_run, s_run) == (paths, steps)
     wall = call_m if exact else (call_m - loop_m) + loop_m * factor
     out = {"scenario": scenario, "paths": paths, "horizon": HORIZON, "method": method,
-           "dt": dt, "noise_scale": noise, "accuracy_choice": choice["source"],
+           "dt": dt, "noise_scale": noise, "noise": source,
+           "accuracy_choice": choice["source"],
            "agents": N, "steps": steps, "wall_s": wall,
            "agent_steps_per_s": N * done_total / loop_m,
            "extrapolated": not exact, "seed": profile.seed,
@@ -1362,17 +1381,21 @@ def _goals(res: dict) -> dict:
     tp = res.get("throughput", {}).get("by_paths", {})
     for P, row in tp.items():
         r = row["ratios"]
-        v = r["kernel_1thread_over_numpy_per_core"]
-        goals[f"kernel_ge_10x_numpy_per_core_{P}_paths"] = {"target": 10.0, "value": v,
-                                                           "met": v >= 10.0}
-        v = r["kernel_1thread_over_jax_per_core"]
-        if v is not None:
-            goals[f"kernel_ge_5x_jax_per_core_{P}_paths"] = {"target": 5.0, "value": v,
-                                                            "met": v >= 5.0}
+        for tag in ("", "_philox"):  # default increments, then in-kernel ones
+            v = r.get(f"kernel_1thread{tag}_over_numpy_per_core")
+            if v is not None:
+                goals[f"kernel{tag}_ge_10x_numpy_per_core_{P}_paths"] = {
+                    "target": 10.0, "value": v, "met": v >= 10.0}
+            v = r.get(f"kernel_1thread{tag}_over_jax_per_core")
+            if v is not None:
+                goals[f"kernel{tag}_ge_5x_jax_per_core_{P}_paths"] = {
+                    "target": 5.0, "value": v, "met": v >= 5.0}
     if "1000" in tp:
-        v = tp["1000"]["ratios"]["kernel_2threads_over_1thread_wall"]
-        goals["2threads_ge_1.8x_1thread_1000_paths"] = {"target": 1.8, "value": v,
-                                                        "met": v >= 1.8}
+        for tag in ("", "_philox"):
+            v = tp["1000"]["ratios"].get(f"kernel_2threads{tag}_over_1thread_wall")
+            if v is not None:
+                goals[f"2threads{tag}_ge_1.8x_1thread_1000_paths"] = {
+                    "target": 1.8, "value": v, "met": v >= 1.8}
     if "W2" in res:
         w2 = res["W2"]
         goals["W2_wall_s_le_60"] = {"target": 60.0, "value": w2["wall_s"],
@@ -1486,9 +1509,13 @@ def bench_table(res: dict):
     tp = res.get("throughput")
     if tp is not None:
         names = {"peer_numpy": "NumPy peer", "peer_jax": "JAX peer",
-                 "kernel_1thread": "kernel, 1 thread", "kernel_2threads": "kernel, 2 threads"}
+                 "kernel_1thread": "kernel, 1 thread", "kernel_2threads": "kernel, 2 threads",
+                 "kernel_1thread_philox": "kernel, 1 thread, philox",
+                 "kernel_2threads_philox": "kernel, 2 threads, philox"}
         for P, row in tp["by_paths"].items():
             for key, label in names.items():
+                if key not in row:  # a result written before the philox rows
+                    continue
                 d = row[key]
                 if not d.get("available", True):
                     t.add_row(f"{label}, {P} paths", "not run", d["reason"])
@@ -1507,13 +1534,20 @@ def bench_table(res: dict):
                       f"{f(r['kernel_2threads_over_1thread_wall'])}",
                       "kernel/NumPy, kernel/JAX (1 thread, per core), 2 threads/1 thread "
                       "(wall); medians of same-repeat ratios")
+            if r.get("kernel_1thread_philox_over_numpy_per_core") is not None:
+                t.add_row(f"ratios, philox, {P} paths",
+                          f"{f(r['kernel_1thread_philox_over_numpy_per_core'])} / "
+                          f"{f(r['kernel_1thread_philox_over_jax_per_core'])} / "
+                          f"{f(r['kernel_2threads_philox_over_1thread_wall'])}",
+                          "the same with the increments drawn inside the kernel")
     for key in ("W1", "W2", "W3"):
         if key not in res:
             continue
         d = res[key]
         t.add_row(f"{key} wall", f(d["wall_s"], " s") + ex(d),
                   f"{d['scenario']}, {d['paths']} paths, 20 s, {d['method']} dt={d['dt']:g}, "
-                  f"noise {d['noise_scale']:g}")
+                  f"noise {d['noise_scale']:g}" + (f" ({d['noise']} increments)"
+                                                   if d.get("noise") else ""))
     if "W2" in res:
         t.add_row("W2 peak RSS", f(res["W2"]["peak_rss_mb"], " MB"), "process, during simulate()")
     if "W2_peer" in res:

@@ -220,8 +220,11 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
         else:
             assert v, key
     row = data["throughput"]["by_paths"][str(bench.TINY.throughput_paths[0])]
-    for key in ("peer_numpy", "kernel_1thread", "kernel_2threads"):
+    for key in ("peer_numpy", "kernel_1thread", "kernel_2threads", "kernel_1thread_philox",
+                "kernel_2threads_philox"):
         assert row[key]["agent_steps_per_s"] > 0 and row[key]["per_core"] > 0
+    assert row["kernel_1thread_philox"]["noise"] == "philox"
+    assert row["ratios"]["kernel_1thread_philox_over_numpy_per_core"] > 0
     if row["peer_jax"].get("available", True):
         assert row["peer_jax"]["agent_steps_per_s"] > 0 and row["peer_jax"]["compile_s"] > 0
         assert row["ratios"]["kernel_1thread_over_jax_per_core"] > 0
@@ -245,10 +248,12 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
     assert set(data["work"]["work_per_agent_step"]) == set(bench.OPS)
     assert "roofline" not in data and "no roofline" in data["work"]["no_roofline_reason"]
     P = bench.TINY.throughput_paths[0]
-    expected = {f"kernel_ge_10x_numpy_per_core_{P}_paths", "W2_wall_s_le_60",
+    expected = {f"kernel_ge_10x_numpy_per_core_{P}_paths",
+                f"kernel_philox_ge_10x_numpy_per_core_{P}_paths", "W2_wall_s_le_60",
                 "speedup_vs_peer_ge_100", "scaling_exponent_le_1.05"}
     if row["peer_jax"].get("available", True):
-        expected.add(f"kernel_ge_5x_jax_per_core_{P}_paths")
+        expected |= {f"kernel_ge_5x_jax_per_core_{P}_paths",
+                     f"kernel_philox_ge_5x_jax_per_core_{P}_paths"}
     assert set(data["goals"]) == expected
 
 
