@@ -230,15 +230,24 @@ def ftanh(x):
 @numba.njit(**_OPTS)
 def fcbrt(x):
     """``cbrt(x)`` for finite normal ``x``: a bit-level first guess of ``|x|^(-1/3)``,
-    four division-free Newton steps ``y <- y (4 - |x| y^3) / 3``, then
+    three division-free Newton steps ``y <- y (4 - |x| y^3) / 3``, then
     ``c = |x| y^2`` and one Newton step ``c + (|x| / c^2 - c) / 3`` (0 gives 0, NaN
-    gives NaN)."""
+    gives NaN).
+
+    The guess is 3.4 % off at most; the Newton steps take that to 2.4e-3, 1.1e-5 and
+    2.6e-10 (measured over 3e6 points of [1e-300, 1e300]), and the last step on ``c``
+    squares the error again, below the rounding of the result (with three steps or four
+    the largest deviation from libm in ``benchmarks/fastmath_accuracy.py`` is the same,
+    2.22e-16)."""
     ax = abs(x)
     bits = _f2i(ax)
-    # |x|^(-1/3): negate and divide the exponent by 3 (magic constant of the
-    # classic inverse-cube-root first guess, about 5 % off)
-    y = _i2f(0x553EF0FF289DD796 - bits // 3)
-    for _ in range(4):
+    # |x|^(-1/3): negate and divide the exponent by 3 (magic constant of the classic
+    # inverse-cube-root first guess).  bits / 3 through a double (the low bits lost
+    # there do not move the guess's error): a 64-bit integer division has no vector
+    # instruction, a conversion to double and back does (AVX-512DQ)
+    third = numba.int64(numba.float64(bits) * (1.0 / 3.0))
+    y = _i2f(0x553EF0FF289DD796 - third)
+    for _ in range(3):
         y3 = y * y * y
         y = y * _fma(-ax, y3, 4.0) * (1.0 / 3.0)
     c = ax * y * y
