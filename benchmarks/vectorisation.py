@@ -20,15 +20,18 @@ def main():
     sc = load_scenario("vehicles")
     closed_loop_rhs(sc, initial_state(sc), 0.1)
     simulate(sc, paths=1, horizon=1e-4, progress=False)
-    from fuzzybct._kernel import loop, rhs
+    from fuzzybct._kernel import loop, rhs, rng
     from fuzzybct._kernel.schemes import euler_maruyama
+
+    simulate(sc, paths=1, horizon=1e-4, progress=False, noise="philox")
 
     print("| function | vector.body loops (IR) | NRT incref/decref calls (IR) | packed ymm/zmm "
           "ops (asm) | most frequent packed ops |")
     print("|---|---|---|---|---|")
     for name, disp in [("rhs_block_eval", rhs.rhs_block_eval), ("_norms", rhs._norms),
                        ("time_functions", rhs.time_functions),
-                       ("em_step", euler_maruyama.em_step), ("_advance", loop._advance)]:
+                       ("em_step", euler_maruyama.em_step),
+                       ("grid_normals", rng.grid_normals), ("_advance", loop._advance)]:
         irs = disp.inspect_llvm()
         asms = disp.inspect_asm()
         if not irs:
