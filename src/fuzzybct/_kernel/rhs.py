@@ -219,10 +219,13 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     n2 = tmp[_N2]
     for l in range(L):
         t1[l] = x1[l] + s1n[l]
-    _norms(m, t1, 1 + deg, False, True, n1, n2, tmp)       # n12 in n2
-    for l in range(L):
-        t1[l] = t1[l] + s1n2[l]
-    _norms(m, t1, 1 + 2 * deg, True, False, n1, n2, tmp)   # n11 in n1
+    if deg == 0:  # no neighbours: X_i11 = X_i12 = [x_i1], one G for both bases
+        _norms(m, t1, 1, True, True, n1, n2, tmp)
+    else:
+        _norms(m, t1, 1 + deg, False, True, n1, n2, tmp)       # n12 in n2
+        for l in range(L):
+            t1[l] = t1[l] + s1n2[l]
+        _norms(m, t1, 1 + 2 * deg, True, False, n1, n2, tmp)   # n11 in n1
     # ---- step 1: eq. (22), eq. (17), R10
     eta1r = s[o + 2 * n - 1]
     eta2r = s[o + 2 * n]
