@@ -492,9 +492,10 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
             "PARTIAL (interrupted)"
     else:
         state = "complete"
+    noise = ds.attrs.get("noise")
     say(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g} s, method = "
-        f"{ds.attrs['method']}, horizon {ds.attrs['horizon']:g} s, wall "
-        f"{ds.attrs['wall_time_s']:.1f} s")
+        f"{ds.attrs['method']}" + (f", noise = {noise}" if noise and noise != "pcg64" else "")
+        + f", horizon {ds.attrs['horizon']:g} s, wall {ds.attrs['wall_time_s']:.1f} s")
     if "accepted_steps" in ds.attrs:
         mode = (f"adaptive (rtol {ds.attrs['rtol']:g}, atol {ds.attrs['atol']:g})"
                 if ds.attrs.get("adaptive") else f"fixed dt {ds.attrs['dt']:g} s")
@@ -508,7 +509,7 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
     var = summary.max_abs_z_after_settling_mean
     n = summary.paths_past_settling.values
     say(f"mean of max_(t >= T_s) |z_i1| over the {int(n.max()) if n.size else 0} path(s) "
-        f"that ran to the horizon (sigma_inf = {ds.attrs['sigma_inf']:g}): "
+        f"that ran past T_s to the horizon (sigma_inf = {ds.attrs['sigma_inf']:g}): "
         + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(var.values)))
     if "note" in var.attrs:
         say(f"  {var.attrs['note']}")
