@@ -14,7 +14,8 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-__all__ = ["block_rhs", "network_rhs", "sign_rows", "sweep_order"]
+__all__ = ["block_rhs", "block_scratch", "block_rhs_cached", "network_rhs", "sign_rows",
+           "sweep_order"]
 
 
 def block_rhs(m, i, t, s, fb, gb, out, status):  # pragma: no cover - replaced by numba
@@ -36,6 +37,48 @@ def _block_rhs(m, i, t, s, fb, gb, out, status):
 
     def impl(m, i, t, s, fb, gb, out, status):
         loop_block(m, i, t, s, fb, gb, out, status)
+    return impl
+
+
+def block_scratch(m, L):  # pragma: no cover - replaced by numba
+    """Scratch for :func:`block_rhs_cached` (compiled code only)."""
+    raise NotImplementedError("block_scratch is only callable from compiled code")
+
+
+@overload(block_scratch, jit_options={"cache": True, "error_model": "numpy"})
+def _block_scratch(m, L):
+    from ..testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        def impl(m, L):
+            return np.zeros(1)  # the linear SDE needs none
+        return impl
+    from ..rhs import block_scratch as loop_scratch
+
+    def impl(m, L):
+        return loop_scratch(m, L)
+    return impl
+
+
+def block_rhs_cached(m, i, t, s, fb, gb, out, status, scr):  # pragma: no cover
+    """:func:`block_rhs` on the caller's scratch (compiled code only)."""
+    raise NotImplementedError("block_rhs_cached is only callable from compiled code")
+
+
+@overload(block_rhs_cached, jit_options={"cache": True, "error_model": "numpy"})
+def _block_rhs_cached(m, i, t, s, fb, gb, out, status, scr):
+    from ..testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        from ..testproblem import rhs_block as lin_block
+
+        def impl(m, i, t, s, fb, gb, out, status, scr):
+            lin_block(m, i, t, s, fb, gb, out, status)
+        return impl
+    from ..rhs import rhs_block_cached as loop_block
+
+    def impl(m, i, t, s, fb, gb, out, status, scr):
+        loop_block(m, i, t, s, fb, gb, out, status, scr)
     return impl
 
 

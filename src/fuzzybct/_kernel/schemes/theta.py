@@ -120,7 +120,7 @@ import numba as nb
 import numpy as np
 
 from ..newton import lu_factor, lu_solve
-from .problems import block_rhs, sign_rows, sweep_order
+from .problems import block_rhs_cached, block_scratch, sign_rows, sweep_order
 from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVERGENCE,
                       INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
@@ -214,7 +214,7 @@ def _info_status(code, i):
 
 @nb.njit(cache=True, error_model="numpy")
 def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count,
-              slack=0.0):
+              scr, slack=0.0):
     """Pin ``eta = X[o + r] = 0`` in the lanes of `cand` where 0 is the set-valued root.
 
     The row's residual ``R(eta) = eta - c - theta h f_r(eta)`` jumps up by
@@ -232,11 +232,11 @@ def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin
         xs[0, l] = s_new[o + lr, l]
         s_new[o + lr, l] = _D0 if cand[l] else xs[0, l]
         st[l] = 0
-    block_rhs(m, i, ts, s_new, fp, gj, out, st)
+    block_rhs_cached(m, i, ts, s_new, fp, gj, out, st, scr)
     for l in range(L):
         s_new[o + lr, l] = -_D0 if cand[l] else xs[0, l]
         st[l] = 0
-    block_rhs(m, i, ts, s_new, fm, gj, out, st)
+    block_rhs_cached(m, i, ts, s_new, fm, gj, out, st, scr)
     count[0] += 2
     npin = 0
     for l in range(L):
@@ -304,6 +304,9 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     jt0 = ws[row + 8]
     jx0 = ws[row + 9]
     piv = np.zeros((N, lmax, L), np.int64)
+    # one scratch for every block evaluation of this step: the time functions at ts are
+    # evaluated once, not at every Newton iteration and difference column
+    scr = block_scratch(m, L)
     out = np.zeros((m.n_out, L))
     st = np.zeros(L, np.int64)
     alive = np.zeros(L, np.uint8)
@@ -385,7 +388,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                     break
                 for l in range(L):
                     st[l] = 0
-                block_rhs(m, i, ts, s_new, fb, gb, out, st)
+                block_rhs_cached(m, i, ts, s_new, fb, gb, out, st, scr)
                 count[0] += 1
                 nneed = 0
                 for l in range(L):
@@ -444,7 +447,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                                 nzero += 1
                             s_new[o + q, l] = xs[q, l] + dpert[l]
                             st[l] = 0
-                        block_rhs(m, i, ts, s_new, fp, gj, out, st)
+                        block_rhs_cached(m, i, ts, s_new, fp, gj, out, st, scr)
                         count[0] += 1
                         nb_bad = 0
                         for l in range(L):
@@ -460,7 +463,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] + 2.0 * dpert[l]
                                 st[l] = 0
-                            block_rhs(m, i, ts, s_new, fm, gj, out, st)
+                            block_rhs_cached(m, i, ts, s_new, fm, gj, out, st, scr)
                             count[0] += 1
                             for r in range(nb_):
                                 for l in range(L):
@@ -470,7 +473,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] - dpert[l]
                                 st[l] = 0
-                            block_rhs(m, i, ts, s_new, fp, gj, out, st)
+                            block_rhs_cached(m, i, ts, s_new, fp, gj, out, st, scr)
                             count[0] += 1
                             for l in range(L):
                                 if bwd[l] and st[l] != 0:
@@ -547,7 +550,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             ncand += cand[l]
                         if ncand > 0:
                             ncand = _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out,
-                                              st, cand, pin, xs, count)
+                                              st, cand, pin, xs, count, scr)
                             for l in range(L):
                                 if cand[l]:
                                     repin[l] = 1           # refactor with the pinned row
@@ -581,7 +584,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 for l in range(L):
                     pin[i, r, l] = 0
                 _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin,
-                          xs, count, 1.0)
+                          xs, count, scr, 1.0)
                 for l in range(L):
                     if cand[l] and not pin[i, r, l]:
                         info[l] = INFO_NO_CONVERGENCE
@@ -596,7 +599,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         nr = m.noff[i + 1] - r0
         for l in range(L):
             st[l] = 0
-        block_rhs(m, i, ts, s_new, fb, gb, out, st)
+        block_rhs_cached(m, i, ts, s_new, fb, gb, out, st, scr)
         count[0] += 1
         for l in range(L):
             if alive[l] and st[l] != 0:
