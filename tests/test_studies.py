@@ -258,8 +258,11 @@ def test_noise_study_reads_the_tree_and_whole_records_when_asked(monkeypatch):
     ns.noise_study("numerical", [0.3], paths=2, horizon=1.0, executor=object())
     assert seen[0]["simulate"]["noise"] == "pcg64"
     assert seen[0]["simulate"]["record_every"] == pytest.approx(0.01, rel=1e-12)
-    with pytest.raises(ScenarioError, match="--noise = 'philox'"):
-        ns.noise_study("numerical", [0.3], noise="philox", executor=object())
+    seen.clear()
+    ns.noise_study("numerical", [0.3], paths=2, horizon=1.0, noise="philox", executor=object())
+    assert seen[0]["simulate"]["noise"] == "philox"
+    with pytest.raises(ScenarioError, match="--noise = 'sobol'.*'pcg64', 'philox', 'tree'"):
+        ns.noise_study("numerical", [0.3], noise="sobol", executor=object())
 
 
 def test_tiny_noise_study_on_the_tree_reproduces_simulate():

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numba
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (stamps)
 import numpy as np
 
 from fuzzybct.errors import ScenarioError

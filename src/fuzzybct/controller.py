@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 
 import numba
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (stamps)
 import numpy as np
 
 from fuzzybct._kernel.fastmath import _fma

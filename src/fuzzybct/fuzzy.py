@@ -39,6 +39,7 @@ import numbers
 from dataclasses import dataclass
 
 import numba
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (stamps)
 import numpy as np
 
 from fuzzybct.errors import ScenarioError

@@ -93,6 +93,7 @@ def method_id(name: str) -> int:
 # ---------------------------------------------------------------------------
 
 import numba  # noqa: E402
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (stamps)
 import numpy as np  # noqa: E402
 
 

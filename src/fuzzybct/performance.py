@@ -81,6 +81,7 @@ from functools import lru_cache
 from typing import ClassVar
 
 import numba
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (stamps)
 import numpy as np
 
 from fuzzybct.errors import ScenarioError

@@ -105,3 +105,5 @@ virtual Brownian tree over ``[0, horizon]`` per path, queried as
 that tree's increments on the grid ``k dt``.  External increments (convergence
 study, peer agreement) can still be fed in.
 """
+
+import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached kernel function (stamps)

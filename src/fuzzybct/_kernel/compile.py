@@ -74,7 +74,11 @@ def _describe(fn) -> tuple[str, str, str]:
 
 
 def _kernel_sources_hash() -> str:
-    h = hashlib.sha256()
+    # every package module that uses numba, not only the kernel's: the generated kernel
+    # inlines the laws of controller.py, the FTPF, the fuzzy bases, ...
+    from fuzzybct._numba_cache import package_sources_hash
+
+    h = hashlib.sha256(package_sources_hash().encode())
     for p in sorted(_KERNEL_DIR.rglob("*.py")):
         h.update(str(p.relative_to(_KERNEL_DIR)).encode())
         h.update(p.read_bytes())
