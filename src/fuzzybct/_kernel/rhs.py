@@ -506,26 +506,9 @@ def rhs_network(m, t, s, f, g, out, status):
 def rhs_block(m, i, t, s, fb_out, gb_out, out, status):
     """Agent `i`'s block only (contract section 3): ``fb_out (3 n_i + 2, L)``,
     ``gb_out (3 n_i + 2, rmax, L)``; the neighbours' rows of `s` are read as they are.
-    Allocates its scratch per call."""
-    L = s.shape[1]
-    tmp, xb, fb, gb = scratch(m, L)
-    f = np.zeros((m.ns, L))
-    g = np.zeros((m.ns, m.rmax, L))
-    time_functions(m, t, tmp, status)
-    for l in range(L):
-        tmp[_EXIT, l] = 0.0
-        tmp[_SAT, l] = 0.0
-    rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb)
-    for l in range(L):
-        hit = tmp[_EXIT, l] != 0.0 and status[l] == 0
-        status[l] = FUNNEL_EXIT if hit else status[l]
-    o = m.boff[i]
-    for r in range(m.boff[i + 1] - o):
-        for l in range(L):
-            fb_out[r, l] = f[o + r, l]
-        for c in range(m.rmax):
-            for l in range(L):
-                gb_out[r, c, l] = g[o + r, c, l]
+    Allocates its scratch per call (:func:`rhs_block_cached` on a fresh
+    :func:`block_scratch`)."""
+    rhs_block_cached(m, i, t, s, fb_out, gb_out, out, status, block_scratch(m, s.shape[1]))
 
 
 @numba.njit(**_OPTS)
