@@ -244,8 +244,8 @@ def test_in_kernel_philox_increments_are_sqrt_dt_times_the_grid_normals():
         z = np.zeros((R + R % 2, 3))
         k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
         for kk in range(nsteps):
-            grid_normals(k0w, k1w, k0 + kk, 1, z)
-            out[:, kk] = (np.sqrt(sc.dt) * z[:R]).T
+            grid_normals(k0w, k1w, k0 + kk, 1, np.sqrt(sc.dt), z)
+            out[:, kk] = z[:R].T
         return out
 
     common = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
@@ -275,9 +275,9 @@ def test_philox_substeps_add_up_to_the_finer_runs_increments():
     fine_a = np.zeros((4, 5))
     fine_b = np.zeros((4, 5))
     for k in (0, 7, 123456):
-        grid_normals(k0w, k1w, k, 2, coarse)
-        grid_normals(k0w, k1w, 2 * k, 1, fine_a)
-        grid_normals(k0w, k1w, 2 * k + 1, 1, fine_b)
+        grid_normals(k0w, k1w, k, 2, 1.0 / np.sqrt(2.0), coarse)
+        grid_normals(k0w, k1w, 2 * k, 1, 1.0, fine_a)
+        grid_normals(k0w, k1w, 2 * k + 1, 1, 1.0, fine_b)
         np.testing.assert_allclose(coarse, (fine_a + fine_b) / np.sqrt(2.0), rtol=0,
                                    atol=1e-15 * np.abs(fine_a).max() * 4)
     sc = load_scenario("numerical").replace(horizon=0.002, noise_scale=0.5)

@@ -158,7 +158,7 @@ def _grid(keys, k0, n, R, sub=1):
     out = np.empty((n, R, keys.shape[0]))
     k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
     for k in range(n):
-        grid_normals(k0w, k1w, k0 + k, sub, z)
+        grid_normals(k0w, k1w, k0 + k, sub, 1.0 / np.sqrt(sub), z)
         out[k] = z[:R]
     return out
 

@@ -49,6 +49,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
     p0 = b * L
     ts = m.ts_settle
     nrec_out = 2 * N + 2 * M
+    gscale = np.sqrt(dt / substeps)  # noise_mode 2: the increment of a sum of substeps normals
     for kk in range(nsteps):
         nact = 0
         for l in range(L):
@@ -113,13 +114,12 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
                 tb[l] = (k + 1) * dt
             increments(kb, t, tb, act, widx, wval, wdep, dWb)
         elif noise_mode == 2:  # counter-based normals on the grid (rng.grid_normals)
-            grid_normals(kt[0], kt[1], k, substeps, zb)
-            sq = np.sqrt(dt)
-            for r in range(R):
+            grid_normals(kt[0], kt[1], k, substeps, gscale, zb)
+            for r in range(R):  # zb has R rounded up to even rows
                 zr = zb[r]
                 dr = dWb[r]
                 for l in range(L):
-                    dr[l] = sq * zr[l]
+                    dr[l] = zr[l]
         else:  # external increments
             for l in range(L):
                 p = p0 + l

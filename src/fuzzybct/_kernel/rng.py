@@ -141,6 +141,10 @@ def fill_normals(keys, stream, counter0, out):
                 out[j + 1, l] = z1
 
 
+_TWOPI_HI = 6.283185307179586
+_TWOPI_LO = 2.4492935982947064e-16  # 2 pi - _TWOPI_HI
+
+
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def sincos_2pi(u):
     """``(sin 2 pi u, cos 2 pi u)`` for ``0 <= u <= 1``, branch-free (vectorisable).
@@ -158,10 +162,6 @@ def sincos_2pi(u):
     b = sn if swap else cs
     # quadrants 0..3: (sn, cs), (cs, -sn), (-sn, -cs), (-cs, sn)
     return a * (1.0 - np.float64(q & 2)), b * (1.0 - np.float64((q + 1) & 2))
-
-
-_TWOPI_HI = 6.283185307179586
-_TWOPI_LO = 2.4492935982947064e-16  # 2 pi - _TWOPI_HI
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -188,10 +188,12 @@ GRID_TAG = np.uint64(0x47) << np.uint64(56)
 
 
 @nb.njit(cache=True, error_model="numpy", _nrt=False)
-def grid_normals(k0, k1, k, sub, out):
-    """The standard normals of step `k` of the ``"philox"`` increments, every lane.
+def grid_normals(k0, k1, k, sub, scale, out):
+    """Step `k` of the ``"philox"`` increments, every lane.
 
-    ``out[r, l] = sum_j Z_r(k sub + j) / sqrt(sub)`` over the `sub` substeps ``j``, where
+    ``out[r, l] = scale * sum_j Z_r(k sub + j)`` over the `sub` substeps ``j`` (the kernel
+    passes ``scale = sqrt(dt / sub)``: the increment itself; ``1 / sqrt(sub)`` gives
+    standard normals), where
     ``Z_r(c)`` is half ``r % 2`` of :func:`normal_pair_lanes` of lane ``l``'s key, stream
     ``GRID_TAG | (r // 2)`` and counter ``c``: a pure function of (path key, noise
     column, step), so results do not depend on threads, lanes, blocks or chunks, and
@@ -207,6 +209,8 @@ def grid_normals(k0, k1, k, sub, out):
         Step index (``t_k = k dt``).
     sub : int
         Substeps per step (``brownian_substeps``).
+    scale : float
+        Factor of the sums.
     out : ndarray, shape (R', L)
         ``R'`` even (the noise columns rounded up to even: the second half of the last
         pair is written to the extra row).
@@ -215,7 +219,6 @@ def grid_normals(k0, k1, k, sub, out):
     for r in range(R):
         for l in range(L):
             out[r, l] = 0.0
-    inv = 1.0 / np.sqrt(np.float64(sub))
     for c in range(0, R - 1, 2):
         stream = GRID_TAG | np.uint64(c // 2)
         oa = out[c]
@@ -228,7 +231,7 @@ def grid_normals(k0, k1, k, sub, out):
                 ob[l] += z1
     for r in range(R):
         for l in range(L):
-            out[r, l] *= inv
+            out[r, l] *= scale
 
 
 def path_keys(seed: int, start: int, stop: int | None = None) -> np.ndarray:
