@@ -71,3 +71,24 @@ def test_every_cached_kernel_function_is_stamped_by_the_package_sources(tmp_path
     assert package_sources_hash(tmp_path) == h0
     (tmp_path / "a.py").write_text("import numba\nx = 2\n")
     assert package_sources_hash(tmp_path) != h0
+
+
+_SPECIALISATIONS = """
+from fuzzybct.config import load_scenario
+from fuzzybct.simulation import simulate
+from fuzzybct._kernel import loop
+for noise in ("pcg64", "philox"):
+    simulate(load_scenario("vehicles"), paths=2, horizon=0.001, dt=1e-4, noise=noise,
+             progress=False)
+print(len(loop.run_chunk.signatures))
+"""
+
+
+def test_one_simulate_call_compiles_the_explicit_kernel_once():
+    # The zero-step compile call and the real run used to pass `substeps` differently
+    # (omitted / an int), two specialisations of the whole kernel: about 10 s more of
+    # every first compile.  A fresh process, so that no other test's calls count.
+    r = subprocess.run([sys.executable, "-c", _SPECIALISATIONS], capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[-1] == "1"

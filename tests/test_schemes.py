@@ -58,7 +58,7 @@ def _run(scheme, m, x0, dt, n, dW, L=16):
     shape = scheme.workspace(d, m.rmax, m.R, L, d)
     loop.run_chunk(m, scheme.id, S, active, status, stop_time, stop_agent, sat, stats, count, 0,
                    n + 1, n, dt, dWp, n, rec_s, rec_o, int(np.prod(shape)) // L, 0,
-                   np.zeros((Pp, 2), np.uint64))
+                   np.zeros((Pp, 2), np.uint64), 1)
     return S.transpose(0, 2, 1).reshape(Pp, d)[:P], status.reshape(-1)[:P]
 
 

@@ -670,7 +670,7 @@ def _compile_lanes(mod, m, sid, S, ws_rows):
                       np.zeros((nb, L), np.int64), np.zeros((nb, L), np.int64),
                       np.zeros((nb, 4, N, L)), np.zeros((nb, 4), np.int64), 0, 0, 0, 1.0,
                       np.zeros((L, 1, max(m.R, 1))), 1, np.zeros((L, 1, ns)),
-                      np.zeros((L, 1, 2 * N + 2 * M)), ws_rows, 0, np.zeros((L, 2), np.uint64))
+                      np.zeros((L, 1, 2 * N + 2 * M)), ws_rows, 0, np.zeros((L, 2), np.uint64), 1)
 
 
 class _Progress:

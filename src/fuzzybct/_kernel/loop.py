@@ -155,7 +155,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
               nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys,
-              substeps=1):
+              substeps):
     """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`, one block
     after the other, without the GIL (:func:`run_chunk_threaded` runs slices of the blocks
     in threads).
@@ -193,7 +193,10 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
         times the counter-based normals of step ``k`` (:func:`fuzzybct._kernel.rng.grid_normals`,
         the same keys), each the normalised sum of `substeps` normals.
     substeps : int
-        Normals per increment of ``noise_mode`` 2 (``brownian_substeps``).
+        Normals per increment of ``noise_mode`` 2 (``brownian_substeps``).  Required, and
+        passed as a plain int by every caller: an omitted argument (numba's ``omitted``
+        type) or a literal would be another specialisation, a second compile of the whole
+        kernel (about 10 s).
     """
     nb = S.shape[0]
     ns = S.shape[1]
@@ -256,6 +259,7 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
     """
     nb = S.shape[0]
     L = S.shape[2]
+    substeps = int(substeps)
     workers = max(1, min(int(threads), nb))
     if workers == 1:
         run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
