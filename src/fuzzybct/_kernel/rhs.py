@@ -219,13 +219,18 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     n2 = tmp[_N2]
     for l in range(L):
         t1[l] = x1[l] + s1n[l]
+    # `_norms` takes run-time flags and dimension, never literals: numba compiles one
+    # specialisation of a callee per literal argument, and four copies of `_norms` in the
+    # kernel were about 3 s of its first compile (the same code, the same bits).
+    yes = deg >= 0
+    no = not yes
     if deg == 0:  # no neighbours: X_i11 = X_i12 = [x_i1], one G for both bases
-        _norms(m, t1, 1, True, True, n1, n2, tmp)
+        _norms(m, t1, 1 + deg, yes, yes, n1, n2, tmp)
     else:
-        _norms(m, t1, 1 + deg, False, True, n1, n2, tmp)       # n12 in n2
+        _norms(m, t1, 1 + deg, no, yes, n1, n2, tmp)       # n12 in n2
         for l in range(L):
             t1[l] = t1[l] + s1n2[l]
-        _norms(m, t1, 1 + 2 * deg, True, False, n1, n2, tmp)   # n11 in n1
+        _norms(m, t1, 1 + 2 * deg, yes, no, n1, n2, tmp)   # n11 in n1
     # ---- step 1: eq. (22), eq. (17), R10
     eta1r = s[o + 2 * n - 1]
     eta2r = s[o + 2 * n]
@@ -281,7 +286,7 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         xj = s[o + j]
         for l in range(L):
             sx1[l] += xj[l]
-        _norms(m, sx1, j + 1, True, True, n1, n2, tmp)
+        _norms(m, sx1, j + 1, yes, yes, n1, n2, tmp)
         sj = so + j
         kj = m.k[sj]
         lamj = m.lam[sj]
