@@ -25,7 +25,8 @@ __all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "rh
 DIVERGENCE_LIMIT = 1e12
 
 
-@numba.njit(cache=True, error_model="numpy", _nrt=False)
+# inlined at numba's IR level (a compiled layer less: about 1 s of the first compile)
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
 def scheme_step(sid, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
     """Fixed dispatch over the registered scheme ids (``Scheme.id``)."""
     if sid == 0:

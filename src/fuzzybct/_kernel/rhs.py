@@ -456,7 +456,9 @@ def rhs_linear(m, s, f, g):
                     gr[l] += bc * sc[l]
 
 
-@numba.njit(**_NOREF)
+# Inlined into its callers at numba's IR level: a compiled layer of its own re-emits all of
+# `rhs_block_eval` once more (about 2 s of the first compile), for a loop over the agents.
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
 def rhs_eval(m, t, s, f, g, out, status, tmp, xb, fb, gb):
     """Drift ``f (ns, L)`` and diffusion ``g (ns, rmax, L)`` of the network at ``(t, s)``.
 
