@@ -135,6 +135,33 @@ def test_thread_count_splits_blocks_and_draws_bit_identically():
     assert np.all(got[40:] == 0.0)
 
 
+def test_initial_filters_through_the_time_loop_equal_the_standalone_function():
+    # R10 runs inside run_chunk (no compiled layer of its own) for the explicit loop and in
+    # a small function of its own for the implicit loop: the same start, bit for bit, and
+    # the filters land on alpha_j(0) (drift exactly 0 after R10)
+    from fuzzybct._kernel import loop
+    from fuzzybct.simulation import _kernel_model
+
+    for sc in (load_scenario("numerical"), _mixed_scenario()):
+        pk = _pack(sc)
+        _, m = _kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
+        s0 = np.ascontiguousarray(np.repeat(pk.s0.reshape(-1, 1), 3, 1), dtype=float)
+        s0[0] += np.array([0.0, 0.1, -0.2])  # three lanes, three starts
+        a, b = s0.copy(), s0.copy()
+        loop.init_filters(m, a)
+        loop.init_filters(m, b, standalone=True)
+        assert np.array_equal(a, b)
+        assert not np.array_equal(a, s0)
+        f = np.zeros((a.shape[0], 3))
+        g = np.zeros((a.shape[0], m.rmax, 3))
+        out = np.zeros((m.n_out, 3))
+        loop.rhs_once(m, np.zeros(3), a, f, g, out, np.zeros(3, np.int64))
+        for i, ag in enumerate(sc.agents):
+            rows = pk.block_off[i] + block_layout(ag.order)["alpha_star"].start + np.arange(
+                ag.order - 1)
+            assert np.all(f[rows] == 0.0)
+
+
 def test_first_path_is_the_spawned_child():
     seq = np.random.SeedSequence(17)
     kids = seq.spawn(6)

@@ -235,10 +235,17 @@ def initial_state(scenario: Scenario) -> np.ndarray:
     return _initial_state(pk, scenario)
 
 
-def _initial_state(pk: _Packed, sc: Scenario) -> np.ndarray:
+def _initial_state(pk: _Packed, sc: Scenario, standalone: bool = False) -> np.ndarray:
+    """R10 on the scenario's start, through the explicit kernel (`standalone`: a small
+    compiled function of its own, for the implicit loop; the same bits)."""
+    from types import SimpleNamespace
+
+    from fuzzybct._kernel.compile import compile_notice
+
     mod, m = _kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
     s = np.ascontiguousarray(pk.s0, dtype=float).reshape(-1, 1).copy()
-    mod.init_filters(m, s)
+    with compile_notice(SimpleNamespace(run_chunk=mod._init_filters_nb) if standalone else mod):
+        mod.init_filters(m, s, standalone=standalone)
     return s[:, 0].copy()
 
 
@@ -603,7 +610,7 @@ def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, 
         numba.set_num_threads(int(threads))
     L = _lanes_for(paths, LANES_MAX_IMPLICIT) if lanes is None else int(lanes)
     keys = path_keys(seed, first_path, first_path + paths)
-    s_init = _initial_state(pk, sc)
+    s_init = _initial_state(pk, sc, standalone=True)
     run = la.LaneRun(m, keys, s_init, sc.horizon, sc.method, adaptive=bool(sc.adaptive),
                      dt=dt, h0=h0, dt_min=float(sc.dt_min), dt_max=dt_max, lanes=L,
                      rec_t=times)
@@ -662,15 +669,8 @@ def _compile_lanes(mod, m, sid, S, ws_rows):
     say so with a spinner when it is not cached yet."""
     from fuzzybct._kernel.compile import compile_notice
 
-    nb, ns, L = 1, S.shape[1], S.shape[2]
-    N, M = m.N, m.M
     with compile_notice(mod):
-        mod.run_chunk(m, sid, np.zeros((nb, ns, L)), np.zeros((nb, L), np.int64),
-                      np.zeros((nb, L), np.int64), np.zeros((nb, L)),
-                      np.zeros((nb, L), np.int64), np.zeros((nb, L), np.int64),
-                      np.zeros((nb, 4, N, L)), np.zeros((nb, 4), np.int64), 0, 0, 0, 1.0,
-                      np.zeros((L, 1, max(m.R, 1))), 1, np.zeros((L, 1, ns)),
-                      np.zeros((L, 1, 2 * N + 2 * M)), ws_rows, 0, np.zeros((L, 2), np.uint64), 1)
+        mod.run_chunk(m, sid, *mod.empty_chunk_args(m, np.zeros((1,) + S.shape[1:]), ws_rows, 0))
 
 
 class _Progress:

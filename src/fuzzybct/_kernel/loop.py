@@ -20,9 +20,14 @@ from .rng import grid_normals
 from .schemes.euler_maruyama import em_step
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, info_status
 
-__all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "rhs_once", "DIVERGENCE_LIMIT"]
+__all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "empty_chunk_args",
+           "rhs_once", "DIVERGENCE_LIMIT", "INIT_FILTERS"]
 
 DIVERGENCE_LIMIT = 1e12
+
+INIT_FILTERS = -1
+"""The ``noise_mode`` of a :func:`run_chunk` call that applies R10 to the states instead
+of advancing them (:func:`init_filters`)."""
 
 
 # inlined at numba's IR level (a compiled layer less: about 1 s of the first compile)
@@ -192,7 +197,8 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
         Brownian tree (:mod:`fuzzybct._kernel.brownian`, keys ``keys (nb L, 2)``
         uint64), ``W(t_{k+1}) - W(t_k)`` on the grid ``t_k = k dt``; 2: ``sqrt(dt)``
         times the counter-based normals of step ``k`` (:func:`fuzzybct._kernel.rng.grid_normals`,
-        the same keys), each the normalised sum of `substeps` normals.
+        the same keys), each the normalised sum of `substeps` normals;
+        ``INIT_FILTERS`` (-1): no steps, R10 on every block's states (:func:`init_filters`).
     substeps : int
         Normals per increment of ``noise_mode`` 2 (``brownian_substeps``).  Required, and
         passed as a plain int by every caller: an omitted argument (numba's ``omitted``
@@ -237,6 +243,9 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
             kt[0, l] = kb[l, 0]
             kt[1, l] = kb[l, 1]
         zb = np.zeros((R + (R & 1), L))
+        if noise_mode == INIT_FILTERS:
+            _init_block(m, S[b], f, g, out, st, t, tmp, xb, fb, gb)
+            continue
         if noise_mode == 1:
             walker_init(kb, widx, wval, wdep)
         _advance(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
@@ -284,21 +293,10 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
             fut.result()  # re-raises an error of a thread
 
 
-@numba.njit(cache=True, error_model="numpy")
-def init_filters(m, s):
-    """R10: ``alphastar_j(0) = alpha_j(0)``, step by step (``alpha_j`` needs
-    ``alphastar'_{j-1}``, which is 0 once ``alphastar_{j-1}(0) = alpha_{j-1}(0)``).
-
-    ``s`` is ``(ns, L)``, updated in place.
-    """
-    ns = s.shape[0]
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _init_block(m, s, f, g, out, st, t, tmp, xb, fb, gb):
+    """R10 on one block ``s (ns, L)`` in place (:func:`init_filters`; ``t`` is 0)."""
     L = s.shape[1]
-    f = np.zeros((ns, L))
-    g = np.zeros((ns, m.rmax, L))
-    out = np.zeros((m.n_out, L))
-    st = np.zeros(L, np.int64)
-    t = np.zeros(L)
-    tmp, xb, fb, gb = scratch(m, L)
     for j in range(m.nmax - 1):
         # drift = (alpha - alphastar)/tau  =>  alpha = alphastar + tau * drift, repeated
         # until the drift is exactly 0: one pass leaves alphastar a rounding error off
@@ -318,6 +316,52 @@ def init_filters(m, s):
                         s[o, l] = s[o, l] + tj * f[o, l]
             if not moved:
                 break
+
+
+def empty_chunk_args(m, S, ws_rows, noise_mode):
+    """The arguments of a :func:`run_chunk` call that advances nothing: the states `S
+    (nb, ns, L)` and zero-filled arrays of the types of a real call (the same numba
+    specialisation, so no second compile)."""
+    nb, ns, L = S.shape
+    N, M = m.N, m.M
+    return (S, np.zeros((nb, L), np.int64), np.zeros((nb, L), np.int64), np.zeros((nb, L)),
+            np.zeros((nb, L), np.int64), np.zeros((nb, L), np.int64), np.zeros((nb, 4, N, L)),
+            np.zeros((nb, 4), np.int64), 0, 0, 0, 1.0, np.zeros((nb * L, 1, max(m.R, 1))), 1,
+            np.zeros((nb * L, 1, ns)), np.zeros((nb * L, 1, 2 * N + 2 * M)), int(ws_rows),
+            int(noise_mode), np.zeros((nb * L, 2), np.uint64), 1)
+
+
+def init_filters(m, s, standalone=False):
+    """R10: ``alphastar_j(0) = alpha_j(0)``, step by step (``alpha_j`` needs
+    ``alphastar'_{j-1}``, which is 0 once ``alphastar_{j-1}(0) = alpha_{j-1}(0)``).
+
+    ``s`` is ``(ns, L)`` float64, updated in place.  By default it runs inside
+    :func:`run_chunk` (``noise_mode = INIT_FILTERS``), which an explicit run compiles
+    anyway: a compiled function of its own re-emits the whole right-hand side once more
+    (about 2 s of the first compile).  ``standalone=True`` runs it in a small compiled
+    function of its own instead (for the implicit and adaptive loop, which does not need
+    :func:`run_chunk`); both give the same bits.
+    """
+    if standalone:
+        _init_filters_nb(m, s)
+        return
+    S = np.ascontiguousarray(s, dtype=np.float64)[None].copy()
+    run_chunk(m, 0, *empty_chunk_args(m, S, 1, INIT_FILTERS))
+    s[...] = S[0]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _init_filters_nb(m, s):
+    """:func:`init_filters` as a compiled function of its own (``standalone=True``)."""
+    ns = s.shape[0]
+    L = s.shape[1]
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    out = np.zeros((m.n_out, L))
+    st = np.zeros(L, np.int64)
+    t = np.zeros(L)
+    tmp, xb, fb, gb = scratch(m, L)
+    _init_block(m, s, f, g, out, st, t, tmp, xb, fb, gb)
 
 
 @numba.njit(cache=True, error_model="numpy")
