@@ -190,7 +190,7 @@ class compile_notice:
     (kept in ``compile_seconds.json`` of :func:`cache_root`), else :attr:`ESTIMATE_S`.
     """
 
-    ESTIMATE_S = {"run_chunk": 25, "run_blocks": 45, "_init_filters_nb": 15}
+    ESTIMATE_S = {"run_chunk": 25, "run_blocks": 70, "_init_filters_nb": 15}
     """First-compile seconds when none was measured here yet: the explicit lane loop
     (25 s CPU measured on the 2-core reference machine), the implicit loop and the
     initial filters of the implicit loop."""
