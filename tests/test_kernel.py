@@ -351,4 +351,5 @@ def test_the_compile_notice_announces_the_last_measured_compile(tmp_path, monkey
             raise RuntimeError("compile failed")
     assert kcompile.compile_notice(mod).estimate() == 15
     (tmp_path / "compile_seconds.json").write_text("not json")
-    assert kcompile.compile_notice(mod).estimate() == kcompile.compile_notice.ESTIMATE_S["run_blocks"]
+    assert (kcompile.compile_notice(mod).estimate()
+            == kcompile.compile_notice.ESTIMATE_S["run_blocks"])
