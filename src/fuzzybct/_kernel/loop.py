@@ -56,6 +56,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
     ts = m.ts_settle
     nrec_out = 2 * N + 2 * M
     gscale = np.sqrt(dt / substeps)  # noise_mode 2: the increment of a sum of substeps normals
+    s_home = s  # the caller's states: `s` and `s_new` trade buffers on clean steps (below)
     for kk in range(nsteps):
         nact = 0
         for l in range(L):
@@ -139,6 +140,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             for l in range(L):
                 v = sr[l]
                 bad[l] = bad[l] if abs(v) < DIVERGENCE_LIMIT else 1.0
+        nclean = 0
         for l in range(L):
             on = act[l] == 1
             inf = info[l]
@@ -149,13 +151,24 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             status[l] = code if stop else status[l]
             stop_time[l] = t[l] + h[l] if (stop and inf == 0) else (
                 t[l] if stop else stop_time[l])
-        for a in range(ns):
-            sr = s[a]
-            snr = s_new[a]
-            for l in range(L):
-                sr[l] = snr[l] if (act[l] == 1 and info[l] == 0) else sr[l]
+            nclean += 1 if (on and inf == 0) else 0
+        if nclean == L:
+            # every lane takes its new state: trade the buffers instead of copying
+            s, s_new = s_new, s
+        else:
+            for a in range(ns):
+                sr = s[a]
+                snr = s_new[a]
+                for l in range(L):
+                    sr[l] = snr[l] if (act[l] == 1 and info[l] == 0) else sr[l]
         for l in range(L):
             act[l] = 0 if (act[l] == 1 and (bad[l] != 0.0 or info[l] != 0)) else act[l]
+    if s is not s_home:  # an odd number of trades: the states are in the other buffer
+        for a in range(ns):
+            sr = s_home[a]
+            snr = s[a]
+            for l in range(L):
+                sr[l] = snr[l]
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
