@@ -90,18 +90,20 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
             act[l] = 0 if hit else act[l]
             sat[l] += 1 if (act[l] == 1 and sat_row[l] != 0.0) else 0
         # running statistics (per agent): max|z| after T_s, max|u|, IAE on [0, T_s), max|x|
+        after = k * dt >= ts  # every lane is at t = k dt
         for i in range(N):
             zr = out[i]
             s0 = stats[0, i]
             s1 = stats[1, i]
             s2 = stats[2, i]
             s3 = stats[3, i]
-            for l in range(L):
-                on = act[l] == 1
-                az = abs(zr[l])
-                after = t[l] >= ts
-                s0[l] = az if (on and after and az > s0[l]) else s0[l]
-                s2[l] = s2[l] + az * dt if (on and not after) else s2[l]
+            if after:
+                for l in range(L):
+                    az = abs(zr[l])
+                    s0[l] = az if (act[l] == 1 and az > s0[l]) else s0[l]
+            else:
+                for l in range(L):
+                    s2[l] = s2[l] + abs(zr[l]) * dt if act[l] == 1 else s2[l]
             for a in range(m.aoff[i], m.aoff[i + 1]):
                 ur = out[2 * N + a]
                 for l in range(L):
