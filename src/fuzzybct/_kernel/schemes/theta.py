@@ -214,7 +214,7 @@ def _info_status(code, i):
 
 @nb.njit(cache=True, error_model="numpy")
 def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count,
-              scr, slack=0.0):
+              scr, slack):
     """Pin ``eta = X[o + r] = 0`` in the lanes of `cand` where 0 is the set-valued root.
 
     The row's residual ``R(eta) = eta - c - theta h f_r(eta)`` jumps up by
@@ -550,7 +550,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             ncand += cand[l]
                         if ncand > 0:
                             ncand = _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out,
-                                              st, cand, pin, xs, count, scr)
+                                              st, cand, pin, xs, count, scr, 0.0)
                             for l in range(L):
                                 if cand[l]:
                                     repin[l] = 1           # refactor with the pinned row
