@@ -430,13 +430,14 @@ def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
         list(ex.map(part, range(workers)))
 
 
-LANES_MIN, LANES_MAX, LANES_MAX_IMPLICIT = 1, 128, 64
+LANES_MIN, LANES_MAX, LANES_MAX_IMPLICIT = 1, 256, 64
 """Lanes per block of the kernel (contract section 1): the smallest power of two that
 gives every thread one block, within these bounds (results do not depend on it).  A
-few paths use fewer lanes rather than computing padding.  For the explicit loop 128
-lanes a block are fastest per lane here (1.53e7 against 1.41e7 agent-steps/s at 64 and
-1.22e7 at 32, vehicles, one thread: the fixed cost of each lane loop is spread over
-more lanes while a block's rows still fit the caches); the implicit steps keep 64."""
+few paths use fewer lanes rather than computing padding.  For the explicit loop 256
+lanes a block are fastest per lane here (vehicles, philox, one thread, 1024 paths:
+2.15-2.17e7 agent-steps/s against 2.07-2.11e7 at 128 and 2.06-2.16e7 at 512, since the
+step loop trades its state buffers instead of copying them; before that change 128 was
+fastest, 1.53e7 against 1.41e7 at 64 and 1.22e7 at 32); the implicit steps keep 64."""
 
 
 def _lanes_for(paths: int, cap: int = LANES_MAX) -> int:
