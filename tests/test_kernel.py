@@ -228,67 +228,66 @@ def test_fast_transcendentals_match_libm():
         assert np.isnan(out[0])
 
 
+_INC_SC = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
+_INC_KW = dict(paths=3, seed=9, progress=False)
+_INC_COMMON = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
+                   brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
+
+
+def _in_kernel_increments_run(noise, reference):
+    """`simulate` with `noise` drawn in the kernel: the same states as the run fed the
+    `reference(k0, nsteps) -> (3, nsteps, R)` increments, and independent of threads,
+    chunks and the path offset.  Returns the first run."""
+    a = simulate(_INC_SC, noise=noise, **_INC_KW)
+    b = simmod._simulate_lanes(_INC_SC, paths=3, increments=reference, **_INC_COMMON)
+    np.testing.assert_array_equal(a.x.values, b.x.values)
+    c = simulate(_INC_SC, noise=noise, threads=1, chunk_steps=100,
+                 **{**_INC_KW, "paths": 2}, first_path=1)
+    np.testing.assert_array_equal(a.x.values[1:], c.x.values)
+    assert not np.array_equal(a.x.values, simulate(_INC_SC, **_INC_KW).x.values)
+    return a
+
+
 def test_in_kernel_tree_increments_are_the_trees_grid_increments():
     from fuzzybct._kernel.brownian import grid_increments, new_walker, walker_init
     from fuzzybct._kernel.rng import path_keys
 
-    sc = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
-    kw = dict(paths=3, seed=9, progress=False)
-    a = simulate(sc, noise="tree", **kw)
     keys = path_keys(9, 0, 3)
-    R = _pack(sc).n_noise
+    R = _pack(_INC_SC).n_noise
 
     def tree_increments(k0, nsteps):
         w = new_walker(R, 3)
         walker_init(keys, *w)
         out = np.zeros((nsteps, R, 3))
-        grid_increments(keys, k0, sc.dt, *w, out)
+        grid_increments(keys, k0, _INC_SC.dt, *w, out)
         return out.transpose(2, 0, 1)
 
-    common = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
-                  brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
-    b = simmod._simulate_lanes(sc, paths=3, increments=tree_increments, **common)
-    np.testing.assert_array_equal(a.x.values, b.x.values)
-    # and they do not depend on threads, lanes, chunks or the path offset
-    c = simulate(sc, noise="tree", threads=1, chunk_steps=100, **{**kw, "paths": 2},
-                 first_path=1)
-    np.testing.assert_array_equal(a.x.values[1:], c.x.values)
-    assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
+    _in_kernel_increments_run("tree", tree_increments)
 
 
 def test_in_kernel_philox_increments_are_sqrt_dt_times_the_grid_normals():
     from fuzzybct._kernel.rng import grid_normals, path_keys
 
-    sc = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
-    kw = dict(paths=3, seed=9, progress=False)
-    a = simulate(sc, noise="philox", **kw)
-    assert a.attrs["noise"] == "philox"
     keys = path_keys(9, 0, 3)
-    R = _pack(sc).n_noise
+    R = _pack(_INC_SC).n_noise
 
     def philox_increments(k0, nsteps):
         out = np.zeros((3, nsteps, R))
         z = np.zeros((R + R % 2, 3))
         k0w, k1w = keys[:, 0].copy(), keys[:, 1].copy()
         for kk in range(nsteps):
-            grid_normals(k0w, k1w, k0 + kk, 1, np.sqrt(sc.dt), z)
+            grid_normals(k0w, k1w, k0 + kk, 1, np.sqrt(_INC_SC.dt), z)
             out[:, kk] = z[:R].T
         return out
 
-    common = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
-                  brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
-    b = simmod._simulate_lanes(sc, paths=3, increments=philox_increments, **common)
-    np.testing.assert_array_equal(a.x.values, b.x.values)
-    # threads, lanes, chunks and the path offset do not matter
-    c = simulate(sc, noise="philox", threads=1, chunk_steps=100, **{**kw, "paths": 2},
-                 first_path=1)
-    np.testing.assert_array_equal(a.x.values[1:], c.x.values)
-    d = simmod._simulate_lanes(sc, paths=3, noise="philox", lanes=2,
-                               **{**common, "threads": 2, "chunk_steps": 64})
+    a = _in_kernel_increments_run("philox", philox_increments)
+    assert a.attrs["noise"] == "philox"
+    # lanes and threads do not matter either
+    d = simmod._simulate_lanes(_INC_SC, paths=3, noise="philox", lanes=2,
+                               **{**_INC_COMMON, "threads": 2, "chunk_steps": 64})
     np.testing.assert_array_equal(a.x.values, d.x.values)
-    # a path of its own: not the PCG64 draws nor the tree of the same seed
-    assert not np.array_equal(a.x.values, simulate(sc, **kw).x.values)
-    assert not np.array_equal(a.x.values, simulate(sc, noise="tree", **kw).x.values)
+    # a path of its own: not the tree of the same seed (nor its PCG64 draws, above)
+    assert not np.array_equal(a.x.values, simulate(_INC_SC, noise="tree", **_INC_KW).x.values)
 
 
 def test_philox_substeps_add_up_to_the_finer_runs_increments():
