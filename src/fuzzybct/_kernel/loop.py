@@ -15,7 +15,7 @@ import numba
 import numpy as np
 
 from .brownian import DEPTH, increments, walker_init
-from .rhs import N_TMP, rhs_eval, scratch
+from .rhs import rhs_eval, scratch, tmp_rows
 from .rng import grid_normals
 from .schemes.euler_maruyama import em_step
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, info_status
@@ -243,7 +243,7 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
         dWb = np.zeros((R, L))
         ws = np.zeros((max(ws_rows, 1), L))
         bad = np.zeros(L)
-        tmp = np.zeros((N_TMP, L))
+        tmp = np.zeros((tmp_rows(m), L))
         nmax = max(m.nmax, 1)
         xb = np.zeros(nmax)
         fb = np.zeros(nmax)

@@ -33,7 +33,7 @@ from .models import dynamics_lanes, leader_user
 from .status import FUNNEL_EXIT, NONFINITE_DYNAMICS, NONFINITE_LEADER
 
 __all__ = ["rhs_network", "rhs_block", "rhs_eval", "rhs_block_eval", "scratch", "N_TMP",
-           "time_functions", "block_scratch", "rhs_block_cached"]
+           "time_functions", "block_scratch", "rhs_block_cached", "rhs_block_reuse", "tmp_rows"]
 
 _OPTS = dict(cache=True, error_model="numpy")
 # no allocation in the evaluation functions: compiled without reference counting (numba's
@@ -45,8 +45,17 @@ _HALF_PI = 0.5 * math.pi
 (_SIG, _DSIG, _YR, _YDR, _SUMAY, _S1N, _S1N2, _MU, _XI, _XIQ, _ES, _DSUM, _ADOT, _SX1,
  _UBAR, _TANH, _ZBN, _ABAR, _INP, _N1, _N2, _T1, _EXIT, _SAT, _SEG, _UNIF) = range(26)
 # _UNIF[0] is 1 when every lane has the same time (one fault segment for the block);
-# row 34 holds the fuzzy bases' G per lane (rows 26-33, 35-37 are spare)
+# row 34 holds the fuzzy bases' G per lane (rows 27-33, 35-37 are spare).
+# _CTL: [0] = q, the first own plant row (0-based) that may differ from the last
+# evaluation of this block that kept its state-only values (q = 0: evaluate everything;
+# q = n_i: no plant row differs), [1] = 1 to keep the plant's raw values (see
+# `rhs_block_reuse`).  Rows from N_TMP on (`tmp_rows`) hold the values that depend only on
+# the plant rows: N11, N12, xi^(1/3) of step 1, the funnel-exit and saturation flags of
+# eq. (12), (N_j1, N_j2) of steps 2 .. n_max, the plant's raw f (n_max rows) and g
+# (n_max * r_max rows).
+_CTL = 26
 N_TMP = 25 + 9 + 4
+_C11, _C12, _CXI, _CEX, _CSAT = N_TMP, N_TMP + 1, N_TMP + 2, N_TMP + 3, N_TMP + 4
 
 
 @numba.njit(**_OPTS)
@@ -147,12 +156,28 @@ def _norms(m, s1, d, want1, want2, o1, o2, tmp):
                 o2[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, m.c2, inv2w2)
 
 
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _copy_row(a, b):
+    for l in range(a.shape[0]):
+        b[l] = a[l]
+
+
+@numba.njit(**_OPTS)
+def tmp_rows(m):
+    """Rows of the scratch ``tmp`` of :func:`rhs_block_eval` for model `m`: ``N_TMP`` and
+    the state-only values (see ``_CTL``)."""
+    nmax = max(m.nmax, 1)
+    return N_TMP + 5 + 2 * (nmax - 1) + nmax * (1 + m.rmax)
+
+
 @numba.njit(**_NOREF)
 def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     """Agent `i`'s block of the drift ``f`` and diffusion ``g`` at ``(t, s)``, per lane.
 
-    Contract section 3, with the scratch made explicit: ``tmp`` (N_TMP, L) holds
-    the time functions of :func:`time_functions` (already evaluated at `t`);
+    Contract section 3, with the scratch made explicit: ``tmp`` (``tmp_rows(m)``, L)
+    holds the time functions of :func:`time_functions` (already evaluated at `t`) and
+    the values that depend only on the plant rows, kept for :func:`rhs_block_reuse`
+    (row ``_CTL``; 0 in it: everything is evaluated);
     ``xb``, ``fb``, ``gb`` are the scalar buffers of user dynamics.  `f` and `g`
     are the whole network's arrays (rows ``boff[i]:boff[i+1]`` are written).
     """
@@ -170,21 +195,20 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     sum_ay = tmp[_SUMAY]
     s1n = tmp[_S1N]
     s1n2 = tmp[_S1N2]
-    # ---- eq. (11): consensus error from own and neighbours' outputs
-    for l in range(L):
-        sum_ay[l] = 0.0
-        s1n[l] = 0.0
-        s1n2[l] = 0.0
+    # plant rows 0 .. q0 - 1 are those of the last evaluation that kept its values: what
+    # depends only on them (and on the neighbours' rows, never perturbed) is read back
+    q0 = numba.int64(tmp[_CTL, 0])
+    keep = tmp[_CTL, 1] != 0.0
+    nmax = max(m.nmax, 1)
+    cj = N_TMP + 5                  # step j's (N_j1, N_j2): rows cj + 2 (j - 1), +1
+    cf = cj + 2 * (nmax - 1)        # the plant's raw f (n_max rows), then g
+    cg = cf + nmax
     deg = m.indptr[i + 1] - m.indptr[i]
-    for e in range(m.indptr[i], m.indptr[i + 1]):
-        om = m.boff[m.indices[e]]
-        we = m.weights[e]
-        ym = s[om]
-        ym2 = s[om + 1]
-        for l in range(L):
-            sum_ay[l] += we * ym[l]
-            s1n[l] += ym[l]
-            s1n2[l] += ym2[l]
+    # `_norms` takes run-time flags and dimension, never literals: numba compiles one
+    # specialisation of a callee per literal argument, and four copies of `_norms` in the
+    # kernel were about 3 s of its first compile (the same code, the same bits).
+    yes = deg >= 0
+    no = not yes
     x1 = s[o]
     mu_r = tmp[_MU]
     xi_r = tmp[_XI]
@@ -192,45 +216,72 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     es_r = tmp[_ES]
     ex_r = tmp[_EXIT]
     sat_r = tmp[_SAT]
-    zout = out[i]
-    esout = out[N + i]
-    mu_clip = m.mu_clip
-    clip = mu_clip < 1.0
-    for l in range(L):
-        z = q * x1[l] - sum_ay[l] - b * yr[l]
-        mu = z / sigma[l]
-        bad = not (abs(mu) < 1.0)
-        mc = mu_clip if mu > 0 else -mu_clip
-        mu = mc if bad else mu
-        # ---- eqs. (12), (15): e* = tan(pi mu / 2), xi sigma = pi (1 + e*^2) / 2
-        e = ftan(_HALF_PI * mu)
-        xi = 0.5 * math.pi * (1.0 + e * e) / sigma[l]
-        mu_r[l] = mu
-        xi_r[l] = xi
-        xiq_r[l] = xi * q
-        es_r[l] = e
-        zout[l] = z
-        esout[l] = np.nan if (bad and not clip) else e
-        ex_r[l] = 1.0 if (bad and not clip) else ex_r[l]
-        sat_r[l] = 1.0 if (bad and clip) else sat_r[l]
-    # ---- fuzzy norms for step 1 (R5): X_i12 = [x_i1, x_m1], X_i11 = [.., x_m2]
+    c11 = tmp[_C11]
+    c12 = tmp[_C12]
+    cxi = tmp[_CXI]
     t1 = tmp[_T1]
     n1 = tmp[_N1]
     n2 = tmp[_N2]
-    for l in range(L):
-        t1[l] = x1[l] + s1n[l]
-    # `_norms` takes run-time flags and dimension, never literals: numba compiles one
-    # specialisation of a callee per literal argument, and four copies of `_norms` in the
-    # kernel were about 3 s of its first compile (the same code, the same bits).
-    yes = deg >= 0
-    no = not yes
-    if deg == 0:  # no neighbours: X_i11 = X_i12 = [x_i1], one G for both bases
-        _norms(m, t1, 1 + deg, yes, yes, n1, n2, tmp)
-    else:
-        _norms(m, t1, 1 + deg, no, yes, n1, n2, tmp)       # n12 in n2
+    if q0 == 0:
+        # ---- eq. (11): consensus error from own and neighbours' outputs
         for l in range(L):
-            t1[l] = t1[l] + s1n2[l]
-        _norms(m, t1, 1 + 2 * deg, yes, no, n1, n2, tmp)   # n11 in n1
+            sum_ay[l] = 0.0
+            s1n[l] = 0.0
+            s1n2[l] = 0.0
+        for e in range(m.indptr[i], m.indptr[i + 1]):
+            om = m.boff[m.indices[e]]
+            we = m.weights[e]
+            ym = s[om]
+            ym2 = s[om + 1]
+            for l in range(L):
+                sum_ay[l] += we * ym[l]
+                s1n[l] += ym[l]
+                s1n2[l] += ym2[l]
+        zout = out[i]
+        esout = out[N + i]
+        mu_clip = m.mu_clip
+        clip = mu_clip < 1.0
+        for l in range(L):
+            z = q * x1[l] - sum_ay[l] - b * yr[l]
+            mu = z / sigma[l]
+            bad = not (abs(mu) < 1.0)
+            mc = mu_clip if mu > 0 else -mu_clip
+            mu = mc if bad else mu
+            # ---- eqs. (12), (15): e* = tan(pi mu / 2), xi sigma = pi (1 + e*^2) / 2
+            e = ftan(_HALF_PI * mu)
+            xi = 0.5 * math.pi * (1.0 + e * e) / sigma[l]
+            mu_r[l] = mu
+            xi_r[l] = xi
+            xiq_r[l] = xi * q
+            es_r[l] = e
+            zout[l] = z
+            esout[l] = np.nan if (bad and not clip) else e
+            ex_r[l] = 1.0 if (bad and not clip) else ex_r[l]
+            sat_r[l] = 1.0 if (bad and clip) else sat_r[l]
+        # ---- fuzzy norms for step 1 (R5): X_i12 = [x_i1, x_m1], X_i11 = [.., x_m2]
+        for l in range(L):
+            t1[l] = x1[l] + s1n[l]
+        if deg == 0:  # no neighbours: X_i11 = X_i12 = [x_i1], one G for both bases
+            _norms(m, t1, 1 + deg, yes, yes, n1, n2, tmp)
+        else:
+            _norms(m, t1, 1 + deg, no, yes, n1, n2, tmp)       # n12 in n2
+            for l in range(L):
+                t1[l] = t1[l] + s1n2[l]
+            _norms(m, t1, 1 + 2 * deg, yes, no, n1, n2, tmp)   # n11 in n1
+        for l in range(L):
+            nn = n1[l]
+            c11[l] = fcbrt(nn * nn)
+            c12[l] = n2[l]
+            cxi[l] = fcbrt(xi_r[l])
+        if keep:
+            _copy_row(ex_r, tmp[_CEX])
+            _copy_row(sat_r, tmp[_CSAT])
+    else:               # z depends on the plant rows only: its flags as kept
+        cex = tmp[_CEX]
+        csat = tmp[_CSAT]
+        for l in range(L):
+            ex_r[l] = 1.0 if cex[l] != 0.0 else ex_r[l]
+            sat_r[l] = 1.0 if csat[l] != 0.0 else sat_r[l]
     # ---- step 1: eq. (22), eq. (17), R10
     eta1r = s[o + 2 * n - 1]
     eta2r = s[o + 2 * n]
@@ -252,13 +303,12 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         e = es_r[l]
         xi = xi_r[l]
         xi_q = xiq_r[l]
-        nn = n1[l]
-        n11 = fcbrt(nn * nn)
-        n12 = n2[l]
+        n11 = c11[l]
+        n12 = c12[l]
         th = thr[l]
         eta1 = eta1r[l]
         zbar1 = e - eta1
-        xi13 = fcbrt(xi)
+        xi13 = cxi[l]
         xi3 = xi * xi * xi
         inner = (b * ydr[l] + mu_r[l] * dsigma[l]
                  - w1 * zbar1 * xi13 * th * n11
@@ -286,7 +336,14 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         xj = s[o + j]
         for l in range(L):
             sx1[l] += xj[l]
-        _norms(m, sx1, j + 1, yes, yes, n1, n2, tmp)
+        cn1 = tmp[cj + 2 * (j - 1)]
+        cn2 = tmp[cj + 2 * (j - 1) + 1]
+        if j >= q0:     # step j's bases read the plant rows 0 .. j
+            _norms(m, sx1, j + 1, yes, yes, n1, n2, tmp)
+            for l in range(L):
+                nn = n1[l]
+                cn1[l] = fcbrt(nn * nn)
+                cn2[l] = n2[l]
         sj = so + j
         kj = m.k[sj]
         lamj = m.lam[sj]
@@ -305,14 +362,13 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
             etanr = s[o + 2 * n + j]
             f_as = f[o + n + j]
             for l in range(L):
-                nn = n1[l]
-                nj1 = fcbrt(nn * nn)
+                nj1 = cn1[l]
                 zeta = xj[l] - astar_prev[l]
                 etaj = etar[l]
                 zbar = zeta - etaj
                 c = xiq_r[l] if first else 1.0
                 alpha, dj = virtual_control_middle(zeta, zbar, adot[l], etapr[l], c, kj, w1,
-                                                   w2, w3, w4, thr[l], nj1, n2[l])
+                                                   w2, w3, w4, thr[l], nj1, cn2[l])
                 astar_j = astar_r[l]
                 f_eta[l] = compensator_middle(etaj, etapr[l], etanr[l], astar_j, alpha, c, kj,
                                               lamj)
@@ -323,8 +379,7 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         else:
             vthr = s[o + 3 * n]
             for l in range(L):
-                nn = n1[l]
-                nj1 = fcbrt(nn * nn)
+                nj1 = cn1[l]
                 zeta = xj[l] - astar_prev[l]
                 etaj = etar[l]
                 zbar = zeta - etaj
@@ -333,7 +388,7 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
                 kappa = KAPPA * c * c * c * c
                 zb3 = zbar * zbar * zbar
                 th = ftanh(zb3 / eps_tanh)
-                nj2 = n2[l]
+                nj2 = cn2[l]
                 ubar = ((kj + 1.0) * zeta + w1 * zbar * thr[l] * nj1 + w2 * zbar
                         + w3 * zbar * thr[l] * nj2 + w4 * zbar
                         + kappa * zbar - adot[l] + c * etapr[l] + vthr[l] * th)
@@ -395,9 +450,21 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     # ---- eq. (9): the plant
     fp = f[o:o + n]
     gp = g[o:o + n]
-    dynamics_lanes(m.model[i], s[o:o + n], m.pflat[m.poff[i]:m.poff[i + 1]], fp, gp,
-                   xb[:n], fb[:n], gb[:n, :m.noff[i + 1] - m.noff[i]])
     r = m.noff[i + 1] - m.noff[i]
+    rmax = m.rmax
+    if q0 < n:
+        dynamics_lanes(m.model[i], s[o:o + n], m.pflat[m.poff[i]:m.poff[i + 1]], fp, gp,
+                       xb[:n], fb[:n], gb[:n, :r])
+        if keep:
+            for j in range(n):
+                _copy_row(fp[j], tmp[cf + j])
+                for rr in range(r):
+                    _copy_row(gp[j, rr], tmp[cg + j * rmax + rr])
+    else:               # no plant row changed: the model's raw f, g as kept
+        for j in range(n):
+            _copy_row(tmp[cf + j], fp[j])
+            for rr in range(r):
+                _copy_row(tmp[cg + j * rmax + rr], gp[j, rr])
     bad_r = tmp[_T1]
     for l in range(L):
         bad_r[l] = 0.0
@@ -498,7 +565,7 @@ def rhs_eval(m, t, s, f, g, out, status, tmp, xb, fb, gb):
 def scratch(m, L):
     """Allocate the scratch of :func:`rhs_eval`: ``(tmp, xb, fb, gb)``."""
     nmax = max(m.nmax, 1)
-    return (np.zeros((N_TMP, L)), np.zeros(nmax), np.zeros(nmax),
+    return (np.zeros((tmp_rows(m), L)), np.zeros(nmax), np.zeros(nmax),
             np.zeros((nmax, m.rmax)))
 
 
@@ -546,8 +613,32 @@ def rhs_block_cached(m, i, t, s, fb_out, gb_out, out, status, scr):
     Jacobians, sweeps): measured on ``vehicles``, one block of 8 lanes, 2.6 us a call for
     :func:`rhs_block` against 1.0 us here (64 lanes at distinct times: 7.1 against 2.5 us).
     Rows of ``f`` and ``g`` outside the block's plant and filter rows are never written,
-    so they stay 0 as in :func:`rhs_block`'s fresh arrays.
+    so they stay 0 as in :func:`rhs_block`'s fresh arrays.  The values that depend only on
+    the block's plant rows are kept in the scratch for :func:`rhs_block_reuse`.
     """
+    _block_cached(m, i, t, s, fb_out, gb_out, out, status, scr, i - i)
+
+
+@numba.njit(**_NOREF)
+def rhs_block_reuse(m, i, t, s, fb_out, gb_out, out, status, scr, q):
+    """:func:`rhs_block_cached` at a state that differs from the last call's in row `q`.
+
+    The last call on `scr` must have been for the same block `i`, at the same lane
+    times, by :func:`rhs_block_cached` or by this function with a `q` as large or larger (so
+    difference Jacobians take their columns from the last row to the first), and every
+    row of the block but `q` must be bit for bit as it was.  What depends only on the
+    plant rows ``0 .. q - 1`` (``q >= n_i``: all of them) is read back instead of
+    evaluated: for the rows after the plant the error transformation, every fuzzy basis
+    norm (``exp`` and two polynomials each), three cube roots and the model's
+    dynamics; the result is the same, bit for bit (the same operations on the same
+    inputs), and so are the statuses (a funnel exit seen by the kept evaluation is
+    reported again: ``z`` depends on the plant rows only).
+    """
+    _block_cached(m, i, t, s, fb_out, gb_out, out, status, scr, min(q, m.order[i]))
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _block_cached(m, i, t, s, fb_out, gb_out, out, status, scr, q0):
     tmp, xb, fb, gb, f, g, tc, lbad = scr
     L = s.shape[1]
     same = True
@@ -563,7 +654,11 @@ def rhs_block_cached(m, i, t, s, fb_out, gb_out, out, status, scr):
         status[l] = lbad[l] if (status[l] == 0 and lbad[l] != 0) else status[l]
         tmp[_EXIT, l] = 0.0
         tmp[_SAT, l] = 0.0
+    tmp[_CTL, 0] = q0
+    tmp[_CTL, 1] = 1.0
     rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb)
+    tmp[_CTL, 0] = 0.0
+    tmp[_CTL, 1] = 0.0
     for l in range(L):
         hit = tmp[_EXIT, l] != 0.0 and status[l] == 0
         status[l] = FUNNEL_EXIT if hit else status[l]

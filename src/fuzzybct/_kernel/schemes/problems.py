@@ -14,7 +14,8 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-__all__ = ["block_rhs", "block_scratch", "block_rhs_cached", "network_rhs", "sign_rows",
+__all__ = ["block_rhs", "block_scratch", "block_rhs_cached", "block_rhs_reuse", "network_rhs",
+           "sign_rows",
            "sweep_order"]
 
 
@@ -79,6 +80,30 @@ def _block_rhs_cached(m, i, t, s, fb, gb, out, status, scr):
 
     def impl(m, i, t, s, fb, gb, out, status, scr):
         loop_block(m, i, t, s, fb, gb, out, status, scr)
+    return impl
+
+
+def block_rhs_reuse(m, i, t, s, fb, gb, out, status, scr, q):  # pragma: no cover
+    """:func:`block_rhs_cached` at a state that differs from the last call's in row `q`
+    of block `i` only (compiled code only; the closed loop's
+    :func:`fuzzybct._kernel.rhs.rhs_block_reuse`)."""
+    raise NotImplementedError("block_rhs_reuse is only callable from compiled code")
+
+
+@overload(block_rhs_reuse, jit_options={"cache": True, "error_model": "numpy"})
+def _block_rhs_reuse(m, i, t, s, fb, gb, out, status, scr, q):
+    from ..testproblem import LinearModel
+
+    if isinstance(m, types.NamedTuple) and m.instance_class is LinearModel:
+        from ..testproblem import rhs_block as lin_block
+
+        def impl(m, i, t, s, fb, gb, out, status, scr, q):
+            lin_block(m, i, t, s, fb, gb, out, status)
+        return impl
+    from ..rhs import rhs_block_reuse as loop_block
+
+    def impl(m, i, t, s, fb, gb, out, status, scr, q):
+        loop_block(m, i, t, s, fb, gb, out, status, scr, q)
     return impl
 
 

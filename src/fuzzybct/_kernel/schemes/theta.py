@@ -120,7 +120,7 @@ import numba as nb
 import numpy as np
 
 from ..newton import lu_factor, lu_solve
-from .problems import block_rhs_cached, block_scratch, sign_rows, sweep_order
+from .problems import block_rhs_cached, block_rhs_reuse, block_scratch, sign_rows, sweep_order
 from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVERGENCE,
                       INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
@@ -434,8 +434,12 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 for l in range(L):
                     nfd += need[l]
                 if nfd > 0:
-                    # forward-difference block Jacobian J (stored raw, for reuse)
-                    for q in range(nb_):
+                    # forward-difference block Jacobian J (stored raw, for reuse), its
+                    # columns from the last row to the first: a column evaluates only what
+                    # depends on its row (block_rhs_reuse), the rest is the evaluation at
+                    # the iterate's, just above
+                    for qq in range(nb_):
+                        q = nb_ - 1 - qq
                         isg = sr0 <= q < sr0 + sn
                         nzero = 0
                         for l in range(L):
@@ -447,7 +451,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                                 nzero += 1
                             s_new[o + q, l] = xs[q, l] + dpert[l]
                             st[l] = 0
-                        block_rhs_cached(m, i, ts, s_new, fp, gj, out, st, scr)
+                        block_rhs_reuse(m, i, ts, s_new, fp, gj, out, st, scr, q)
                         count[0] += 1
                         nb_bad = 0
                         for l in range(L):
@@ -463,7 +467,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] + 2.0 * dpert[l]
                                 st[l] = 0
-                            block_rhs_cached(m, i, ts, s_new, fm, gj, out, st, scr)
+                            block_rhs_reuse(m, i, ts, s_new, fm, gj, out, st, scr, q)
                             count[0] += 1
                             for r in range(nb_):
                                 for l in range(L):
@@ -473,7 +477,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             for l in range(L):
                                 s_new[o + q, l] = xs[q, l] - dpert[l]
                                 st[l] = 0
-                            block_rhs_cached(m, i, ts, s_new, fp, gj, out, st, scr)
+                            block_rhs_reuse(m, i, ts, s_new, fp, gj, out, st, scr, q)
                             count[0] += 1
                             for l in range(L):
                                 if bwd[l] and st[l] != 0:
