@@ -16,9 +16,15 @@ import numpy as np
 __all__ = ["lu_factor", "lu_solve"]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def lu_factor(A, piv, ok, n, mask):
     """LU-factor ``A[:n, :n, l]`` in place for every lane with ``mask[l]``, partial pivoting.
+
+    Every loop over the lanes is innermost and branch-free (the pivot search, the row
+    swap and the masked updates are selects), so that it vectorises; each lane sees the
+    operations of the textbook elimination in the same order (the first largest
+    ``|A[r, k]|`` as pivot, ``l_rk = a_rk / a_kk``, ``a_rc -= l_rk a_kc``), so its factors do
+    not depend on the other lanes or on the lane count.
 
     Parameters
     ----------
@@ -33,43 +39,56 @@ def lu_factor(A, piv, ok, n, mask):
     mask : ndarray of uint8, shape (L,)
     """
     L = A.shape[2]
+    best = np.empty(L)
+    pk = np.empty(L, np.int64)
+    fac = np.empty(L)
     for l in range(L):
-        if mask[l]:
-            ok[l] = 1
+        ok[l] = 1 if mask[l] else ok[l]
     for k in range(n):
-        # pivot row per lane
+        # pivot row per lane: the first row with the largest |A[r, k]|
         for l in range(L):
-            best = abs(A[k, k, l])
-            p = k
-            for r in range(k + 1, n):
+            best[l] = abs(A[k, k, l])
+            pk[l] = k
+        for r in range(k + 1, n):
+            for l in range(L):
                 v = abs(A[r, k, l])
-                if v > best:
-                    best = v
-                    p = r
+                gt = v > best[l]
+                best[l] = v if gt else best[l]
+                pk[l] = r if gt else pk[l]
+        for l in range(L):
             # a lane outside the mask keeps its earlier factors *and* pivots (its
             # factors are still solved with: overwriting its pivots with k made the
             # solve of one lane depend on which other lanes were refactored)
-            piv[k, l] = p if mask[l] else piv[k, l]
-            if mask[l] and not (best > 0.0 and best < np.inf):
-                ok[l] = 0
+            m = mask[l] != 0
+            piv[k, l] = pk[l] if m else piv[k, l]
+            bad = m and not (best[l] > 0.0 and best[l] < np.inf)
+            ok[l] = 0 if bad else ok[l]
+        nsw = 0
         for l in range(L):
-            p = piv[k, l]
-            if mask[l] and p != k:
-                for c in range(n):
-                    tmp = A[k, c, l]
-                    A[k, c, l] = A[p, c, l]
-                    A[p, c, l] = tmp
+            pk[l] = pk[l] if mask[l] else k
+            nsw += 1 if pk[l] != k else 0
+        if nsw > 0:     # swap row k with row pk[l] in each lane (pk[l] = k: no swap)
+            for c in range(n):
+                for l in range(L):
+                    pr = pk[l]
+                    a = A[k, c, l]
+                    b = A[pr, c, l]
+                    A[pr, c, l] = a
+                    A[k, c, l] = b
         for r in range(k + 1, n):
             for l in range(L):
-                if mask[l]:
-                    d = A[k, k, l]
-                    fac = A[r, k, l] / d if d != 0.0 else 0.0
-                    A[r, k, l] = fac
-                    for c in range(k + 1, n):
-                        A[r, c, l] -= fac * A[k, c, l]
+                d = A[k, k, l]
+                f = A[r, k, l] / d
+                f = f if d != 0.0 else 0.0
+                fac[l] = f
+                A[r, k, l] = f if mask[l] else A[r, k, l]
+            for c in range(k + 1, n):
+                for l in range(L):
+                    v = A[r, c, l] - fac[l] * A[k, c, l]
+                    A[r, c, l] = v if mask[l] else A[r, c, l]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def lu_solve(A, piv, n, b, mask):
     """Solve ``A x = b`` in place (``b[:n, l]`` becomes ``x``) for every lane with ``mask[l]``.
 
@@ -82,23 +101,24 @@ def lu_solve(A, piv, n, b, mask):
     mask : ndarray of uint8, shape (L,)
     """
     L = b.shape[1]
+    # branch-free over the lanes (selects), as lu_factor
     for k in range(n):
         for l in range(L):
-            p = piv[k, l]
-            if mask[l] and p != k:
-                tmp = b[k, l]
-                b[k, l] = b[p, l]
-                b[p, l] = tmp
+            p = piv[k, l] if mask[l] else k
+            u = b[k, l]
+            v = b[p, l]
+            b[p, l] = u
+            b[k, l] = v
     for r in range(1, n):
         for c in range(r):
             for l in range(L):
-                if mask[l]:
-                    b[r, l] -= A[r, c, l] * b[c, l]
+                v = b[r, l] - A[r, c, l] * b[c, l]
+                b[r, l] = v if mask[l] else b[r, l]
     for r in range(n - 1, -1, -1):
         for c in range(r + 1, n):
             for l in range(L):
-                if mask[l]:
-                    b[r, l] -= A[r, c, l] * b[c, l]
+                v = b[r, l] - A[r, c, l] * b[c, l]
+                b[r, l] = v if mask[l] else b[r, l]
         for l in range(L):
-            if mask[l]:
-                b[r, l] = b[r, l] / A[r, r, l]
+            v = b[r, l] / A[r, r, l]
+            b[r, l] = v if mask[l] else b[r, l]
