@@ -66,7 +66,7 @@ def block_rhs_cached(m, i, t, s, fb, gb, out, status, scr):  # pragma: no cover
     raise NotImplementedError("block_rhs_cached is only callable from compiled code")
 
 
-@overload(block_rhs_cached, jit_options={"cache": True, "error_model": "numpy"})
+@overload(block_rhs_cached, jit_options={"cache": True, "error_model": "numpy", "_nrt": False})
 def _block_rhs_cached(m, i, t, s, fb, gb, out, status, scr):
     from ..testproblem import LinearModel
 
@@ -90,7 +90,7 @@ def block_rhs_reuse(m, i, t, s, fb, gb, out, status, scr, q):  # pragma: no cove
     raise NotImplementedError("block_rhs_reuse is only callable from compiled code")
 
 
-@overload(block_rhs_reuse, jit_options={"cache": True, "error_model": "numpy"})
+@overload(block_rhs_reuse, jit_options={"cache": True, "error_model": "numpy", "_nrt": False})
 def _block_rhs_reuse(m, i, t, s, fb, gb, out, status, scr, q):
     from ..testproblem import LinearModel
 
