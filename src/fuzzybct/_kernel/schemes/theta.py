@@ -187,21 +187,27 @@ def _broyden(J, nb_, s_new, o, xprev, fb, fprev, sel, w, wsum):
     relative scaling, was measured worse: more unsolved steps.)  `w`, `wsum` are ``(L,)``
     scratch rows.  A lane with ``dx = 0`` is left as it is."""
     L = sel.shape[0]
+    # every loop over the lanes innermost (vectorised); per lane the same operations in
+    # the same order as the textbook update
+    dx = np.empty((nb_, L))
     for l in range(L):
         wsum[l] = 0.0
     for q in range(nb_):
         for l in range(L):
-            dx = s_new[o + q, l] - xprev[q, l]
-            wsum[l] += dx * dx
+            d = s_new[o + q, l] - xprev[q, l]
+            dx[q, l] = d
+            wsum[l] += d * d
     for r in range(nb_):
         for l in range(L):
-            v = fb[r, l] - fprev[r, l]
-            for q in range(nb_):
-                v -= J[r, q, l] * (s_new[o + q, l] - xprev[q, l])
-            w[l] = v / wsum[l] if (sel[l] and wsum[l] > 0.0) else 0.0
+            w[l] = fb[r, l] - fprev[r, l]
         for q in range(nb_):
             for l in range(L):
-                J[r, q, l] += w[l] * (s_new[o + q, l] - xprev[q, l])
+                w[l] -= J[r, q, l] * dx[q, l]
+        for l in range(L):
+            w[l] = w[l] / wsum[l] if (sel[l] and wsum[l] > 0.0) else 0.0
+        for q in range(nb_):
+            for l in range(L):
+                J[r, q, l] += w[l] * dx[q, l]
 
 
 @nb.njit(cache=True)
