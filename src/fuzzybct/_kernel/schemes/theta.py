@@ -28,8 +28,14 @@ block Gauss-Seidel sweeps:
   iterations.  ``J_i`` is the block Jacobian by forward differences (step
   ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
   ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
-  against a second-order reference, so it is as good as an exact one for Newton).  It is
-  stored raw in the workspace and kept for the first iteration of the lane's next step
+  against a second-order reference, so it is as good as an exact one for Newton).  Its
+  columns are taken from the last row to the first, and a column evaluates only what
+  depends on its row (:func:`.problems.block_rhs_reuse`): the error transformation, the
+  fuzzy norms, their cube roots and the plant's dynamics of the rows before it are read
+  back from the evaluation at the iterate, bit for bit (measured on ``vehicles``, a block
+  of 16 lanes: 1.23 us a full evaluation, 0.89 us for the x_2 column, 0.67 us for a
+  filter or adaptive row's, so a difference Jacobian costs about 5 full evaluations, not
+  8).  It is stored raw in the workspace and kept for the first iteration of the lane's next step
   (the Newton matrix ``I - theta h J`` is refactored for the new ``h``, which costs no
   evaluation); it is differenced afresh, per lane, at the lane's first step (or after an
   unsolved attempt, or when the workspace column last served another state).  After
@@ -110,8 +116,13 @@ Kept between steps (workspace rows): each block's raw Jacobian ``J_i`` and, per 
 Orders (Ito, general multiplicative noise): strong 0.5, weak 1 for both; strong 1 for
 additive noise; without noise, order 1 (backward Euler) and 2 (trapezoidal).  Cost per
 step: per block and Newton iteration one block evaluation, one ``n x n`` solve and (after a
-secant update) one LU, per difference Jacobian ``n`` block evaluations and one LU, plus one
-evaluation of every block at the end (Jacobians mostly reused from the previous step).
+secant update) one LU, per difference Jacobian ``n`` block evaluations (about 5 full ones'
+worth, above) and one LU, plus one evaluation of every block at the end (Jacobians mostly
+reused from the previous step).  Where the time goes (sampling profile, ``vehicles`` at the
+printed noise, 16 paths over 2 s, adaptive at ``rtol = 1e-3``, after the changes of
+docs/results/stiff_convergence.md, section "Cost per step"): block evaluations 36 %, the
+Brownian tree's walker and libm (the tree's normals, the time functions) 18 %, this
+function's own loops 15 %, LU factorisations 13 %, LU solves 8 %, secant updates 4 %.
 """
 
 from __future__ import annotations
