@@ -57,8 +57,8 @@ def test_a_column_evaluation_that_reuses_the_iterate_is_the_full_evaluation(name
                     assert np.array_equal(a, b), (name, i, q, d, what)
                 compared += 1
     assert compared > 20
-    # and the reused values are those of the last full evaluation: after a column,
-    # a full evaluation at the unperturbed state gives the first result again
+    # a full evaluation on the scratch that served the columns reads nothing they left
+    # there: the same as on the other scratch
     fb0, gb0, out0, st0 = buffers()
     rhs.rhs_block_cached(m, 0, t, s, fb0, gb0, out0, st0, fresh)
     fb1, gb1, out1, st1 = buffers()

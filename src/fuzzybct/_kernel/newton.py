@@ -39,38 +39,32 @@ def lu_factor(A, piv, ok, n, mask):
     mask : ndarray of uint8, shape (L,)
     """
     L = A.shape[2]
-    best = np.empty(L)
-    pk = np.empty(L, np.int64)
-    fac = np.empty(L)
+    best = np.empty(L)      # the one scratch row (the pivots go straight into piv)
     for l in range(L):
         ok[l] = 1 if mask[l] else ok[l]
     for k in range(n):
-        # pivot row per lane: the first row with the largest |A[r, k]|
+        # pivot row per lane: the first row with the largest |A[r, k]|; a lane outside
+        # the mask keeps its earlier factors *and* pivots (its factors are still solved
+        # with: overwriting its pivots with k made the solve of one lane depend on which
+        # other lanes were refactored)
         for l in range(L):
             best[l] = abs(A[k, k, l])
-            pk[l] = k
+            piv[k, l] = k if mask[l] else piv[k, l]
         for r in range(k + 1, n):
             for l in range(L):
                 v = abs(A[r, k, l])
-                gt = v > best[l]
+                gt = mask[l] != 0 and v > best[l]
                 best[l] = v if gt else best[l]
-                pk[l] = r if gt else pk[l]
-        for l in range(L):
-            # a lane outside the mask keeps its earlier factors *and* pivots (its
-            # factors are still solved with: overwriting its pivots with k made the
-            # solve of one lane depend on which other lanes were refactored)
-            m = mask[l] != 0
-            piv[k, l] = pk[l] if m else piv[k, l]
-            bad = m and not (best[l] > 0.0 and best[l] < np.inf)
-            ok[l] = 0 if bad else ok[l]
+                piv[k, l] = r if gt else piv[k, l]
         nsw = 0
         for l in range(L):
-            pk[l] = pk[l] if mask[l] else k
-            nsw += 1 if pk[l] != k else 0
-        if nsw > 0:     # swap row k with row pk[l] in each lane (pk[l] = k: no swap)
+            bad = mask[l] != 0 and not (best[l] > 0.0 and best[l] < np.inf)
+            ok[l] = 0 if bad else ok[l]
+            nsw += 1 if (mask[l] and piv[k, l] != k) else 0
+        if nsw > 0:     # swap row k with row piv[k, l] in each lane of the mask
             for c in range(n):
                 for l in range(L):
-                    pr = pk[l]
+                    pr = piv[k, l] if mask[l] else k
                     a = A[k, c, l]
                     b = A[pr, c, l]
                     A[pr, c, l] = a
@@ -80,11 +74,12 @@ def lu_factor(A, piv, ok, n, mask):
                 d = A[k, k, l]
                 f = A[r, k, l] / d
                 f = f if d != 0.0 else 0.0
-                fac[l] = f
                 A[r, k, l] = f if mask[l] else A[r, k, l]
+            # A[r, k] now holds the multiplier in the lanes of the mask (the others
+            # compute with their old entry and keep their row)
             for c in range(k + 1, n):
                 for l in range(L):
-                    v = A[r, c, l] - fac[l] * A[k, c, l]
+                    v = A[r, c, l] - A[r, k, l] * A[k, c, l]
                     A[r, c, l] = v if mask[l] else A[r, c, l]
 
 

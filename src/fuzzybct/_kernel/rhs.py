@@ -616,6 +616,7 @@ def rhs_block_cached(m, i, t, s, fb_out, gb_out, out, status, scr):
     so they stay 0 as in :func:`rhs_block`'s fresh arrays.  The values that depend only on
     the block's plant rows are kept in the scratch for :func:`rhs_block_reuse`.
     """
+    # q = 0 as a run-time int (i - i): a literal 0 would compile a specialisation of its own
     _block_cached(m, i, t, s, fb_out, gb_out, out, status, scr, i - i)
 
 
