@@ -12,7 +12,7 @@ import pytest
 
 from fuzzybct._kernel.brownian import grid_increments, new_walker, walker_init
 from fuzzybct._kernel.rng import path_keys
-from fuzzybct._kernel.schemes.theta import NEWTON_ATOL, NEWTON_RTOL, theta_workspace_rows
+from fuzzybct._kernel.schemes.theta import newton_tolerances, theta_workspace_rows
 from fuzzybct._kernel.testproblem import (be_step, em_step, linear_model, rhs_network,
                                           run_fixed, tr_step, tr_step_jfac)
 
@@ -67,7 +67,8 @@ def test_coupled_blocks_solved_to_the_newton_tolerance(step, theta):
     want = _closed_form(m, s, dW, h, theta, f, g)
     # converged to the Newton tolerance per row (x10: the tolerance bounds the last
     # correction, the Gauss-Seidel coupling adds errors of the same order)
-    tol = 10 * (NEWTON_ATOL + NEWTON_RTOL * np.abs(want))
+    ntr, nta = newton_tolerances(m)
+    tol = 10 * (nta + ntr * np.abs(want))
     assert np.all(np.abs(x - want) <= tol)
     assert count[2] > 3          # several blocks and sweeps really iterated
 
@@ -79,7 +80,8 @@ def test_jacobian_accuracy_moves_iterations_not_the_solution():
     x2, info2, c2, _, _ = _one_step(tr_step_jfac, m, s, dW, h, 1.05)   # a 5 % wrong Jacobian
     assert np.all(info1 == 0) and np.all(info2 == 0)
     want = _closed_form(m, s, dW, h, 0.5, f, g)
-    tol = 10 * (NEWTON_ATOL + NEWTON_RTOL * np.abs(want))
+    ntr, nta = newton_tolerances(m)
+    tol = 10 * (nta + ntr * np.abs(want))
     assert np.all(np.abs(x1 - want) <= tol)
     assert np.all(np.abs(x2 - want) <= tol)
     assert c2[2] > c1[2]          # ... but it needs more Newton iterations
@@ -198,7 +200,8 @@ def test_the_jacobian_is_kept_from_one_step_of_a_lane_to_its_next():
     assert np.all(info2 == 0) and c2[1] == 0
     # ... and the same root as with fresh Jacobians, to the Newton tolerance
     want = _closed_form(m, x1, dW, h / 2, 0.5, f, g)
-    tol = 10 * (NEWTON_ATOL + NEWTON_RTOL * np.abs(want))  # as in the first test above
+    ntr, nta = newton_tolerances(m)
+    tol = 10 * (nta + ntr * np.abs(want))  # as in the first test above
     assert np.all(np.abs(x2 - want) <= tol)
     # a workspace column that last served another state differences afresh
     x3, info3, c3, _, _ = _step_ws(m, x1 + 1.0, dW, h / 2, h, ws)

@@ -94,7 +94,7 @@ def _assert_solved(m, s, x1, f, g, dW, t0, h, ws):
     """X1 of one trapezoidal step from (t0, s) solves the coupled equation (*) of
     :mod:`fuzzybct._kernel.schemes.theta` to the Newton tolerance in every block."""
     from fuzzybct._kernel.rhs import rhs_network
-    from fuzzybct._kernel.schemes.theta import NEWTON_ATOL, NEWTON_RTOL, theta_jacobians
+    from fuzzybct._kernel.schemes.theta import newton_tolerances, theta_jacobians
 
     ns, L = s.shape
     # X1 solves the trapezoidal equation (*) of the scheme to the Newton tolerance
@@ -135,6 +135,7 @@ def _assert_solved(m, s, x1, f, g, dW, t0, h, ws):
     # remaining error estimated from the contraction)
     lmax = int(np.max(np.diff(m.boff)))
     J = theta_jacobians(ws, ns, m.rmax, lmax, m.N)
+    ntr, nta = newton_tolerances(m)
     for i in range(m.N):
         o, o1 = m.boff[i], m.boff[i + 1]
         for l in range(L):
@@ -144,7 +145,7 @@ def _assert_solved(m, s, x1, f, g, dW, t0, h, ws):
             M[pin] = np.eye(o1 - o)[pin]       # a pinned row's correction is 0
             rr[pin] = 0.0
             d = np.linalg.solve(M, rr)
-            tol = NEWTON_ATOL + NEWTON_RTOL * np.abs(x1[o:o1, l])
+            tol = nta + ntr * np.abs(x1[o:o1, l])
             assert np.all(np.abs(d) <= 10 * tol), (i, l, np.max(np.abs(d) / tol))
 
 

@@ -259,9 +259,11 @@ class SimulationCfg(_Base):
                         units="switch")
     rtol: Num = _f(1e-4, d="implicit methods, adaptive: relative tolerance of the local "
                            "error estimate (1e-3 was 7 % off on vehicles, 1e-4 within "
-                           "0.26 %: docs/results/stiff_convergence.md)", range="> 0")
+                           "0.26 %: docs/results/stiff_convergence.md); fixed or adaptive, "
+                           "Newton stops at 0.01 of it", range="> 0")
     atol: Num = _f(1e-6, d="implicit methods, adaptive: absolute tolerance of the local "
-                           "error estimate", range="> 0")
+                           "error estimate; fixed or adaptive, Newton stops at 0.01 of it",
+                   range="> 0")
     dt_min: Num = _f(1e-10, d="implicit methods: smallest step; a path whose step must fall "
                               "below it stops (status step_underflow, or funnel_exit at a "
                               "located crossing)", units=_S, range="> 0, < dt_max")

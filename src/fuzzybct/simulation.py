@@ -316,7 +316,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     rtol, atol, dt_min, dt_max, adaptive : optional
         The implicit methods (``"trapezoidal"``, ``"backward-euler"``): override the
         scenario's ``[simulation]`` tolerances of the local error estimate, step bounds
-        and whether steps are adaptive (else fixed steps of ``dt``).  Their steps end
+        and whether steps are adaptive (else fixed steps of ``dt``); fixed or adaptive,
+        each step's Newton iteration stops at 0.01 of ``rtol``, ``atol``.  Their steps end
         exactly on the record times, fault onsets and ``T_s``; every path reads its own
         virtual Brownian tree (keys of ``SeedSequence(seed, spawn_key=(first_path + p,))``),
         so results do not depend on chunking, threads or ``first_path`` splits.  The

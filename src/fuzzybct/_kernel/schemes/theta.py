@@ -22,7 +22,8 @@ neighbours' rows of ``X`` at their latest values, and the coupling between block
 block Gauss-Seidel sweeps:
 
 - Newton, block ``i``: ``(I - theta h J_i) delta = -F_i``, ``X_i += delta``, until the
-  scaled correction ``dn = max_r |delta_r| / (NEWTON_ATOL + NEWTON_RTOL |X_r|)`` is at
+  scaled correction ``dn = max_r |delta_r| / (atol_n + rtol_n |X_r|)`` (a
+  ``NEWTON_KAPPA = 0.01`` share of the step's error tolerance, :func:`newton_tolerances`) is at
   most 1, or the remaining error estimated from the contraction ``rho = dn_k / dn_{k-1}``,
   ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test), at most ``NEWTON_MAXIT``
   iterations.  ``J_i`` is the block Jacobian by forward differences (step
@@ -135,14 +136,27 @@ from .problems import block_rhs_cached, block_rhs_reuse, block_scratch, sign_row
 from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVERGENCE,
                       INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
-__all__ = ["theta_core", "theta_workspace_rows", "NEWTON_RTOL", "NEWTON_ATOL", "NEWTON_MAXIT",
+__all__ = ["theta_core", "theta_workspace_rows", "NEWTON_KAPPA", "NEWTON_RTOL", "NEWTON_ATOL",
+           "NEWTON_MAXIT", "newton_tolerances",
            "GS_MAXIT", "REFRESH_RATE", "BROYDEN_MAX", "BROYDEN_RATE", "JAC_REUSE",
            "theta_jacobians"]
 
-NEWTON_RTOL = 1e-10
+NEWTON_KAPPA = 1e-2
 """Newton stops when every correction (or its estimated remaining error) is below
-``NEWTON_ATOL + NEWTON_RTOL |x|``."""
+``NEWTON_KAPPA`` times the step's error tolerance, ``atol_n + rtol_n |x|`` with
+``rtol_n = max(NEWTON_KAPPA rtol, NEWTON_RTOL)`` and ``atol_n = max(NEWTON_KAPPA atol,
+NEWTON_ATOL)`` (:func:`newton_tolerances`), as in Hairer and Wanner's codes, which stop
+the simplified Newton iteration at 0.01-0.03 of the step tolerance (RADAU5's ``FNEWT``):
+a root solved much further than the local error it carries buys nothing.  Measured on
+``vehicles`` at the printed noise, 16 paths over 2 s, adaptive trapezoidal at ``rtol =
+1e-3``, one thread, medians of 3: the fixed tolerance of before (``1e-10 |x| + 1e-12``)
+10.74 s and 9.99e5 Newton iterations, ``1e-6 |x| + 1e-8`` 9.61 s and 8.29e5, this rule
+(``1e-5 |x| + 1e-8``) 9.08 s and 7.69e5; its accuracy is that of the convergence study
+(docs/results/stiff_convergence.md, section "Newton tolerance")."""
+NEWTON_RTOL = 1e-10
+"""The floor of the relative Newton tolerance (the fixed tolerance of earlier versions)."""
 NEWTON_ATOL = 1e-12
+"""The floor of the absolute Newton tolerance."""
 NEWTON_MAXIT = 20
 """Newton iterations per block and sweep before the step is declared unsolved (10 left
 lanes unsolved at ``h = 2^-11`` on ``vehicles`` with the noise on, where Newton from the
@@ -167,6 +181,15 @@ JAC_REUSE = True
 _FD = 1.4901161193847656e-08
 _EPS = 2.220446049250313e-16
 _D0 = 1e-250
+
+
+@nb.njit(cache=True)
+def newton_tolerances(m):
+    """``(rtol_n, atol_n)``: the Newton tolerance of a step of the model `m`, a
+    ``NEWTON_KAPPA`` share of its error tolerance ``m.rtol``, ``m.atol`` (also where the
+    steps are fixed, where the two set nothing else), floored at ``NEWTON_RTOL``,
+    ``NEWTON_ATOL``."""
+    return max(NEWTON_KAPPA * m.rtol, NEWTON_RTOL), max(NEWTON_KAPPA * m.atol, NEWTON_ATOL)
 
 
 @nb.njit(cache=True)
@@ -231,14 +254,15 @@ def _info_status(code, i):
 
 @nb.njit(cache=True, error_model="numpy")
 def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin, xs, count,
-              scr, slack):
+              scr, slack, ntr, nta):
     """Pin ``eta = X[o + r] = 0`` in the lanes of `cand` where 0 is the set-valued root.
 
     The row's residual ``R(eta) = eta - c - theta h f_r(eta)`` jumps up by
     ``2 theta h gamma`` at 0 (the ``-gamma sgn(eta)`` term, nondecreasing); ``eta = 0``
     solves the inclusion ``0 in R(0)`` iff ``R(-d0) <= 0 <= R(+d0)`` (``d0 = 1e-250``, far
     below any scale of the smooth part), to within ``slack`` times the Newton tolerance
-    of the residual, ``NEWTON_ATOL + NEWTON_RTOL (|c| + theta h (|f_r(+d0)| + |f_r(-d0)|))``
+    of the residual, ``nta + ntr (|c| + theta h (|f_r(+d0)| + |f_r(-d0)|))`` (the Newton
+    tolerance ``ntr``, ``nta`` of :func:`newton_tolerances`)
     (0 while Newton decides; 1 for the test at the converged point, see
     :func:`theta_core`).  Lanes where it holds get ``pin = 1`` and ``X[o + r] = 0``; the
     others keep their value.  Returns the number pinned.
@@ -259,7 +283,7 @@ def _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin
     for l in range(L):
         rp = _D0 - c[o + lr, l] - theta * h[l] * fp[lr, l]
         rm = -_D0 - c[o + lr, l] - theta * h[l] * fm[lr, l]
-        tol = slack * (NEWTON_ATOL + NEWTON_RTOL * (abs(c[o + lr, l]) + theta * h[l] * (
+        tol = slack * (nta + ntr * (abs(c[o + lr, l]) + theta * h[l] * (
             abs(fp[lr, l]) + abs(fm[lr, l]))))
         ok = cand[l] == 1 and rm <= tol and -tol <= rp
         pin[i, lr, l] = 1 if ok else pin[i, lr, l]
@@ -344,6 +368,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     xprev = np.zeros((lmax, L))
     fprev = np.zeros((lmax, L))
     nsc = m.noise_scale
+    ntr, nta = newton_tolerances(m)
     for l in range(L):
         alive[l] = 1 if active[l] else 0
         info[l] = 0
@@ -538,7 +563,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         d = dl[r, l]
                         x1 = x + d if work[l] else x
                         s_new[o + r, l] = x1
-                        v = abs(d) / (NEWTON_ATOL + NEWTON_RTOL * max(abs(x), abs(x1)))
+                        v = abs(d) / (nta + ntr * max(abs(x), abs(x1)))
                         dn[l] = v if (v > dn[l] or v != v) else dn[l]
                 for l in range(L):
                     if work[l]:
@@ -571,7 +596,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             ncand += cand[l]
                         if ncand > 0:
                             ncand = _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out,
-                                              st, cand, pin, xs, count, scr, 0.0)
+                                              st, cand, pin, xs, count, scr, 0.0, ntr, nta)
                             for l in range(L):
                                 if cand[l]:
                                     repin[l] = 1           # refactor with the pinned row
@@ -605,7 +630,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                 for l in range(L):
                     pin[i, r, l] = 0
                 _pin_rows(m, i, o, r, theta, h, ts, s_new, c, fp, fm, gj, out, st, cand, pin,
-                          xs, count, scr, 1.0)
+                          xs, count, scr, 1.0, ntr, nta)
                 for l in range(L):
                     if cand[l] and not pin[i, r, l]:
                         info[l] = INFO_NO_CONVERGENCE
