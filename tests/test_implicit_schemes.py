@@ -58,16 +58,21 @@ def _closed_form(m, s, dW, h, theta, f, g):
     return np.linalg.solve(np.eye(ns) - theta * h * m.lin_A, rhs)
 
 
+@pytest.mark.parametrize("rtol", [1e-3, 1e-8])
 @pytest.mark.parametrize("step,theta", [(be_step, 1.0), (tr_step, 0.5)])
-def test_coupled_blocks_solved_to_the_newton_tolerance(step, theta):
+def test_coupled_blocks_solved_to_the_newton_tolerance(step, theta, rtol):
     m, s, dW = _coupled()
+    # the Newton tolerance follows the step's: 0.01 of rtol 1e-3, and at rtol 1e-8 the
+    # floor (1e-10 |x| + 1e-12, the fixed tolerance of earlier versions)
+    m = m._replace(rtol=rtol, atol=1e-3 * rtol)
+    ntr, nta = newton_tolerances(m)
+    assert (ntr, nta) == ((1e-5, 1e-8) if rtol == 1e-3 else (1e-10, 1e-12))
     h = 1e-2                      # h * 1e4 = 100: far outside explicit stability
     x, info, count, f, g = _one_step(step, m, s, dW, h)
     assert np.all(info == 0)
     want = _closed_form(m, s, dW, h, theta, f, g)
     # converged to the Newton tolerance per row (x10: the tolerance bounds the last
     # correction, the Gauss-Seidel coupling adds errors of the same order)
-    ntr, nta = newton_tolerances(m)
     tol = 10 * (nta + ntr * np.abs(want))
     assert np.all(np.abs(x - want) <= tol)
     assert count[2] > 3          # several blocks and sweeps really iterated
