@@ -22,10 +22,58 @@ def test_adaptive_converges_on_geometric_brownian_motion():
         m = linear_model([[lam]], B=[[[mu]]], rtol=rtol, atol=rtol)
         r = simulate_lanes(m, keys, np.ones(1), T, "trapezoidal", adaptive=True)
         assert np.all(r["status"] == 0)
+        # multiplicative noise: err never rejects a step (unsolved steps would, none here)
+        assert r["rejected"].sum() == 0
         errs.append(np.mean(np.abs(r["x"][0] - exact)))
     # strictly decreasing by at least 1.5x per decade of rtol (measured ~2.2x, ~2.5x)
     assert errs[0] > 1.5 * errs[1] > 2.25 * errs[2]
     assert errs[2] < 0.03
+
+
+def test_additive_noise_rejects_on_err_and_converges_on_ornstein_uhlenbeck():
+    # dX = lam X dt + b dW: with additive noise err > 1 rejects the step (a partition that
+    # looks at the path's own increments); the pathwise error against fine EM on the same
+    # tree still falls with rtol, and E X_T^2 stays the reference's (no lost Ito term, as
+    # on GBM above with rejection)
+    lam, b, T, P = -4.0, 1.0, 1.0, 512
+    keys = path_keys(7, P)
+    ref = simulate_lanes(linear_model([[lam]], b=[[b]]), keys, np.ones(1), T, "euler-maruyama",
+                         adaptive=False, dt=2.0 ** -16, lanes=64)["x"][0]
+    exact2 = math.exp(2 * lam * T) + b * b * (math.exp(2 * lam * T) - 1) / (2 * lam)
+    se = np.std(ref ** 2) / math.sqrt(P)
+    assert abs(np.mean(ref ** 2) - exact2) < 3 * se      # the reference itself
+    errs = []
+    for rtol in (1e-2, 1e-3, 1e-4):
+        m = linear_model([[lam]], b=[[b]], rtol=rtol, atol=rtol)
+        r = simulate_lanes(m, keys, np.ones(1), T, "trapezoidal", adaptive=True, lanes=64)
+        assert np.all(r["status"] == 0)
+        assert r["rejected"].sum() > 0                     # err rejects
+        x = r["x"][0]
+        errs.append(np.mean(np.abs(x - ref)))
+        assert abs(np.mean(x ** 2) - np.mean(ref ** 2)) < 0.25 * se + 0.02 * exact2 * (rtol / 1e-2)
+    # measured 0.0135, 0.0029, 0.0006 (2048 paths): at least 3x per decade
+    assert errs[0] > 3 * errs[1] > 9 * errs[2]
+    # the same without rejection (the multiplicative-noise rule) is allowed too and
+    # rejects nothing on err
+    m = linear_model([[lam]], b=[[b]], rtol=1e-3, atol=1e-3)
+    r = simulate_lanes(m, keys, np.ones(1), T, "trapezoidal", adaptive=True, lanes=64,
+                       reject_on_err=False)
+    assert r["rejected"].sum() == 0
+
+
+def test_additive_noise_is_decided_from_the_models():
+    from fuzzybct._kernel.layout import pack
+    from fuzzybct._kernel.loop_adaptive import additive_noise
+    from fuzzybct.config import load_scenario
+
+    assert additive_noise(linear_model([[-1.0]], b=[[1.0]]))
+    assert not additive_noise(linear_model([[-1.0]], B=[[[0.5]]]))
+    # vehicles: g_2 = S / m for every agent; numerical: g = 0.2 sin(6 x_1), 0.2 sin(6 x_1 x_2)
+    assert additive_noise(pack(load_scenario("vehicles"), noise_scale=1.0, mu_clip=1.0))
+    assert not additive_noise(pack(load_scenario("numerical"), noise_scale=1.0, mu_clip=1.0))
+    # a user's dynamics (id >= N_BUILTIN) is never assumed additive
+    m = pack(load_scenario("vehicles"), noise_scale=1.0, mu_clip=1.0)
+    assert not additive_noise(m._replace(model=np.array([1, 1, 3, 1], np.int64)))
 
 
 @pytest.mark.parametrize("method", ["backward-euler", "trapezoidal"])

@@ -346,6 +346,8 @@ def test_heterogeneous_scenario_loads():
     sc = parse_scenario(_hetero_raw(), source="hetero.toml")
     assert sc.n_agents == 3
     assert [a.name for a in sc.agents] == ["numerical", "vehicle", "chain"]
+    # only the vehicle's diffusion (g_2 = S / m) is independent of the state
+    assert [a.additive_noise for a in sc.agents] == [False, True, False]
     assert [a.order for a in sc.agents] == [2, 2, 3]
     assert [a.noise_dim for a in sc.agents] == [1, 1, 2]
     assert sc.agents[2].x0 == (0.2, 0.0, 0.0)
@@ -454,3 +456,23 @@ def test_user_model_needs_order_and_gains(user_module):
     del raw["agents"]["input_gains"]
     with pytest.raises(ScenarioError, match="needs 'input_gains'"):
         parse_scenario(raw)
+
+
+def test_additive_noise_is_declared_per_agent_and_checked_for_built_ins():
+    from fuzzybct.simulation import rejects_on_error
+
+    assert all(a.additive_noise for a in load_scenario("vehicles").agents)
+    assert not any(a.additive_noise for a in load_scenario("numerical").agents)
+    assert rejects_on_error(load_scenario("vehicles"), 1.0)
+    assert not rejects_on_error(load_scenario("numerical"), 1.0)
+    assert rejects_on_error(load_scenario("numerical"), 0.0)      # no noise: always
+    # a vehicle may be run without rejection (false), never a numerical agent with it
+    raw = tomllib.loads(load_scenario("vehicles").to_toml())
+    raw["agents"]["additive_noise"] = False
+    assert not rejects_on_error(parse_scenario(raw), 1.0)
+    raw = tomllib.loads(load_scenario("numerical").to_toml())
+    raw["agents"]["additive_noise"] = [True, False, False, False]
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(raw)
+    assert info.value.field == "agents.additive_noise"
+    assert "depends on the state" in str(info.value)

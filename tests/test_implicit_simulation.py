@@ -43,6 +43,8 @@ def test_adaptive_run_returns_the_em_dataset(adaptive_run):
         assert key in ds.attrs, key
     assert ds.attrs["accepted_steps"] == int(ds.accepted_steps.sum()) > 0
     assert ds.attrs["rhs_evaluations"] > ds.attrs["accepted_steps"]
+    # vehicles' noise is additive (g_2 = S / m): a step with err > 1 is rejected
+    assert ds.attrs["rejects_on_error"] == 1
     # every path ran through; the record grid is complete and finite
     assert np.all(ds.status.values == kstatus.OK)
     assert np.all(np.isnan(ds.step_underflow_time.values))
@@ -177,7 +179,7 @@ def test_implicit_method_refuses_brownian_substeps():
         simulate("vehicles", horizon=0.001, method="trapezoidal", brownian_substeps=2)
 
 
-def _user_vehicles(bad_agent=None, nan_below=None):
+def _user_vehicles(bad_agent=None, nan_below=None, additive=True):
     """vehicles with its dynamics given as a user function (a generated kernel package);
     agent `bad_agent` (0-based) has a NaN drift, everywhere or where its position is
     below `nan_below`."""
@@ -190,6 +192,8 @@ def _user_vehicles(bad_agent=None, nan_below=None):
     d["agents"]["model"] = "user_models:vehicle_copy"
     d["agents"]["order"] = 2
     d["agents"]["noise_dim"] = 1
+    if additive:
+        d["agents"]["additive_noise"] = True      # as the built-in vehicle's g_2 = S / m
     bad = 1.0 if nan_below is None else -float(nan_below)
     d["agents"]["params"] = [[0.5, 0.5, 0.02, 10.0, 0.1, bad if i == bad_agent else 0.0]
                              for i in range(n)]
@@ -231,6 +235,11 @@ def test_user_model_runs_the_implicit_schemes():
     # the built-in kernel's stub for a user id would see f = 0 and another trajectory)
     np.testing.assert_array_equal(good.x.values, ref.x.values)
     np.testing.assert_array_equal(good.accepted_steps.values, ref.accepted_steps.values)
+    # both reject on err (the copy declares its noise additive, as the built-in vehicle's);
+    # without the declaration a user's model is not assumed additive, and does not
+    assert ref.attrs["rejects_on_error"] == 1 and good.attrs["rejects_on_error"] == 1
+    plain = simulate(_user_vehicles(additive=False), **kw)
+    assert plain.attrs["rejects_on_error"] == 0
     # its NaN drift (p[5] > 0, agent 3) reaches the implicit loop: status 5 at t = 0
     # (simulate() refuses it before compiling; the loop is called directly)
     from fuzzybct._kernel.rng import path_keys

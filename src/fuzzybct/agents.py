@@ -143,13 +143,14 @@ class _Builtin:
     param_names: tuple[str, ...]
     input_gains: tuple[float, ...]
     noise_dim: int = 1
+    additive_noise: bool = False  # g independent of the state (the adaptive loop may reject on err)
 
 
 BUILTIN_MODELS: dict[str, _Builtin] = {
     "numerical": _Builtin(numerical_dynamics, 2, (0.2, 0.2, 0.2, 0.2, 6.0),
                           ("a1", "a2", "s1", "s2", "omega"), (1.0, 2.0)),
     "vehicle": _Builtin(vehicle_dynamics, 2, (0.5, 0.5, 0.02, 10.0, 0.1),
-                        ("m", "w", "kappa", "grav", "S"), (2.0, 2.0)),
+                        ("m", "w", "kappa", "grav", "S"), (2.0, 2.0), additive_noise=True),
     "chain": _Builtin(chain_dynamics, None, (0.1, 0.05, 0.05),
                       ("a", "b", "s"), (1.0, 2.0)),
 }
@@ -174,6 +175,10 @@ class AgentModel:
         Parameter vector passed to `dynamics`.
     noise_dim : int
         ``r``, the dimension of the agent's Brownian motion.
+    additive_noise : bool
+        Whether the diffusion ``g`` is independent of the state (then the adaptive steps
+        of the implicit schemes may be rejected on their error estimate with the noise
+        on, :mod:`fuzzybct._kernel.loop_adaptive`).
     x0 : tuple of float
         Initial state, length `order`.
     field_prefix : str
@@ -193,6 +198,7 @@ class AgentModel:
     params: tuple[float, ...] = ()
     noise_dim: int = 1
     x0: tuple[float, ...] = field(default=())
+    additive_noise: bool = False
     field_prefix: str = "agents"
 
     def __post_init__(self):

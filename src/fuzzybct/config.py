@@ -159,6 +159,11 @@ class AgentsCfg(_Base):
     x0: list[Num] | list[list[Num]] = _f(d="initial state [x_i1(0), ..., x_in(0)]: one "
                                            "vector for all or one per follower",
                                          units="state units")
+    additive_noise: bool | list[bool] | None = _f(
+        None, d="whether the model's diffusion g is independent of the state (default: "
+                "true for the vehicle, false for the others; a user's model says so here). "
+                "With additive noise the implicit schemes' adaptive steps are rejected on "
+                "their error estimate, as without noise")
 
 
 _PerStep = Union[Num, list[Num], list[list[Num]]]
@@ -1127,10 +1132,13 @@ def _agents(a: AgentsCfg, n: int) -> list[AgentModel]:
     params = _vector_per_agent(a.params, n, "agents.params")
     noise = _per_agent(a.noise_dim, n, "agents.noise_dim", kind=int) if a.noise_dim is not None else [None] * n
     x0 = _vector_per_agent(a.x0, n, "agents.x0")
+    add = (_per_agent(a.additive_noise, n, "agents.additive_noise", kind=bool)
+           if a.additive_noise is not None else [None] * n)
     out = []
     for i in range(n):
         try:
-            out.append(_agent(models[i], orders[i], gains[i], params[i], noise[i], x0[i]))
+            out.append(_agent(models[i], orders[i], gains[i], params[i], noise[i], x0[i],
+                              add[i]))
         except ScenarioError as err:
             if f"agent {i + 1}" in err.rule:
                 raise
@@ -1138,9 +1146,10 @@ def _agents(a: AgentsCfg, n: int) -> list[AgentModel]:
     return out
 
 
-def _agent(name, order, l, p, r, x0) -> AgentModel:
+def _agent(name, order, l, p, r, x0, add=None) -> AgentModel:
     """One agent from its broadcast entries; ``None`` means the model's default."""
     if ":" in name:
+        add = bool(add) if add is not None else False
         dyn = _import_user(name, "agents.model")
         if order is None:
             raise ScenarioError("a user model needs 'order'", field="agents.order")
@@ -1160,11 +1169,15 @@ def _agent(name, order, l, p, r, x0) -> AgentModel:
                                 f"{list(b.param_names)}", field="agents.params", value=list(p))
         l = l if l is not None else b.input_gains
         r = r if r is not None else b.noise_dim
+        if add and not b.additive_noise:
+            raise ScenarioError(f"model {name!r} has a diffusion that depends on the state",
+                                field="agents.additive_noise", value=True)
+        add = b.additive_noise if add is None else bool(add)
         dyn = b.dynamics
     return AgentModel(name=name, dynamics=dyn, order=int(order),
                       input_gains=tuple(float(v) for v in l),
                       params=tuple(float(v) for v in p), noise_dim=int(r),
-                      x0=tuple(x0), field_prefix="agents")
+                      x0=tuple(x0), additive_noise=add, field_prefix="agents")
 
 
 def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerParams]:

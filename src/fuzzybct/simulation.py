@@ -568,6 +568,24 @@ def _add_status(ds, st, tstop, stop_agent):
         "long_name": "agent (1-based) concerned by the stop, 0: none"})
 
 
+def rejects_on_error(sc, noise_scale: float) -> bool:
+    """Whether an adaptive implicit run of `sc` rejects a step whose error estimate
+    exceeds the tolerance: without noise, or when every agent's noise is additive
+    (``[agents] additive_noise``; :mod:`fuzzybct._kernel.loop_adaptive` says why not with
+    multiplicative noise).
+
+    Parameters
+    ----------
+    sc : fuzzybct.config.Scenario
+    noise_scale : float
+
+    Returns
+    -------
+    bool
+    """
+    return bool(noise_scale == 0.0 or all(a.additive_noise for a in sc.agents))
+
+
 def _adaptive_module(mod):
     """The implicit loop (:mod:`fuzzybct._kernel.loop_adaptive`) of the kernel package of
     `mod` (the built-in package or a generated one that calls the user's functions)."""
@@ -615,7 +633,7 @@ def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, 
     s_init = _initial_state(pk, sc, standalone=True)
     run = la.LaneRun(m, keys, s_init, sc.horizon, sc.method, adaptive=bool(sc.adaptive),
                      dt=dt, h0=h0, dt_min=float(sc.dt_min), dt_max=dt_max, lanes=L,
-                     rec_t=times)
+                     rec_t=times, reject_on_err=rejects_on_error(sc, m.noise_scale))
     # chunk ends: record times (breakpoints already), about 200 calls in all
     c = max(1, int(chunk_records) if chunk_records else n_rec // 200)
     ends = [float(v) for v in times[c::c] if v < sc.horizon] + [float(sc.horizon)]
@@ -662,7 +680,10 @@ def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, 
         # network-equivalent evaluations (a network evaluation is N block evaluations)
         "rhs_evaluations": int(round(cnt[0] / max(N, 1))),
         "rhs_block_evaluations": int(cnt[0]), "jacobian_evaluations": int(cnt[1]),
-        "newton_iterations": int(cnt[2]), "lanes": int(L)})
+        "newton_iterations": int(cnt[2]), "lanes": int(L),
+        # 1: a step with err > 1 was rejected (no noise, or additive noise), 0: err set
+        # only the next step (multiplicative noise; fuzzybct._kernel.loop_adaptive)
+        "rejects_on_error": int(run.reject_on_err)})
     return annotate(ds)
 
 

@@ -27,21 +27,30 @@ together, lanes that have stopped are masked.  One pass of the loop:
      the lane stops as ``FUNNEL_EXIT`` at ``t + h`` (the crossing located to within
      ``4 dt_min``, with that state), else the step is undone and the lane stops as
      ``STEP_UNDERFLOW`` at ``t``;
-   - ``err > 1`` (adaptive, noise off): rejected, ``h`` from
-     :func:`~fuzzybct._kernel.stepsize.reject_factor`; below ``dt_min``: ``STEP_UNDERFLOW``
-     (an accepted step never sets a next step below ``dt_min``);
-   - with noise on, ``err`` never rejects a step: it only sets the next step (PI, or the
-     rejection factor when ``err > 1``).  The reason: ``err`` depends on the step's own
-     increment ``dW`` (through ``(g_1 - g_0) dW``), and rejecting on it makes the
-     partition depend on the path's future: the rejected (large) increments are replaced
-     by refined ones whose squares sum to less, so the quadratic variation the scheme sees
-     falls below ``t`` and the Ito correction is lost.  Measured on geometric Brownian
-     motion (``tests/test_adaptive.py``): with rejection on ``err`` the error stayed at
-     0.13 for ``rtol`` from 1e-1 to 1e-4 (3000 steps) while fixed steps converged; steps
-     chosen from the past only are stopping times and converge (Lamba, Mattingly and
-     Stuart, IMA J. Numer. Anal. 27, 2007, make the same point for adaptive EM).
-     Rejections for the funnel edge and for unsolved steps remain (they are rare and
-     needed);
+   - ``err > 1`` (adaptive, and noise off or additive, :func:`additive_noise`): rejected,
+     ``h`` from :func:`~fuzzybct._kernel.stepsize.reject_factor`; below ``dt_min``:
+     ``STEP_UNDERFLOW`` (an accepted step never sets a next step below ``dt_min``);
+   - with multiplicative noise (a diffusion that depends on the state), ``err`` never
+     rejects a step: it only sets the next step (PI, or the rejection factor when
+     ``err > 1``).  The reason: ``err`` depends on the step's own increment ``dW``
+     (through ``(g_1 - g_0) dW``), and rejecting on it makes the partition depend on the
+     path's future: the rejected (large) increments are replaced by refined ones whose
+     squares sum to less, so the quadratic variation the scheme sees falls below ``t``
+     and the Ito correction is lost.  Measured on geometric Brownian motion
+     (``tests/test_adaptive.py``): with rejection on ``err`` the error stayed at 0.13 for
+     ``rtol`` from 1e-1 to 1e-4 (3000 steps) while fixed steps converged; steps chosen
+     from the past only are stopping times and converge (Lamba, Mattingly and Stuart, IMA
+     J. Numer. Anal. 27, 2007, make the same point for adaptive EM).  With additive noise
+     there is no Ito correction to lose: the drift-implicit schemes are strong order 1
+     there, and a step control that looks at the path's own increments on a Brownian tree
+     converges for such schemes (Gaines and Lyons, SIAM J. Appl. Math. 57, 1997).
+     Measured (``tests/test_adaptive.py``, Ornstein-Uhlenbeck on the tree): with
+     rejection the pathwise error falls with ``rtol`` and ``E X_T^2`` keeps the fine
+     reference's.  Without rejection a step whose error is far beyond the tolerance is
+     accepted, which on ``vehicles`` at the printed noise flung calm paths to the funnel
+     edge at loose tolerances (docs/results/stiff_convergence.md, section "Looser
+     tolerances, and rejection with additive noise").  Rejections for the funnel edge and for unsolved steps remain in
+     every case (they are rare and needed);
    - ``info >= 10``: the status ``info - 10`` at ``t``.
 
 A run may be split into calls of :func:`run_blocks` at breakpoints (the driver splits
@@ -71,10 +80,40 @@ from .status import (DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STE
                      info_agent, info_status)
 from .stepsize import FMAX, breakpoints, pi_factor, reject_factor
 
-__all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_LIMIT"]
+__all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_LIMIT",
+           "additive_noise"]
 
 METHOD_IDS = {"euler-maruyama": 0, "backward-euler": 1, "trapezoidal": 2}
 DIVERGENCE_LIMIT = 1e12
+
+
+def additive_noise(m) -> bool:
+    """Whether every diffusion of the model `m` is independent of the state.
+
+    The linear test SDE (``problem == 1``): when its ``lin_B`` is zero.  The closed loop:
+    when every agent's dynamics is a built-in model marked ``additive_noise``
+    (:data:`fuzzybct.agents.BUILTIN_MODELS`: the vehicle's ``g_2 = S / m``); a user's
+    dynamics is not assumed additive here.  (The default of :class:`LaneRun`;
+    :func:`fuzzybct.simulate` and the studies pass the scenario's ``[agents]
+    additive_noise`` instead, :func:`fuzzybct.simulation.rejects_on_error`, where a
+    user's model may say that its noise is additive.)
+
+    Parameters
+    ----------
+    m : KernelModel or LinearModel
+
+    Returns
+    -------
+    bool
+    """
+    from fuzzybct.agents import BUILTIN_MODELS
+
+    from .models import BUILTIN_IDS
+
+    if int(m.problem) == 1:
+        return not bool(np.any(np.asarray(m.lin_B)))
+    ids = {BUILTIN_IDS[name] for name, bi in BUILTIN_MODELS.items() if bi.additive_noise}
+    return all(int(k) in ids for k in np.asarray(m.model).reshape(-1))
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -357,10 +396,15 @@ class LaneRun:
         Record times (each is made a breakpoint).
     aoff, M : optional
         Actuator offsets and count (default: ``m.aoff``, ``m.M`` when `m` has them).
+    reject_on_err : bool, optional
+        Whether an adaptive step with ``err > 1`` is rejected; default: without noise or
+        with additive noise (:func:`additive_noise`), not with multiplicative noise (the
+        module docstring says why).
     """
 
     def __init__(self, m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6,
-                 dt_min=1e-10, dt_max=None, lanes=16, rec_t=None, aoff=None, M=None):
+                 dt_min=1e-10, dt_max=None, lanes=16, rec_t=None, aoff=None, M=None,
+                 reject_on_err=None):
         if method not in METHOD_IDS:
             raise ValueError(f"method = {method!r}: choose one of {list(METHOD_IDS)}")
         if not 0.0 < horizon <= T_TREE:
@@ -398,7 +442,8 @@ class LaneRun:
         self.bps = np.array(sorted(inner) + [float(horizon), np.inf])
         self.horizon = float(horizon)
         self.adaptive = bool(adaptive)
-        self.reject_on_err = bool(adaptive and m.noise_scale == 0.0)
+        self.reject_on_err = bool(adaptive and (m.noise_scale == 0.0 or additive_noise(m))
+                                  if reject_on_err is None else adaptive and reject_on_err)
         self.dt = float(dt or 0.0)
         self.dt_min = float(dt_min)
         self.dt_max = float(dt_max or horizon)
@@ -460,7 +505,7 @@ class LaneRun:
 
 
 def simulate_lanes(m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6, dt_min=1e-10,
-                   dt_max=None, lanes=16):
+                   dt_max=None, lanes=16, reject_on_err=None):
     """Run `method` on every path of `keys` from ``x0`` over ``[0, horizon]``.
 
     Parameters
@@ -479,6 +524,8 @@ def simulate_lanes(m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6, 
     h0, dt_min, dt_max : float
     lanes : int
         Block size.
+    reject_on_err : bool, optional
+        As in :class:`LaneRun`.
 
     Returns
     -------
@@ -488,7 +535,7 @@ def simulate_lanes(m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6, 
     """
     t0 = time.perf_counter()
     run = LaneRun(m, keys, x0, horizon, method, adaptive=adaptive, dt=dt, h0=h0, dt_min=dt_min,
-                  dt_max=dt_max, lanes=lanes)
+                  dt_max=dt_max, lanes=lanes, reject_on_err=reject_on_err)
     run.advance(horizon)
     st = run.stats_per_path()
     return {"zmax": st[:, 0].T.copy(), "status": run.per_path("status"),

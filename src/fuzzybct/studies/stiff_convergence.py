@@ -109,6 +109,7 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     from fuzzybct._kernel.loop_adaptive import simulate_lanes
     from fuzzybct._kernel.rng import path_keys
     from fuzzybct.config import load_scenario
+    from fuzzybct.simulation import rejects_on_error
 
     sc = load_scenario(scenario_name)
     m, x0 = _model(sc, noise_scale)
@@ -167,7 +168,8 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
             add("fixed", meth, r, f"2^-{k}")
         for rt in rtols:
             mm = m._replace(rtol=float(rt), atol=float(rt) * 1e-3)
-            r = simulate_lanes(mm, keys, x0, horizon, meth, adaptive=True, lanes=lanes)
+            r = simulate_lanes(mm, keys, x0, horizon, meth, adaptive=True, lanes=lanes,
+                               reject_on_err=rejects_on_error(sc, noise_scale))
             add("adaptive", meth, r, f"rtol {rt:g}")
     return {"scenario": scenario_name, "horizon": horizon, "paths": paths, "seed": seed,
             "noise_scale": noise_scale, "ref_dt": 2.0 ** -ref_k, "zmax_ref": zref.tolist(),
