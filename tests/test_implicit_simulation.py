@@ -67,6 +67,18 @@ def test_recorded_states_are_the_grid_values(adaptive_run):
                                                       (3, 2)))
 
 
+def test_a_tight_tolerance_with_additive_noise_gets_past_the_stiff_start():
+    # vehicles-cooperative at the printed noise, rtol 1e-5: rejecting on err stopped every
+    # path at t = 0 (six rejections from h0 = 1e-6 s to below dt_min) where the rule
+    # without rejection ran; a retry below dt_min is not asked for, the step is accepted
+    ds = simulate("vehicles-cooperative", paths=2, seed=0, method="trapezoidal", rtol=1e-5,
+                  atol=1e-8, noise_scale=1.0, horizon=2.0 ** -8, record_every=2.0 ** -10,
+                  dt=2.0 ** -17, progress=False)
+    assert ds.attrs["rejects_on_error"] == 1
+    assert np.all(ds.status.values == kstatus.OK)
+    assert np.all(ds.rejected_steps.values > 0)
+
+
 def test_paths_do_not_depend_on_first_path_lanes_or_chunks():
     sc = load_scenario("vehicles").replace(horizon=0.03, record_every=5e-3, noise_scale=1.0,
                                            method="trapezoidal")

@@ -49,7 +49,12 @@ together, lanes that have stopped are masked.  One pass of the loop:
      reference's.  Without rejection a step whose error is far beyond the tolerance is
      accepted, which on ``vehicles`` at the printed noise flung calm paths to the funnel
      edge at loose tolerances (docs/results/stiff_convergence.md, section "Looser
-     tolerances, and rejection with additive noise").  Rejections for the funnel edge and for unsolved steps remain in
+     tolerances, and rejection with additive noise").  With the noise on, a step is
+     never rejected on ``err`` below ``dt_min``: a step whose retry would fall below it
+     is accepted as it is, as under the multiplicative rule (measured:
+     `vehicles-cooperative` at the printed noise and rtol 1e-5 stopped at t = 0 with step
+     underflow otherwise, after six rejections from 1e-6 s, where the rule without
+     rejection ran).  Rejections for the funnel edge and for unsolved steps remain in
      every case (they are rare and needed);
    - ``info >= 10``: the status ``info - 10`` at ``t``.
 
@@ -250,7 +255,13 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                 continue
             inf = info[l]
             e = err[l]
-            if inf == 0 and ((not reject_on_err) or e <= 1.0):
+            # with the noise on, a step that fails the error test only where no step of
+            # at least dt_min could pass it is accepted (the multiplicative rule's
+            # behaviour), not stopped: the estimate's noise-driven part may not fall
+            # below the tolerance at dt_min (module docstring)
+            floor = (reject_on_err and e > 1.0 and m.noise_scale != 0.0
+                     and hs[l] * reject_factor(e, k_err) < dt_min)
+            if inf == 0 and ((not reject_on_err) or e <= 1.0 or floor):
                 if t[l] < ts_settle:  # IAE on [0, T_s): left point times the accepted step
                     for i in range(N):
                         stats[2, i, l] += abs(out[i, l]) * hs[l]
