@@ -61,19 +61,15 @@ def test_additive_noise_rejects_on_err_and_converges_on_ornstein_uhlenbeck():
     assert r["rejected"].sum() == 0
 
 
-def test_additive_noise_is_decided_from_the_models():
+def test_additive_noise_of_the_linear_test_sde():
     from fuzzybct._kernel.layout import pack
     from fuzzybct._kernel.loop_adaptive import additive_noise
     from fuzzybct.config import load_scenario
 
     assert additive_noise(linear_model([[-1.0]], b=[[1.0]]))
     assert not additive_noise(linear_model([[-1.0]], B=[[[0.5]]]))
-    # vehicles: g_2 = S / m for every agent; numerical: g = 0.2 sin(6 x_1), 0.2 sin(6 x_1 x_2)
-    assert additive_noise(pack(load_scenario("vehicles"), noise_scale=1.0, mu_clip=1.0))
-    assert not additive_noise(pack(load_scenario("numerical"), noise_scale=1.0, mu_clip=1.0))
-    # a user's dynamics (id >= N_BUILTIN) is never assumed additive
-    m = pack(load_scenario("vehicles"), noise_scale=1.0, mu_clip=1.0)
-    assert not additive_noise(m._replace(model=np.array([1, 1, 3, 1], np.int64)))
+    # a closed-loop model is decided from its scenario (tests/test_config.py), never here
+    assert not additive_noise(pack(load_scenario("vehicles"), noise_scale=1.0, mu_clip=1.0))
 
 
 @pytest.mark.parametrize("method", ["backward-euler", "trapezoidal"])

@@ -27,7 +27,7 @@ together, lanes that have stopped are masked.  One pass of the loop:
      the lane stops as ``FUNNEL_EXIT`` at ``t + h`` (the crossing located to within
      ``4 dt_min``, with that state), else the step is undone and the lane stops as
      ``STEP_UNDERFLOW`` at ``t``;
-   - ``err > 1`` (adaptive, and noise off or additive, :func:`additive_noise`): rejected,
+   - ``err > 1`` (adaptive, and noise off or additive, ``reject_on_err``): rejected,
      ``h`` from :func:`~fuzzybct._kernel.stepsize.reject_factor`; below ``dt_min``:
      ``STEP_UNDERFLOW`` (an accepted step never sets a next step below ``dt_min``);
    - with multiplicative noise (a diffusion that depends on the state), ``err`` never
@@ -93,15 +93,11 @@ DIVERGENCE_LIMIT = 1e12
 
 
 def additive_noise(m) -> bool:
-    """Whether every diffusion of the model `m` is independent of the state.
-
-    The linear test SDE (``problem == 1``): when its ``lin_B`` is zero.  The closed loop:
-    when every agent's dynamics is a built-in model marked ``additive_noise``
-    (:data:`fuzzybct.agents.BUILTIN_MODELS`: the vehicle's ``g_2 = S / m``); a user's
-    dynamics is not assumed additive here.  (The default of :class:`LaneRun`;
-    :func:`fuzzybct.simulate` and the studies pass the scenario's ``[agents]
-    additive_noise`` instead, :func:`fuzzybct.simulation.rejects_on_error`, where a
-    user's model may say that its noise is additive.)
+    """Whether the diffusion of the linear test SDE `m` (``problem == 1``) is independent
+    of the state (its ``lin_B`` zero).  The closed loop's is decided from the scenario,
+    ``[agents] additive_noise`` (:func:`fuzzybct.simulation.rejects_on_error`, which
+    :func:`fuzzybct.simulate` and the studies pass to :class:`LaneRun`); without it a
+    closed-loop model is taken as multiplicative.
 
     Parameters
     ----------
@@ -111,14 +107,7 @@ def additive_noise(m) -> bool:
     -------
     bool
     """
-    from fuzzybct.agents import BUILTIN_MODELS
-
-    from .models import BUILTIN_IDS
-
-    if int(m.problem) == 1:
-        return not bool(np.any(np.asarray(m.lin_B)))
-    ids = {BUILTIN_IDS[name] for name, bi in BUILTIN_MODELS.items() if bi.additive_noise}
-    return all(int(k) in ids for k in np.asarray(m.model).reshape(-1))
+    return int(m.problem) == 1 and not bool(np.any(np.asarray(m.lin_B)))
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -409,8 +398,9 @@ class LaneRun:
         Actuator offsets and count (default: ``m.aoff``, ``m.M`` when `m` has them).
     reject_on_err : bool, optional
         Whether an adaptive step with ``err > 1`` is rejected; default: without noise or
-        with additive noise (:func:`additive_noise`), not with multiplicative noise (the
-        module docstring says why).
+        with the linear test SDE's additive noise (:func:`additive_noise`); a closed-loop
+        run passes :func:`fuzzybct.simulation.rejects_on_error` (the module docstring
+        says why not with multiplicative noise).
     """
 
     def __init__(self, m, keys, x0, horizon, method, *, adaptive, dt=None, h0=1e-6,
