@@ -56,7 +56,7 @@ def _run(scheme, m, x0, dt, n, dW, L=16):
     rec_s = np.full((Pp, 2, d), np.nan)
     rec_o = np.full((Pp, 2, 2), np.nan)
     shape = scheme.workspace(d, m.rmax, m.R, L, d)
-    loop.run_chunk(m, scheme.id, S, active, status, stop_time, stop_agent, sat, stats, count, 0,
+    loop.run_chunk(m, loop.scheme_token(scheme.id), S, active, status, stop_time, stop_agent, sat, stats, count, 0,
                    n + 1, n, dt, dWp, n, rec_s, rec_o, int(np.prod(shape)) // L, 0,
                    np.zeros((Pp, 2), np.uint64), 1)
     return S.transpose(0, 2, 1).reshape(Pp, d)[:P], status.reshape(-1)[:P]
@@ -132,14 +132,25 @@ def test_strong_and_weak_order_on_ou(name, slow):
     assert abs(w_order - sc.weak_order) < 0.25, (name, w_order, weak)
 
 
+def _stability_interval(name, m):
+    """``L``: the explicit scheme `name` is stable for real ``lam h`` in ``[-L, 0]``."""
+    if name == "sk-rock":
+        from fuzzybct._kernel.schemes.sk_rock import stability_interval
+        return stability_interval(int(m.stages))
+    return 2.0  # Euler-Maruyama
+
+
 @pytest.mark.parametrize("name", SCHEME_NAMES)
 def test_stability_on_a_stiff_linear_sde(name):
-    """dX = lam X dt + 0.1 X dW with lam = -1e4: EM is stable for lam h in (-2, 0)."""
+    """dX = lam X dt + 0.1 X dW with lam = -1e4: EM is stable for lam h in (-2, 0),
+    SK-ROCK with s stages for lam h in (-L_s, 0), L_s about 1.93 s^2."""
     sc = registry.get_scheme(name)
     lam = -1.0e4
     m = linear_problem([[lam]], B=[[[0.1]]])
     paths = 32
-    for lh, expect_bounded in ((-1.5, True), (-3.0, sc.implicit), (-100.0, sc.implicit)):
+    Ls = _stability_interval(name, m)
+    for lh, expect_bounded in ((-0.75 * Ls, True), (-1.5 * Ls, sc.implicit),
+                               (-100.0, sc.implicit or Ls > 100.0)):
         dt = lh / lam
         n = 2000
         dW = _increments(paths, n, dt, 1, seed=3)

@@ -94,6 +94,13 @@ embedded error estimate).  The time loop calls ``step`` once per attempted step
 and knows nothing else of the scheme; it owns acceptance, the step controller,
 recording, running statistics and the status.
 
+A multi-stage explicit scheme (``"sk-rock"``) evaluates the right-hand side in its
+stages; the fixed-step loop's dispatch passes it, after the contract's arguments, the
+loop's evaluation scratch ``out, st, tmp, xb, fb, gb`` (free once the evaluation at
+``(t, s)`` has been recorded), and the scheme may overwrite ``f`` and ``g`` after it
+has read them (the loop evaluates both afresh at the next step).  Its stage count is
+the model's ``stages`` field.
+
 5. Random numbers and Brownian paths (``_kernel.brownian``)
 -----------------------------------------------------------
 Every path ``p`` gets a 64-bit key pair from ``SeedSequence(seed).spawn(paths)[p]``

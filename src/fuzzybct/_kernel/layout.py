@@ -36,7 +36,7 @@ _FIELDS = (
     # performance function and leader
     "perf_kind", "perf_params", "leader_kind", "leader_params",
     # run options
-    "noise_scale", "mu_clip", "ts_settle", "rtol", "atol",
+    "noise_scale", "mu_clip", "ts_settle", "rtol", "atol", "stages",
     # linear test SDE dX = (A X + a) dt + sum_c (B_c X + b_c) dW_c (problem 1);
     # lin_B (R, ns, ns), lin_b (ns, R), as fuzzybct._kernel.testproblem.LinearModel
     "lin_A", "lin_a", "lin_B", "lin_b",
@@ -93,7 +93,8 @@ def halfgrid_polys(h1, h2, k1tab, k2tab):
 _EMPTY3 = np.zeros((1, 1, 1))
 
 
-def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel:
+def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None,
+         stages: int | None = None) -> KernelModel:
     """Build the :class:`KernelModel` of a scenario (problem 0, the closed loop).
 
     Parameters
@@ -107,6 +108,9 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel
     dyn_ids : sequence of int, optional
         Kernel model id of each agent (see :mod:`fuzzybct._kernel.compile`);
         default: built-in ids only.
+    stages : int, optional
+        Stages of the ``"sk-rock"`` scheme (default: the scenario's ``[simulation]
+        stages``); read by no other scheme.
 
     Returns
     -------
@@ -142,12 +146,13 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel
         leader_kind=int(pk.leader_kind), leader_params=_f(pk.leader_params),
         noise_scale=float(noise_scale), mu_clip=float(mu_clip),
         ts_settle=float(ts) if ts is not None else 0.0, rtol=1e-3, atol=1e-6,
+        stages=int(getattr(sc, "stages", 10) if stages is None else stages),
         lin_A=_EMPTY2, lin_a=np.zeros(1), lin_B=_EMPTY3, lin_b=_EMPTY2,
     )
 
 
 def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
-                   atol: float = 1e-6) -> KernelModel:
+                   atol: float = 1e-6, stages: int = 10) -> KernelModel:
     """The linear test SDE ``dX = (A X + a) dt + sum_c (B_c X + b_c) dW_c`` (problem 1,
     one block, ``R`` noise columns), for the order tests of every scheme through the
     same time loop and step code as the closed loop.
@@ -160,6 +165,8 @@ def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
     b : array_like, shape (d, R), optional
     rtol, atol : float
         Tolerances for schemes with an error estimate.
+    stages : int
+        Stages of the ``"sk-rock"`` scheme.
 
     Returns
     -------
@@ -182,6 +189,6 @@ def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
         k1tab=_EMPTY2, k2tab=_EMPTY2, hmax=0.0, hpoly=_EMPTY_POLY, bp=_f([0.0, np.inf]), rho=np.ones((1, 1)),
         nu=np.zeros((1, 1)), perf_kind=3, perf_params=_f([1.0, 1.0, np.inf, 0.0, 0.0]),
         leader_kind=1, leader_params=np.zeros(4), noise_scale=1.0, mu_clip=1.0,
-        ts_settle=0.0, rtol=float(rtol), atol=float(atol),
+        ts_settle=0.0, rtol=float(rtol), atol=float(atol), stages=int(stages),
         lin_A=A, lin_a=a, lin_B=B, lin_b=b,
     )

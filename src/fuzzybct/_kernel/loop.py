@@ -2,8 +2,9 @@
 
 ``run_chunk`` advances every block of ``L`` lanes by up to ``nsteps`` steps
 (``run_chunk_threaded`` splits the blocks over Python threads); per step one
-evaluation of the right-hand side at ``(t, s)`` (recorded by-products, running statistics, status), one call of the
-scheme's ``step`` through a fixed dispatch over registered scheme ids, the
+evaluation of the right-hand side at ``(t, s)`` (recorded by-products, running statistics,
+status), one call of the scheme's ``step`` (:func:`scheme_step`, resolved at compile time
+from the scheme's token, so that each scheme compiles a kernel of its own), the
 divergence check, and a masked commit.  A lane that stops is masked (its
 ``active`` flag cleared), never branched on inside the lane loops; a block
 whose lanes have all stopped leaves the loop.
@@ -13,15 +14,17 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from numba.extending import overload
 
 from .brownian import DEPTH, increments, walker_init
 from .rhs import rhs_eval, scratch, tmp_rows
 from .rng import grid_normals
 from .schemes.euler_maruyama import em_step
+from .schemes.sk_rock import SK_ROCK_ID, skrock_step
 from .status import DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, info_status
 
-__all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "init_filters", "empty_chunk_args",
-           "rhs_once", "DIVERGENCE_LIMIT", "INIT_FILTERS"]
+__all__ = ["run_chunk", "run_chunk_threaded", "scheme_step", "scheme_token", "init_filters",
+           "empty_chunk_args", "rhs_once", "DIVERGENCE_LIMIT", "INIT_FILTERS"]
 
 DIVERGENCE_LIMIT = 1e12
 
@@ -30,19 +33,59 @@ INIT_FILTERS = -1
 of advancing them (:func:`init_filters`)."""
 
 
-# inlined at numba's IR level (a compiled layer less: about 1 s of the first compile)
-@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
-def scheme_step(sid, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """Fixed dispatch over the registered scheme ids (``Scheme.id``)."""
-    if sid == 0:
-        em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
+SCHEME_DTYPES = {0: np.int8, SK_ROCK_ID: np.int16}
+"""The dtype of each explicit scheme's token (:func:`scheme_token`)."""
+
+
+def scheme_token(sid):
+    """The kernel's handle of registered scheme `sid`: an empty array whose dtype names
+    the scheme (:data:`SCHEME_DTYPES`; an id without a step gets int32).
+
+    The time loop dispatches on its type (:func:`scheme_step`), so each scheme compiles
+    a kernel of its own that holds only its step: explicit EM's kernel does not carry
+    SK-ROCK's stages, which would add about 7 s to its first compile.  (A literal id,
+    ``numba.literally``, does the same but costs about 1.3 s of typing in every new
+    process before the cached kernel is found.)
+    """
+    return np.zeros(0, dtype=SCHEME_DTYPES.get(int(sid), np.int32))
+
+
+def scheme_step(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, st,
+                tmp, xb, fb, gb):
+    """The step of the scheme named by `token` (:func:`scheme_token`), chosen when the
+    kernel is compiled (a numba overload, inlined).
+
+    A multi-stage explicit scheme also gets the loop's evaluation scratch (``out``, ``st``
+    and the scratch of :func:`rhs_eval`), free once the evaluation at ``(t, s)`` has been
+    recorded; the contract's schemes ignore it.  A token without a step makes every lane
+    report a divergence.
+    """
+    raise NotImplementedError("compiled only (numba overload)")
+
+
+@overload(scheme_step, inline="always")
+def _scheme_step_ov(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out,
+                    st, tmp, xb, fb, gb):
+    kind = str(getattr(token, "dtype", ""))
+    if kind == "int8":
+        def impl(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, st,
+                 tmp, xb, fb, gb):
+            em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
+    elif kind == "int16":
+        def impl(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, st,
+                 tmp, xb, fb, gb):
+            skrock_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, st,
+                        tmp, xb, fb, gb)
     else:
-        for l in range(info.shape[0]):
-            info[l] = INFO_STATUS_OFFSET + DIVERGED
+        def impl(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, st,
+                 tmp, xb, fb, gb):
+            for l in range(info.shape[0]):
+                info[l] = INFO_STATUS_OFFSET + DIVERGED
+    return impl
 
 
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
-def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
+def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
              n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
              dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep, kt, zb,
              substeps):
@@ -134,7 +177,8 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
                 p = p0 + l
                 for r in range(R):
                     dWb[r, l] = dW[p, kk, r]
-        scheme_step(sid, m, t, h, s, f, g, dWb, act, ws, s_new, err, info, count)
+        scheme_step(token, m, t, h, s, f, g, dWb, act, ws, s_new, err, info, count, out, st,
+                    tmp, xb, fb, gb)
         for l in range(L):
             bad[l] = 0.0
         for a in range(ns):
@@ -174,7 +218,7 @@ def _advance(m, sid, b, s, act, status, stop_time, stop_agent, sat, stats, count
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
+def run_chunk(m, token, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
               nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys,
               substeps):
     """Advance every block of lanes by up to `nsteps` fixed steps from step `k0`, one block
@@ -184,8 +228,8 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
     Parameters
     ----------
     m : KernelModel
-    sid : int
-        Registered scheme id.
+    token : ndarray
+        :func:`scheme_token` of the registered scheme id.
     S : ndarray (nb, ns, L)
         States, lanes last; lane ``l`` of block ``b`` is path ``b L + l``.
     active : ndarray (nb, L) of int64
@@ -263,7 +307,7 @@ def run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, coun
             continue
         if noise_mode == 1:
             walker_init(kb, widx, wval, wdep)
-        _advance(m, sid, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
+        _advance(m, token, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
                  stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, f,
                  g, out, s_new, err, info, st, t, h, dWb, ws, bad, tmp, xb, fb, gb, noise_mode,
                  kb, tb, widx, wval, wdep, kt, zb, substeps)
@@ -285,9 +329,10 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
     nb = S.shape[0]
     L = S.shape[2]
     substeps = int(substeps)
+    token = scheme_token(sid)
     workers = max(1, min(int(threads), nb))
     if workers == 1:
-        run_chunk(m, sid, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
+        run_chunk(m, token, S, active, status, stop_time, stop_agent, sat, stats, count, k0,
                   nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, ws_rows, noise_mode, keys,
                   substeps)
         return
@@ -299,7 +344,7 @@ def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent
         a, b = edges[w], edges[w + 1]
         pa, pb = a * L, b * L
         dw = dW if noise_mode != 0 else dW[pa:pb]
-        run_chunk(m, sid, S[a:b], active[a:b], status[a:b], stop_time[a:b], stop_agent[a:b],
+        run_chunk(m, token, S[a:b], active[a:b], status[a:b], stop_time[a:b], stop_agent[a:b],
                   sat[a:b], stats[a:b], count[a:b], k0, nsteps, n_total, dt, dw, rec_stride,
                   rec_s[pa:pb], rec_o[pa:pb], ws_rows, noise_mode, keys[pa:pb], substeps)
 
@@ -361,7 +406,7 @@ def init_filters(m, s, standalone=False):
         _init_filters_nb(m, s)
         return
     S = np.ascontiguousarray(s, dtype=np.float64)[None].copy()
-    run_chunk(m, 0, *empty_chunk_args(m, S, 1, INIT_FILTERS))
+    run_chunk(m, scheme_token(0), *empty_chunk_args(m, S, 1, INIT_FILTERS))
     s[...] = S[0]
 
 
