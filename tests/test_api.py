@@ -102,7 +102,7 @@ def test_top_level_api_names_are_the_objects():
     assert fuzzybct.Scenario is config.Scenario
     assert fuzzybct.ImprovedFTPF is performance.ImprovedFTPF
     assert fuzzybct.summarize is stats.summarize
-    assert fuzzybct.METHODS == ("euler-maruyama", "backward-euler", "trapezoidal")
+    assert fuzzybct.METHODS == ("euler-maruyama", "backward-euler", "trapezoidal", "sk-rock")
     for name in fuzzybct.__all__:
         assert getattr(fuzzybct, name) is not None, name
     with pytest.raises(AttributeError):

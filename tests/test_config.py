@@ -258,6 +258,8 @@ def test_replace_classic_without_comparison_table():
     ({"horizon": -1.0}, "simulation.horizon"),
     ({"noise_scale": -0.5}, "simulation.noise_scale"),
     ({"record_every": 0.0}, "simulation.record_every"),
+    ({"stages": 0}, "simulation.stages"),
+    ({"stages": 201}, "simulation.stages"),
 ])
 def test_replace_refuses_bad_values(kw, field):
     with pytest.raises(ScenarioError) as info:

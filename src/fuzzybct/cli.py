@@ -217,9 +217,14 @@ def run(
                                               "or classic (the comparison FTPF, "
                                               "docs/errata.md item 2)."),
     method: Optional[str] = typer.Option(None, help="Integration scheme: euler-maruyama "
-                                                    "(explicit, fixed dt), trapezoidal or "
-                                                    "backward-euler (implicit, adaptive) "
-                                                    "(default: the scenario's)."),
+                                                    "(explicit, fixed dt), sk-rock "
+                                                    "(explicit stabilised, fixed dt), "
+                                                    "trapezoidal or backward-euler "
+                                                    "(implicit, adaptive) (default: the "
+                                                    "scenario's)."),
+    stages: Optional[int] = typer.Option(None, help="sk-rock: Chebyshev stages a step "
+                                                    "(stable for dt |lambda| up to about "
+                                                    "1.93 stages^2)."),
     rtol: Optional[float] = typer.Option(None, help="Implicit methods: relative tolerance "
                                                     "of the adaptive steps [1]."),
     atol: Optional[float] = typer.Option(None, help="Implicit methods: absolute tolerance "
@@ -283,7 +288,8 @@ def run(
                                              method=method, record_every=record_every,
                                              ftpf=ftpf, rtol=rtol, atol=atol, dt_min=dt_min,
                                              dt_max=dt_max,
-                                             adaptive=False if fixed_step else None)
+                                             adaptive=False if fixed_step else None,
+                                             stages=stages)
         if max_steps is not None and not max_steps > 0:
             raise ScenarioError("must be > 0 (agent-steps per path)", field="--max-steps",
                                 value=max_steps)
@@ -494,7 +500,9 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
         state = "complete"
     noise = ds.attrs.get("noise")
     say(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g} s, method = "
-        f"{ds.attrs['method']}" + (f", noise = {noise}" if noise and noise != "pcg64" else "")
+        f"{ds.attrs['method']}"
+        + (f" ({ds.attrs['stages']} stages)" if "stages" in ds.attrs else "")
+        + (f", noise = {noise}" if noise and noise != "pcg64" else "")
         + f", horizon {ds.attrs['horizon']:g} s, wall {ds.attrs['wall_time_s']:.1f} s")
     if "accepted_steps" in ds.attrs:
         mode = (f"adaptive (rtol {ds.attrs['rtol']:g}, atol {ds.attrs['atol']:g})"

@@ -60,6 +60,8 @@ Num = Union[int, float]
 
 MAX_PERIODIC_WINDOWS = 1000
 """Most fault windows per actuator that ``[faults.periodic]`` may create over the horizon."""
+MAX_STAGES = 200
+"""The most Chebyshev stages per step of ``"sk-rock"`` (``[simulation] stages``)."""
 
 
 class _Base(BaseModel):
@@ -275,6 +277,11 @@ class SimulationCfg(_Base):
     dt_max: Num | None = _f(None, d="implicit methods, adaptive: largest step (default: "
                                     "no bound below the horizon)", units=_S,
                             range="> dt_min")
+    stages: int = _f(10, d="method sk-rock: Chebyshev stages per step (right-hand-side "
+                           "evaluations); stable for dt |lambda| up to about 1.93 stages^2 "
+                           "(10 was validated on vehicles at dt = 2^-13 s: "
+                           "docs/results/stiff_convergence.md)", units="count",
+                     range="1 .. 200")
 
 
 class ScenarioCfg(_Base):
@@ -545,6 +552,8 @@ class Scenario:
         Tolerances of the adaptive steps.
     dt_min, dt_max : float
         Step bounds of the implicit methods (``dt_max`` None: the horizon).
+    stages : int
+        Chebyshev stages per step of ``"sk-rock"``.
     raw : dict
         The scenario as a TOML-ready dict (with every override applied).
     source : str
@@ -574,6 +583,7 @@ class Scenario:
     atol: float = 1e-6
     dt_min: float = 1e-10
     dt_max: float | None = None
+    stages: int = 10
 
     @property
     def n_agents(self) -> int:
@@ -593,7 +603,7 @@ class Scenario:
 
     def replace(self, *, dt=None, horizon=None, noise_scale=None, record_every=None,
                 method=None, ftpf: str | None = None, rtol=None, atol=None, dt_min=None,
-                dt_max=None, adaptive=None) -> "Scenario":
+                dt_max=None, adaptive=None, stages=None) -> "Scenario":
         """Return a copy with simulation settings or the funnel changed.
 
         Parameters
@@ -602,6 +612,8 @@ class Scenario:
         method : str, optional
         rtol, atol, dt_min, dt_max : float, optional
         adaptive : bool, optional
+        stages : int, optional
+            Chebyshev stages of ``"sk-rock"``.
         ftpf : {"improved", "classic"}, optional
             ``"classic"`` makes the comparison FTPF (R2) the controller's funnel.
 
@@ -616,7 +628,7 @@ class Scenario:
         for key, val in (("dt", dt), ("horizon", horizon), ("noise_scale", noise_scale),
                          ("record_every", record_every), ("method", method),
                          ("rtol", rtol), ("atol", atol), ("dt_min", dt_min),
-                         ("dt_max", dt_max), ("adaptive", adaptive)):
+                         ("dt_max", dt_max), ("adaptive", adaptive), ("stages", stages)):
             if val is not None:
                 sim[key] = val
         if ftpf is not None:
@@ -832,6 +844,9 @@ def _parse(data: dict, source: str) -> Scenario:
         if sim.dt_min >= sim.dt_max:
             raise ScenarioError(f"must exceed simulation.dt_min = {sim.dt_min:g}",
                                 field="simulation.dt_max", value=sim.dt_max)
+    if not 1 <= sim.stages <= MAX_STAGES:
+        raise ScenarioError(f"must be an integer in 1 .. {MAX_STAGES} (the Chebyshev stages "
+                            "of method sk-rock)", field="simulation.stages", value=sim.stages)
 
     # faults -----------------------------------------------------------------
     n_act = [a.n_actuators for a in agents]
@@ -881,7 +896,8 @@ def _parse(data: dict, source: str) -> Scenario:
         noise_scale=float(sim.noise_scale), record_every=float(sim.record_every),
         method=sim.method, raw=copy.deepcopy(data), source=source,
         adaptive=bool(sim.adaptive), rtol=float(sim.rtol), atol=float(sim.atol),
-        dt_min=float(sim.dt_min), dt_max=None if sim.dt_max is None else float(sim.dt_max))
+        dt_min=float(sim.dt_min), dt_max=None if sim.dt_max is None else float(sim.dt_max),
+        stages=int(sim.stages))
     _check_initial_funnel(scenario)
     return scenario
 

@@ -4,12 +4,14 @@ Contract for adding a scheme
 ----------------------------
 A scheme is an njit step function of the lane kernel, registered with a
 :class:`fuzzybct._kernel.registry.Scheme` record (name, step, workspace, strong and
-weak order, calculus, implicit, embedded error estimate) and dispatched by id in
+weak order, calculus, implicit, embedded error estimate) and dispatched (by the token of
+its id, :func:`fuzzybct._kernel.loop.scheme_token`) in
 :func:`fuzzybct._kernel.loop.scheme_step`; see the contract in
 :mod:`fuzzybct._kernel`.  Every registered scheme runs through the order tests of
 ``tests/test_schemes.py`` (strong on GBM, strong and weak on OU, stability on a stiff
-linear SDE) by the same time loop as the closed loop.  ``"euler-maruyama"`` runs on
-the fixed-step lane loop (:mod:`fuzzybct._kernel.loop`); ``"backward-euler"`` and
+linear SDE) by the same time loop as the closed loop.  ``"euler-maruyama"`` and
+``"sk-rock"`` run on the fixed-step lane loop (:mod:`fuzzybct._kernel.loop`);
+``"backward-euler"`` and
 ``"trapezoidal"`` run on the adaptive/fixed-step lane loop
 (:mod:`fuzzybct._kernel.loop_adaptive`) on each path's virtual Brownian tree.
 
@@ -21,6 +23,17 @@ Schemes
     (strong order 1 for additive noise).  Explicit: stable only for
     ``dt`` below about ``2 / |lambda_max|`` of the closed loop's Jacobian,
     which here means ``dt`` of 1e-5 .. 3e-5 on the paper's scenarios.
+
+``"sk-rock"``
+    The explicit stabilised scheme SK-ROCK (Abdulle, Almuslimani and Vilmart 2018;
+    :mod:`fuzzybct._kernel.schemes.sk_rock`): ``s`` Chebyshev stages a step (``[simulation]
+    stages``), each one evaluation of the right-hand side, stable (mean square) for
+    ``dt |lambda|`` up to about ``1.93 s^2`` along the negative real axis instead of EM's
+    2, with the noise entering the first stage so that the stages damp it in the stiff
+    directions.  Strong order 0.5 (1 for additive noise), weak order 1, Ito; no
+    Jacobian, no Newton iteration, the explicit kernel's speed per evaluation.  Fixed
+    steps; it reads the same increments as EM (`noise`).  Validated on ``vehicles`` in
+    ``docs/results/stiff_convergence.md`` (section "The explicit stabilised scheme").
 
 ``"trapezoidal"``, ``"backward-euler"``
     Drift-implicit theta steps solved to convergence (Newton per follower block, block
@@ -47,7 +60,7 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["METHODS", "IMPLICIT_METHODS", "method_id"]
 
-METHODS: tuple[str, ...] = ("euler-maruyama", "backward-euler", "trapezoidal")
+METHODS: tuple[str, ...] = ("euler-maruyama", "backward-euler", "trapezoidal", "sk-rock")
 """Names of the available schemes, in kernel order (the ids of
 :mod:`fuzzybct._kernel.registry` and :data:`fuzzybct._kernel.loop_adaptive.METHOD_IDS`)."""
 

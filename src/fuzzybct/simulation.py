@@ -37,7 +37,7 @@ from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario, record_times
 from fuzzybct.controller import block_layout, young_weights
 from fuzzybct.errors import ScenarioError
-from fuzzybct.integrators import brownian_increments, method_id
+from fuzzybct.integrators import IMPLICIT_METHODS, brownian_increments, method_id
 
 __all__ = ["simulate", "closed_loop_rhs", "initial_state", "on_manifold", "DIVERGENCE_LIMIT"]
 
@@ -264,7 +264,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              atol: float | None = None, dt_min: float | None = None,
              dt_max: float | None = None, adaptive: bool | None = None,
              max_steps: float | None = None, first_path: int = 0,
-             noise: str = "pcg64") -> xr.Dataset:
+             noise: str = "pcg64", stages: int | None = None) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -288,7 +288,8 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         chunks).  ``"tree"``: drawn inside the kernel from each path's virtual Brownian
         tree (counter-based normals keyed by the path's ``SeedSequence``), the path that
         runs at any step size or adaptive steps read; ``brownian_substeps`` must be 1.
-        The implicit methods always read the tree (this option is for explicit EM).
+        The implicit methods always read the tree (this option is for the explicit
+        schemes, EM and ``"sk-rock"``).
     first_path : int
         Index of the first path (>= 0): a run of paths ``a .. b-1`` can be split into
         runs with ``first_path = a, a + k, ...`` that reproduce it path by path.
@@ -325,6 +326,12 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         path and the attributes ``adaptive``, ``rtol``, ``atol``, ``dt_min``,
         ``dt_max``, ``accepted_steps``, ``rejected_steps``, ``rhs_evaluations``,
         ``jacobian_evaluations``, ``newton_iterations`` (totals).
+    stages : int, optional
+        Method ``"sk-rock"`` (the explicit stabilised scheme): Chebyshev stages per step,
+        overriding ``[simulation] stages``.  Each step costs ``stages`` evaluations of the
+        right-hand side and is stable for ``dt |lambda|`` up to about ``1.93 stages^2``
+        (:func:`fuzzybct._kernel.schemes.sk_rock.stability_interval`); it runs in the
+        explicit lane kernel and reads `noise` as explicit EM does.
     chunk_steps : int, optional
         Steps per kernel call (rounded to a multiple of the record stride);
         default: about 32 MB of Brownian increments.  Results do not depend on it.
@@ -355,10 +362,10 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if any(v is not None for v in (dt, horizon, noise_scale, method, record_every, ftpf,
-                                   rtol, atol, dt_min, dt_max, adaptive)):
+                                   rtol, atol, dt_min, dt_max, adaptive, stages)):
         sc = sc.replace(dt=dt, horizon=horizon, noise_scale=noise_scale, method=method,
                         record_every=record_every, ftpf=ftpf, rtol=rtol, atol=atol,
-                        dt_min=dt_min, dt_max=dt_max, adaptive=adaptive)
+                        dt_min=dt_min, dt_max=dt_max, adaptive=adaptive, stages=stages)
     if int(paths) != paths or paths < 1:
         raise ScenarioError("must be an integer >= 1", field="paths", value=paths)
     if on_funnel_exit not in ("stop", "saturate"):
@@ -370,8 +377,9 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     if int(brownian_substeps) != brownian_substeps or brownian_substeps < 1:
         raise ScenarioError("must be an integer >= 1", field="brownian_substeps",
                             value=brownian_substeps)
-    mid = method_id(sc.method)
-    if mid != 0 and brownian_substeps != 1:
+    method_id(sc.method)
+    implicit = sc.method in IMPLICIT_METHODS
+    if implicit and brownian_substeps != 1:
         raise ScenarioError(f"the implicit method {sc.method!r} reads each path's Brownian "
                             "tree; brownian_substeps must be 1", field="brownian_substeps",
                             value=brownian_substeps)
@@ -388,7 +396,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
     if noise == "tree" and brownian_substeps != 1:
         raise ScenarioError("the Brownian tree needs brownian_substeps = 1", field="noise",
                             value=noise)
-    if mid == 0:
+    if not implicit:
         return _simulate_lanes(sc, paths=paths, seed=seed, first_path=first_path, noise=noise,
                                mu_clip=mu_clip, on_funnel_exit=on_funnel_exit,
                                brownian_substeps=int(brownian_substeps), threads=threads,
@@ -553,6 +561,8 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     ds.attrs["noise"] = ("external" if increments is not None
                          else ("tree" if tree else ("philox" if grid else "pcg64")))
     ds.attrs["rhs_evaluations"] = int(count[:, 0].sum())
+    if scheme.name == "sk-rock":
+        ds.attrs["stages"] = int(m.stages)
     return annotate(ds)  # again: the status variables and their notes
 
 
@@ -693,7 +703,8 @@ def _compile_lanes(mod, m, sid, S, ws_rows):
     from fuzzybct._kernel.compile import compile_notice
 
     with compile_notice(mod):
-        mod.run_chunk(m, sid, *mod.empty_chunk_args(m, np.zeros((1,) + S.shape[1:]), ws_rows, 0))
+        mod.run_chunk(m, mod.scheme_token(sid),
+                      *mod.empty_chunk_args(m, np.zeros((1,) + S.shape[1:]), ws_rows, 0))
 
 
 class _Progress:
