@@ -322,3 +322,28 @@ def test_cli_study_topologies_refuses_unknown_example(tmp_path, capsys):
     rc = cli.main(["study", "topologies", "boats", "--out", str(tmp_path)])
     assert rc == 2
     assert "error: " in capsys.readouterr().err
+
+
+def test_explicit_rows_of_the_stiff_study_read_the_references_trees():
+    """The study's `sk_rock` rows run in the explicit kernel (`simulate(noise="tree")`); EM
+    through that path and through the study's lane loop gives the same bits, so those
+    rows are on the reference's Brownian paths."""
+    from fuzzybct._kernel.loop_adaptive import simulate_lanes
+    from fuzzybct._kernel.rng import path_keys
+    from fuzzybct.studies.stiff_convergence import _explicit_run, _model
+
+    sc = load_scenario("vehicles")
+    m, x0 = _model(sc, 1.0)
+    hz, dt = 2.0 ** -6, 2.0 ** -17
+    a = simulate_lanes(m, path_keys(0, 3), x0, hz, "euler-maruyama", adaptive=False, dt=dt,
+                       lanes=16)
+    b = _explicit_run(sc, method="euler-maruyama", dt=dt, stages=0, paths=3, seed=0,
+                      horizon=hz, noise_scale=1.0, lanes=16)
+    rows = m.boff[:-1]
+    assert np.all(np.isfinite(a["x"][rows]))
+    np.testing.assert_array_equal(a["x"][rows], b["x"][rows])
+    np.testing.assert_array_equal(a["status"], b["status"])
+    c = _explicit_run(sc, method="sk-rock", dt=2.0 ** -13, stages=8, paths=3, seed=0,
+                      horizon=hz, noise_scale=1.0, lanes=16)
+    err = np.abs(c["x"][rows] - a["x"][rows]).max() / np.abs(a["x"][rows]).max()
+    assert 0 < err < 1e-2

@@ -43,6 +43,34 @@ def _model(scenario, noise_scale):
     return m, initial_state(scenario)
 
 
+def _explicit_run(sc, *, method, dt, stages, paths, seed, horizon, noise_scale, lanes):
+    """An explicit scheme of the lane kernel (:func:`fuzzybct.simulate`, ``noise="tree"``:
+    the same virtual Brownian tree per path as the reference), as the result dict of
+    :func:`fuzzybct._kernel.loop_adaptive.simulate_lanes`."""
+    from fuzzybct.simulation import simulate
+
+    ds = simulate(sc, paths=paths, seed=seed, horizon=horizon, dt=dt, record_every=horizon,
+                  noise_scale=noise_scale, method=method, noise="tree", threads=1,
+                  progress=False, **({"stages": stages} if stages else {}))
+    N = sc.n_agents
+    z = ds.max_abs_z_after_settling.values.T  # (N, P); NaN: none (the lane loop's -1)
+    zmax = np.where(np.isfinite(z), z, -1.0)
+    st = ds.status.values
+    n_steps = round(horizon / dt)
+    stop = ds.stop_time.values
+    steps = np.where(st == 0, n_steps, np.ceil(np.nan_to_num(stop / dt, nan=n_steps)))
+    ns = int(sum(3 * a.order + 2 for a in sc.agents))
+    x = np.full((ns, paths), np.nan)
+    boff = np.concatenate([[0], np.cumsum([3 * a.order + 2 for a in sc.agents])])
+    for i in range(N):
+        x[boff[i]] = ds.x.isel(time=-1, agent=i, state=0).values
+    per_step = (stages + 1 if method == "sk-rock" else 1) * N  # the loop's + the stages'
+    evals = float(np.mean(steps)) * per_step
+    return {"zmax": zmax, "accepted": steps, "rejected": np.zeros(paths),
+            "count": np.array([evals * paths / lanes, 0.0, 0.0, 0.0]), "x": x,
+            "wall": float(ds.attrs["wall_time_s"]), "status": st}
+
+
 def _stats(r, ref, n_agents, paths, lanes):
     z = r["zmax"]
     zr = ref["zmax"]
@@ -70,7 +98,8 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
                       noise_scale: float = 1.0, ref_k: int = 20, fixed_k=(12, 13, 14, 15, 16),
                       rtols=(1e-2, 1e-3, 1e-4), methods=("trapezoidal", "backward-euler"),
                       accept_rtol: float = 0.05, lanes: int = 16, em_k=(16, 17, 18),
-                      check_ref: bool = True, ref_cache=None, em_dt=(), log=print) -> dict:
+                      check_ref: bool = True, ref_cache=None, em_dt=(), sk_rock=(),
+                      log=print) -> dict:
     """Run the study (see the module docstring).
 
     Parameters
@@ -95,6 +124,10 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
         Extra explicit EM steps ``2**-k`` (for the cost comparison).
     em_dt : sequence of float
         Extra explicit EM steps in seconds, not dyadic (e.g. the ``1e-5`` of the cost goal).
+    sk_rock : sequence of (int, int)
+        Rows of the explicit stabilised scheme ``"sk-rock"``: ``(k, stages)`` for fixed
+        steps ``2**-k`` with that many stages, run by the explicit lane kernel on the same
+        trees (:func:`fuzzybct.simulate` with ``noise="tree"``; one thread).
     check_ref : bool
         Also run EM at ``2 ref_dt`` (the reference's own convergence check).
     ref_cache : path, optional
@@ -161,6 +194,11 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
         r = simulate_lanes(m, keys, x0, horizon, "euler-maruyama", adaptive=False, dt=float(dt),
                            lanes=lanes)
         add("fixed", "euler-maruyama", r, f"{dt:g}")
+    for k, stages in sk_rock:
+        r = _explicit_run(sc, method="sk-rock", dt=2.0 ** -int(k), stages=int(stages),
+                          paths=paths, seed=seed, horizon=horizon, noise_scale=noise_scale,
+                          lanes=lanes)
+        add("fixed", "sk-rock", r, f"2^-{int(k)}, s={int(stages)}")
     for meth in methods:
         for k in fixed_k:
             r = simulate_lanes(m, keys, x0, horizon, meth, adaptive=False, dt=2.0 ** -k,
