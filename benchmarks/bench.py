@@ -32,6 +32,11 @@ What is measured
     ``max_agent_steps`` is measured on a shorter horizon (and, in the quick
     profile, fewer paths) and extrapolated linearly in paths x steps; such
     numbers carry ``extrapolated: true`` and ``wall_s_extrapolated_from``.
+``W2_validated``
+    W2 with the best method that the stiff convergence study validated on ``vehicles``
+    at the printed noise (:data:`W2_VALIDATED`: ``sk-rock`` at ``2^-13`` s with 8
+    stages, ``docs/results/stiff_convergence.md``), its increments drawn in the kernel;
+    ``speedup_vs_peer`` against ``W2_peer`` when that ran.
 ``W2_peer``
     The NumPy peer on W2 at explicit EM's stable ``dt = 1e-5``, always
     extrapolated: the median time per step of a measured run with the same
@@ -189,7 +194,8 @@ TINY = BenchProfile(name="tiny", repeats=1, max_agent_steps=2e4, max_paths=4,
 
 PROFILES = {"quick": QUICK, "full": FULL, "tiny": TINY}
 
-PARTS = ("agreement", "throughput", "W1", "W2", "W2_peer", "W3", "W4", "scaling", "work")
+PARTS = ("agreement", "throughput", "W1", "W2", "W2_peer", "W2_validated", "W3", "W4",
+         "scaling", "work")
 """The parts of :func:`run_bench`, in the order they run (``W2_peer`` needs ``W2``)."""
 
 
@@ -444,15 +450,28 @@ def _rel_dev(a, b, axes) -> float:
 # ---------------------------------------------------------------------------
 
 
+W2_VALIDATED = {"method": "sk-rock", "dt": 2.0 ** -13, "stages": 8,
+                "source": "docs/results/stiff_convergence.md, section 'The explicit "
+                          "stabilised scheme': 2.8 % in E max|z| after T_s against EM at "
+                          "2^-20 s on the same trees (64 paths over 20 s), no path lost"}
+"""The cheapest run of ``vehicles`` at the printed noise that the stiff convergence study
+accepted (W2 with the best validated method)."""
+
+EXPLICIT = ("euler-maruyama", "sk-rock")
+"""The schemes of the explicit kernel (fixed steps, increments drawn in the kernel)."""
+
+
 def _kernel_run(sc, *, paths, nsteps, dt, threads=None, method="euler-maruyama",
-                noise_scale=None, seed=0, record_every=None, noise="pcg64"):
+                noise_scale=None, seed=0, record_every=None, noise="pcg64", stages=None):
     """One simulate() call; returns (loop seconds, call seconds, dataset)."""
     from fuzzybct.simulation import simulate
 
     rec = record_every if record_every is not None else nsteps * dt
     c0 = _cpu_s()
     t0 = time.perf_counter()
-    fixed = {} if method == "euler-maruyama" else {"adaptive": False}  # implicit: at dt
+    fixed = {} if method in EXPLICIT else {"adaptive": False}  # implicit: at dt
+    if stages is not None:
+        fixed["stages"] = int(stages)
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt, method=method,
                   noise_scale=noise_scale, record_every=rec, threads=threads, progress=False,
                   noise=noise, **fixed)
@@ -708,7 +727,7 @@ def _plan(paths: int, agents: int, steps: int, profile: BenchProfile, budget=Non
 
 def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
              profile: BenchProfile, record_samples: int = 200, memory: bool = False,
-             log: Callable[[str], None] = print) -> dict:
+             log: Callable[[str], None] = print, choice: dict | None = None) -> dict:
     """Time one 20 s workload at its accuracy-matched method and dt.
 
     Parameters
@@ -730,6 +749,9 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
         Also measure the peak resident memory of the call.
     log : callable
         Receives one line per repetition.
+    choice : dict, optional
+        ``method``, ``dt``, ``source`` and (``sk-rock``) ``stages`` to run at instead of
+        :func:`accuracy_matched`'s choice (:data:`W2_VALIDATED`).
 
     Returns
     -------
@@ -746,11 +768,12 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
                             threads=1)[0] / 500 for _ in range(3)]
         return _median(vals)
 
-    choice = accuracy_matched(scenario, noise, step_cost=step_cost)
-    dt, method = choice["dt"], choice["method"]
-    # explicit EM with the increments drawn inside the kernel (the fastest source; the
-    # implicit methods always read each path's Brownian tree)
-    source = "philox" if method == "euler-maruyama" else "tree"
+    if choice is None:
+        choice = accuracy_matched(scenario, noise, step_cost=step_cost)
+    dt, method, stages = choice["dt"], choice["method"], choice.get("stages")
+    # the explicit schemes with the increments drawn inside the kernel (the fastest
+    # source; the implicit methods always read each path's Brownian tree)
+    source = "philox" if method in EXPLICIT else "tree"
     steps = int(round(HORIZON / dt))
     N = sc.n_agents
     p_run, s_run = _plan(paths, N, steps, profile)
@@ -762,7 +785,7 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
         with PeakRSS() as mem:
             loop, call, ds = _kernel_run(sc, paths=p_run, nsteps=s_run, dt=dt, method=method,
                                          noise_scale=noise, seed=profile.seed,
-                                         record_every=rec, noise=source)
+                                         record_every=rec, noise=source, stages=stages)
         loops.append(loop)
         calls.append(call)
         rss.append(mem.peak_mb)
@@ -782,7 +805,7 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
     exact = (p_run, s_run) == (paths, steps)
     wall = call_m if exact else (call_m - loop_m) + loop_m * factor
     out = {"scenario": scenario, "paths": paths, "horizon": HORIZON, "method": method,
-           "dt": dt, "noise_scale": noise, "noise": source,
+           "dt": dt, "stages": stages, "noise_scale": noise, "noise": source,
            "accuracy_choice": choice["source"],
            "agents": N, "steps": steps, "wall_s": wall,
            "agent_steps_per_s": N * done_total / loop_m,
@@ -1264,7 +1287,8 @@ REQUIRED_KEYS = (
     "throughput.by_paths", "W1.wall_s", "W2.wall_s", "W2.paths", "W2.method",
     "W2.dt", "W2.peak_rss_mb", "W2_peer.wall_s_estimated", "W2.speedup_vs_peer",
     "W3.wall_s", "W4.holds", "W4.candidates", "scaling.exponent",
-    "work.work_per_agent_step", "peer_agreement.numpy.max_rel_dev",
+    "work.work_per_agent_step", "peer_agreement.numpy.max_rel_dev", "W2_validated.wall_s",
+    "W2_validated.speedup_vs_peer",
 )
 """Dotted keys every complete result of :func:`run_bench` has (W4.wall_s/dt may be null if
 no candidate held)."""
@@ -1364,6 +1388,12 @@ def run_bench(profile: BenchProfile = QUICK, log: Callable[[str], None] = print,
     part("W2_peer", lambda: w2_peer(profile, res["W2"], log))
     if "W2_peer" in res:
         res["W2"]["speedup_vs_peer"] = res["W2_peer"]["wall_s_estimated"] / res["W2"]["wall_s"]
+    part("W2_validated", lambda: workload("W2_validated", "vehicles", paths=1000,
+                                          noise_scale=None, profile=profile, log=log,
+                                          choice=W2_VALIDATED))
+    if "W2_validated" in res and "W2_peer" in res:
+        res["W2_validated"]["speedup_vs_peer"] = (res["W2_peer"]["wall_s_estimated"]
+                                                  / res["W2_validated"]["wall_s"])
     part("W3", lambda: workload("W3", "numerical", paths=256, noise_scale=0.01,
                                 profile=profile, log=log))
     part("W4", lambda: w4(profile, log))
@@ -1404,6 +1434,15 @@ def _goals(res: dict) -> dict:
     if "W2_peer" in res:
         v = res["W2"]["speedup_vs_peer"]
         goals["speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v, "met": v >= 100.0}
+    if "W2_validated" in res:
+        w = res["W2_validated"]
+        goals["W2_validated_wall_s_le_60"] = {"target": 60.0, "value": w["wall_s"],
+                                              "met": w["wall_s"] <= 60.0,
+                                              "extrapolated": w["extrapolated"]}
+        if "speedup_vs_peer" in w:
+            v = w["speedup_vs_peer"]
+            goals["W2_validated_speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v,
+                                                            "met": v >= 100.0}
     if "scaling" in res:
         v = res["scaling"]["exponent"]
         goals["scaling_exponent_le_1.05"] = {"target": 1.05, "value": v, "met": v <= 1.05}
@@ -1540,12 +1579,13 @@ def bench_table(res: dict):
                           f"{f(r['kernel_1thread_philox_over_jax_per_core'])} / "
                           f"{f(r['kernel_2threads_philox_over_1thread_wall'])}",
                           "the same with the increments drawn inside the kernel")
-    for key in ("W1", "W2", "W3"):
+    for key in ("W1", "W2", "W2_validated", "W3"):
         if key not in res:
             continue
         d = res[key]
         t.add_row(f"{key} wall", f(d["wall_s"], " s") + ex(d),
-                  f"{d['scenario']}, {d['paths']} paths, 20 s, {d['method']} dt={d['dt']:g}, "
+                  f"{d['scenario']}, {d['paths']} paths, 20 s, {d['method']} dt={d['dt']:g}"
+                  + (f" ({d['stages']} stages)" if d.get("stages") else "") + ", "
                   f"noise {d['noise_scale']:g}" + (f" ({d['noise']} increments)"
                                                    if d.get("noise") else ""))
     if "W2" in res:
@@ -1554,6 +1594,9 @@ def bench_table(res: dict):
         t.add_row("W2_peer wall (estimated)", f(res["W2_peer"]["wall_s_estimated"], " s"),
                   "NumPy peer, EM dt=1e-5, from a measured shorter run")
         t.add_row("W2 speed-up vs peer", f(res["W2"]["speedup_vs_peer"], "x"), "side by side")
+    if "speedup_vs_peer" in res.get("W2_validated", {}):
+        t.add_row("W2_validated speed-up vs peer", f(res["W2_validated"]["speedup_vs_peer"], "x"),
+                  "the peer at its stable dt = 1e-5")
     if "W4" in res:
         w = res["W4"]
         t.add_row("W4 holds / dt / wall",

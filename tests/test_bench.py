@@ -240,6 +240,11 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
     assert data["W2_peer"]["extrapolated"] is True
     assert math.isclose(data["W2"]["speedup_vs_peer"],
                         data["W2_peer"]["wall_s_estimated"] / data["W2"]["wall_s"])
+    wv = data["W2_validated"]
+    assert (wv["method"], wv["dt"], wv["stages"]) == ("sk-rock", 2.0 ** -13, 8)
+    assert wv["paths"] == 1000 and wv["wall_s"] > 0 and wv["noise"] == "philox"
+    assert math.isclose(wv["speedup_vs_peer"],
+                        data["W2_peer"]["wall_s_estimated"] / wv["wall_s"])
     assert all(set(c) >= {"method", "dt", "held"} for c in data["W4"]["candidates"])
     for kind in ("ring", "random"):
         rows = data["scaling"]["kinds"][kind]["rows"]
@@ -250,7 +255,8 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
     P = bench.TINY.throughput_paths[0]
     expected = {f"kernel_ge_10x_numpy_per_core_{P}_paths",
                 f"kernel_philox_ge_10x_numpy_per_core_{P}_paths", "W2_wall_s_le_60",
-                "speedup_vs_peer_ge_100", "scaling_exponent_le_1.05"}
+                "speedup_vs_peer_ge_100", "scaling_exponent_le_1.05",
+                "W2_validated_wall_s_le_60", "W2_validated_speedup_vs_peer_ge_100"}
     if row["peer_jax"].get("available", True):
         expected |= {f"kernel_ge_5x_jax_per_core_{P}_paths",
                      f"kernel_philox_ge_5x_jax_per_core_{P}_paths"}

@@ -1005,7 +1005,7 @@ def bench(
     repeats: Optional[int] = typer.Option(None, help="Repetitions of every timing (>= 3)."),
     only: Optional[str] = typer.Option(
         None, "--only", help="Comma-separated parts to run (agreement, throughput, W1, W2, "
-                             "W2_peer, W3, W4, scaling, work); default all."),
+                             "W2_peer, W2_validated, W3, W4, scaling, work); default all."),
     paths: Optional[str] = typer.Option(
         None, "--paths", help="Comma-separated path counts of the throughput rows "
                               "(default: full 256,1000; quick 256)."),
