@@ -352,3 +352,29 @@ def test_the_compile_notice_announces_the_last_measured_compile(tmp_path, monkey
     (tmp_path / "compile_seconds.json").write_text("not json")
     assert (kcompile.compile_notice(mod).estimate()
             == kcompile.compile_notice.ESTIMATE_S["run_blocks"])
+
+
+def test_the_cache_check_tells_each_schemes_kernel_apart(tmp_path):
+    """Each explicit scheme compiles a kernel of its own (loop.scheme_token): the cache
+    check (and so the compile notice) looks for that scheme's, in a fresh cache."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "from fuzzybct._kernel import compile as kc, loop\n"
+        "from fuzzybct.simulation import simulate\n"
+        "em, sk = loop.scheme_token(0), loop.scheme_token(3)\n"
+        "print(kc.kernel_cached(loop, em), kc.kernel_cached(loop, sk))\n"
+        "simulate('vehicles', paths=1, horizon=1e-4, dt=1e-5, record_every=1e-5,"
+        " progress=False)\n"
+        "print(kc.kernel_cached(loop, em), kc.kernel_cached(loop, sk),"
+        " kc.kernel_cached(loop))\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "FUZZYBCT_QUIET_COMPILE": "1",
+           "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep
+           + os.environ.get("PYTHONPATH", "")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True).stdout.split("\n")
+    assert out[0] == "False False"
+    assert out[1] == "True False True"

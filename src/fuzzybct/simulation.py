@@ -702,9 +702,10 @@ def _compile_lanes(mod, m, sid, S, ws_rows):
     say so with a spinner when it is not cached yet."""
     from fuzzybct._kernel.compile import compile_notice
 
-    with compile_notice(mod):
-        mod.run_chunk(m, mod.scheme_token(sid),
-                      *mod.empty_chunk_args(m, np.zeros((1,) + S.shape[1:]), ws_rows, 0))
+    token = mod.scheme_token(sid)
+    with compile_notice(mod, token):
+        mod.run_chunk(m, token, *mod.empty_chunk_args(m, np.zeros((1,) + S.shape[1:]), ws_rows,
+                                                      0))
 
 
 class _Progress:

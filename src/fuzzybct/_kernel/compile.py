@@ -173,18 +173,29 @@ def kernel_for(sc):
     return mod, ids
 
 
-def kernel_cached(module) -> bool:
-    """Whether numba's on-disk cache holds a compiled ``run_chunk`` of `module`."""
+def kernel_cached(module, token=None) -> bool:
+    """Whether numba's on-disk cache holds a compiled ``run_chunk`` of `module`; with a
+    scheme `token` (:func:`fuzzybct._kernel.loop.scheme_token`), the kernel of that
+    scheme (each explicit scheme compiles one of its own)."""
     try:
         cache = module.run_chunk._cache
-        return os.path.exists(os.path.join(cache._cache_path, cache._cache_file._index_name))
+        if not os.path.exists(os.path.join(cache._cache_path, cache._cache_file._index_name)):
+            return False
+        if token is None:
+            return True
+        import numba
+
+        want = numba.typeof(token)
+        return any(len(key[0]) > 1 and key[0][1] == want
+                   for key in cache._cache_file._load_index())
     except Exception:  # noqa: BLE001 - used for a message only
         return False
 
 
 class compile_notice:
     """Context manager: a spinner "compiling the kernel (first run, about N s)" on
-    stderr while a kernel that is not in the disk cache compiles.
+    stderr while a kernel that is not in the disk cache compiles (``token``: the
+    explicit loop's kernel of that scheme, see :func:`kernel_cached`).
 
     ``N`` is the duration of the last compile of the same loop measured on this machine
     (kept in ``compile_seconds.json`` of :func:`cache_root`), else :attr:`ESTIMATE_S`.
@@ -195,8 +206,9 @@ class compile_notice:
     (25 s CPU measured on the 2-core reference machine), the implicit loop and the
     initial filters of the implicit loop."""
 
-    def __init__(self, module):
+    def __init__(self, module, token=None):
         self.module = module
+        self.token = token
         self.status = None
         self.t0 = None
         fn = getattr(module, "run_chunk", None)
@@ -217,7 +229,7 @@ class compile_notice:
         return int(5 * math.ceil(max(v, 1.0) / 5))
 
     def __enter__(self):
-        if kernel_cached(self.module) or os.environ.get("FUZZYBCT_QUIET_COMPILE"):
+        if kernel_cached(self.module, self.token) or os.environ.get("FUZZYBCT_QUIET_COMPILE"):
             return self
         self.t0 = time.perf_counter()
         try:
