@@ -1426,23 +1426,17 @@ def _goals(res: dict) -> dict:
             if v is not None:
                 goals[f"2threads{tag}_ge_1.8x_1thread_1000_paths"] = {
                     "target": 1.8, "value": v, "met": v >= 1.8}
-    if "W2" in res:
-        w2 = res["W2"]
-        goals["W2_wall_s_le_60"] = {"target": 60.0, "value": w2["wall_s"],
-                                    "met": w2["wall_s"] <= 60.0,
-                                    "extrapolated": w2["extrapolated"]}
-    if "W2_peer" in res:
-        v = res["W2"]["speedup_vs_peer"]
-        goals["speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v, "met": v >= 100.0}
-    if "W2_validated" in res:
-        w = res["W2_validated"]
-        goals["W2_validated_wall_s_le_60"] = {"target": 60.0, "value": w["wall_s"],
-                                              "met": w["wall_s"] <= 60.0,
-                                              "extrapolated": w["extrapolated"]}
+    for key, prefix in (("W2", ""), ("W2_validated", "W2_validated_")):
+        w = res.get(key)
+        if w is None:
+            continue
+        goals[f"{key}_wall_s_le_60"] = {"target": 60.0, "value": w["wall_s"],
+                                        "met": w["wall_s"] <= 60.0,
+                                        "extrapolated": w["extrapolated"]}
         if "speedup_vs_peer" in w:
             v = w["speedup_vs_peer"]
-            goals["W2_validated_speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v,
-                                                            "met": v >= 100.0}
+            goals[f"{prefix}speedup_vs_peer_ge_100"] = {"target": 100.0, "value": v,
+                                                        "met": v >= 100.0}
     if "scaling" in res:
         v = res["scaling"]["exponent"]
         goals["scaling_exponent_le_1.05"] = {"target": 1.05, "value": v, "met": v <= 1.05}

@@ -12,26 +12,14 @@ import numpy as np
 
 from ..registry import Scheme, register
 
-__all__ = ["em_step", "em_workspace", "EULER_MARUYAMA"]
+__all__ = ["em_step", "em_workspace", "add_noise", "EULER_MARUYAMA"]
 
 
-@numba.njit(cache=True, error_model="numpy", _nrt=False)
-def em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """One Euler-Maruyama step of every lane (masked lanes are computed too).
-
-    ``f``, ``g`` are the drift and diffusion at ``(t, s)``, evaluated by the time
-    loop (first same as last); noise enters the plant rows of each agent only,
-    agent ``i`` reading its own columns ``dW[noff[i]:noff[i+1]]``.
-    """
-    ns = s.shape[0]
-    L = s.shape[1]
-    for a in range(ns):
-        sa = s[a]
-        fa = f[a]
-        sn = s_new[a]
-        for l in range(L):
-            sn[l] = sa[l] + fa[l] * h[l]
-    acc = ws[0]
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def add_noise(m, g, dW, acc, out):
+    """``out[a] += noise_scale sum_c g[a, c] dW[c]`` on each agent's plant rows ``a``, agent
+    ``i`` reading its own columns ``dW[noff[i]:noff[i+1]]`` (``acc``: a scratch row)."""
+    L = out.shape[1]
     ns_scale = m.noise_scale
     for i in range(m.N):
         r0 = m.noff[i]
@@ -46,9 +34,28 @@ def em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
                 dw = dW[r0 + rr]
                 for l in range(L):
                     acc[l] += ga[l] * dw[l]
-            sn = s_new[a]
+            sn = out[a]
             for l in range(L):
                 sn[l] += ns_scale * acc[l]
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def em_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
+    """One Euler-Maruyama step of every lane (masked lanes are computed too).
+
+    ``f``, ``g`` are the drift and diffusion at ``(t, s)``, evaluated by the time
+    loop (first same as last); noise enters the plant rows of each agent only
+    (:func:`add_noise`).
+    """
+    ns = s.shape[0]
+    L = s.shape[1]
+    for a in range(ns):
+        sa = s[a]
+        fa = f[a]
+        sn = s_new[a]
+        for l in range(L):
+            sn[l] = sa[l] + fa[l] * h[l]
+    add_noise(m, g, dW, ws[0], s_new)
     for l in range(L):
         err[l] = 0.0
         info[l] = 0

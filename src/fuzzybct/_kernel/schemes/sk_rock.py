@@ -38,6 +38,7 @@ import numpy as np
 from ..registry import Scheme, register
 from ..rhs import rhs_eval
 from ..status import INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_STATUS_OFFSET
+from .euler_maruyama import add_noise
 
 __all__ = ["skrock_step", "skrock_workspace", "skrock_coefficients", "stability_interval",
            "ETA", "SK_ROCK"]
@@ -122,19 +123,7 @@ def skrock_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, 
         qa = Q[a]
         for l in range(L):
             qa[l] = 0.0
-    nsc = m.noise_scale
-    for i in range(m.N):
-        r0 = m.noff[i]
-        r = m.noff[i + 1] - r0
-        o = m.boff[i]
-        for j in range(m.order[i]):  # the plant rows (every row of the linear test SDE)
-            a = o + j
-            qa = Q[a]
-            for rr in range(r):
-                ga = g[a, rr]
-                dw = dW[r0 + rr]
-                for l in range(L):
-                    qa[l] += nsc * ga[l] * dw[l]
+    add_noise(m, g, dW, A[0], Q)  # A is free until stage 1 writes K_1
     for l in range(L):
         info[l] = 0
         st[l] = 0
@@ -159,24 +148,17 @@ def skrock_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, 
         r0 = j % 3
         K2 = s if j <= 2 else (A if r2 == 1 else (B if r2 == 2 else C))
         K0 = A if r0 == 1 else (B if r0 == 2 else C)
-        if j == 1:
-            tj = w0
-            bj = 1.0 / w0
-            mu = mu1
-            nu = 1.0
-            kap = 0.0
-        else:
-            tj = 2.0 * w0 * tm1 - tm2
-            bj = 1.0 / tj
-            mu = 2.0 * w1 * bj / bjm1
-            nu = 2.0 * w0 * bj / bjm1
-            kap = -bj / bjm2
+        # the recurrence's coefficients (stage 1 uses mu_1 and kappa_1 only)
+        tj = 2.0 * w0 * tm1 - tm2
+        bj = 1.0 / tj
+        mu = mu1 if j == 1 else 2.0 * w1 * bj / bjm1
+        nu = 2.0 * w0 * bj / bjm1
+        kap = -bj / bjm2
         for l in range(L):
             err[l] = t[l] + cm1 * h[l]
         K1 = C if j == 1 else (A if r1 == 1 else (B if r1 == 2 else C))  # K_{j-1}
         rhs_eval(m, err, K1, f, g, out, st, tmp, xb, fb, gb)
         _stage_status(m, st, out, info, L)
-        qk = kap1 if j == 1 else 0.0
         for a in range(ns):
             k1 = K1[a]
             k2 = K2[a]
@@ -185,14 +167,14 @@ def skrock_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count, out, 
             qa = Q[a]
             if j == 1:  # K_1 = X + mu_1 h f + kappa_1 Q
                 for l in range(L):
-                    k0[l] = s[a, l] + mu * h[l] * fa[l] + qk * qa[l]
+                    k0[l] = s[a, l] + mu * h[l] * fa[l] + kap1 * qa[l]
             else:
                 for l in range(L):
                     k0[l] = mu * h[l] * fa[l] + nu * k1[l] + kap * k2[l]
         cj = mu if j == 1 else mu + nu * cm1 + kap * cm2
         cm2 = cm1
         cm1 = cj
-        if j > 1:
+        if j > 1:  # T_1 = omega_0 and b_1 = 1 / omega_0 are the initial values
             bjm2 = bjm1
             bjm1 = bj
             tm2 = tm1
