@@ -338,12 +338,12 @@ def test_explicit_rows_of_the_stiff_study_read_the_references_trees():
     a = simulate_lanes(m, path_keys(0, 3), x0, hz, "euler-maruyama", adaptive=False, dt=dt,
                        lanes=16)
     b = _explicit_run(sc, method="euler-maruyama", dt=dt, stages=0, paths=3, seed=0,
-                      horizon=hz, noise_scale=1.0, lanes=16)
+                      horizon=hz, noise_scale=1.0, lanes=16, boff=m.boff)
     rows = m.boff[:-1]
     assert np.all(np.isfinite(a["x"][rows]))
     np.testing.assert_array_equal(a["x"][rows], b["x"][rows])
     np.testing.assert_array_equal(a["status"], b["status"])
     c = _explicit_run(sc, method="sk-rock", dt=2.0 ** -13, stages=8, paths=3, seed=0,
-                      horizon=hz, noise_scale=1.0, lanes=16)
+                      horizon=hz, noise_scale=1.0, lanes=16, boff=m.boff)
     err = np.abs(c["x"][rows] - a["x"][rows]).max() / np.abs(a["x"][rows]).max()
     assert 0 < err < 1e-2

@@ -281,7 +281,7 @@ class SimulationCfg(_Base):
                            "evaluations); stable for dt |lambda| up to about 1.93 stages^2 "
                            "(10 was validated on vehicles at dt = 2^-13 s: "
                            "docs/results/stiff_convergence.md)", units="count",
-                     range="1 .. 200")
+                     range=f"1 .. {MAX_STAGES}")
 
 
 class ScenarioCfg(_Base):

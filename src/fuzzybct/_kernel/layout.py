@@ -93,8 +93,7 @@ def halfgrid_polys(h1, h2, k1tab, k2tab):
 _EMPTY3 = np.zeros((1, 1, 1))
 
 
-def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None,
-         stages: int | None = None) -> KernelModel:
+def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel:
     """Build the :class:`KernelModel` of a scenario (problem 0, the closed loop).
 
     Parameters
@@ -108,9 +107,6 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None,
     dyn_ids : sequence of int, optional
         Kernel model id of each agent (see :mod:`fuzzybct._kernel.compile`);
         default: built-in ids only.
-    stages : int, optional
-        Stages of the ``"sk-rock"`` scheme (default: the scenario's ``[simulation]
-        stages``); read by no other scheme.
 
     Returns
     -------
@@ -146,7 +142,7 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None,
         leader_kind=int(pk.leader_kind), leader_params=_f(pk.leader_params),
         noise_scale=float(noise_scale), mu_clip=float(mu_clip),
         ts_settle=float(ts) if ts is not None else 0.0, rtol=1e-3, atol=1e-6,
-        stages=int(getattr(sc, "stages", 10) if stages is None else stages),
+        stages=int(sc.stages),  # read by "sk-rock" only
         lin_A=_EMPTY2, lin_a=np.zeros(1), lin_B=_EMPTY3, lin_b=_EMPTY2,
     )
 

@@ -43,10 +43,11 @@ def _model(scenario, noise_scale):
     return m, initial_state(scenario)
 
 
-def _explicit_run(sc, *, method, dt, stages, paths, seed, horizon, noise_scale, lanes):
+def _explicit_run(sc, *, method, dt, stages, paths, seed, horizon, noise_scale, lanes, boff):
     """An explicit scheme of the lane kernel (:func:`fuzzybct.simulate`, ``noise="tree"``:
     the same virtual Brownian tree per path as the reference), as the result dict of
-    :func:`fuzzybct._kernel.loop_adaptive.simulate_lanes`."""
+    :func:`fuzzybct._kernel.loop_adaptive.simulate_lanes` (``boff``: the model's block
+    offsets)."""
     from fuzzybct.simulation import simulate
 
     ds = simulate(sc, paths=paths, seed=seed, horizon=horizon, dt=dt, record_every=horizon,
@@ -59,9 +60,7 @@ def _explicit_run(sc, *, method, dt, stages, paths, seed, horizon, noise_scale, 
     n_steps = round(horizon / dt)
     stop = ds.stop_time.values
     steps = np.where(st == 0, n_steps, np.ceil(np.nan_to_num(stop / dt, nan=n_steps)))
-    ns = int(sum(3 * a.order + 2 for a in sc.agents))
-    x = np.full((ns, paths), np.nan)
-    boff = np.concatenate([[0], np.cumsum([3 * a.order + 2 for a in sc.agents])])
+    x = np.full((int(boff[-1]), paths), np.nan)
     for i in range(N):
         x[boff[i]] = ds.x.isel(time=-1, agent=i, state=0).values
     per_step = (stages + 1 if method == "sk-rock" else 1) * N  # the loop's + the stages'
@@ -197,7 +196,7 @@ def stiff_convergence(scenario_name: str, *, horizon: float, paths: int, seed: i
     for k, stages in sk_rock:
         r = _explicit_run(sc, method="sk-rock", dt=2.0 ** -int(k), stages=int(stages),
                           paths=paths, seed=seed, horizon=horizon, noise_scale=noise_scale,
-                          lanes=lanes)
+                          lanes=lanes, boff=m.boff)
         add("fixed", "sk-rock", r, f"2^-{int(k)}, s={int(stages)}")
     for meth in methods:
         for k in fixed_k:
