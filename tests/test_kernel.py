@@ -354,6 +354,7 @@ def test_the_compile_notice_announces_the_last_measured_compile(tmp_path, monkey
             == kcompile.compile_notice.ESTIMATE_S["run_blocks"])
 
 
+@pytest.mark.slow  # compiles EM's kernel in a fresh cache (about 30 s)
 def test_the_cache_check_tells_each_schemes_kernel_apart(tmp_path):
     """Each explicit scheme compiles a kernel of its own (loop.scheme_token): the cache
     check (and so the compile notice) looks for that scheme's, in a fresh cache."""
