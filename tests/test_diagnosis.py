@@ -188,3 +188,43 @@ def test_check_names_the_coupling_mode_of_numerical_antagonistic():
     text = " ".join(res.output.split())
     assert "coupling mode (short run" in text
     assert re.search(r"on agents 1, 2 .*the coupling between them makes it", text)
+
+
+def test_stiffness_along_reads_the_records_of_the_path_asked_for():
+    """`stiffness_along` rebuilds each record's state of the path asked for: at t = 0 it
+    gives the explicit limit of the Jacobian at the scenario's initial state, and path 1
+    of a two-path result is path 0 of that result cut to path 1."""
+    from fuzzybct.diagnosis import stiffness_along
+    from fuzzybct.simulation import simulate
+
+    sc = load_scenario("vehicles")
+    ds = simulate(sc, paths=2, seed=3, dt=1e-5, horizon=2e-3, record_every=1e-3,
+                  progress=False, noise="philox")
+    st = stiffness_along(sc, ds, path=1)
+    assert st.sizes["time"] == 3 and st.attrs["path"] == 1
+    lam0 = np.linalg.eigvals(drift_jacobian(sc, initial_state(sc), 0.0))
+    assert st.explicit_limit.values[0] == pytest.approx(explicit_stability_limit(lam0),
+                                                        rel=1e-9)
+    assert abs(complex(st.fastest_real[0], st.fastest_imag[0])) == pytest.approx(
+        np.max(np.abs(lam0)), rel=1e-9)
+    # the noise moved the two paths apart after t = 0: the records differ, and each is
+    # read from its own path
+    one = stiffness_along(sc, ds.isel(path=[1]), path=0, start=1e-3)
+    np.testing.assert_array_equal(one.explicit_limit.values, st.explicit_limit.values[1:])
+    other = stiffness_along(sc, ds, path=0, start=1e-3)
+    assert not np.array_equal(other.max_abs_u.values, one.max_abs_u.values)
+    np.testing.assert_array_equal(
+        one.max_abs_u.values, np.abs(ds.u.values[1, 1:]).max(axis=(1, 2)))
+
+
+def test_stiffness_along_refuses_a_path_outside_the_result():
+    from fuzzybct.diagnosis import stiffness_along
+    from fuzzybct.errors import ScenarioError
+    from fuzzybct.simulation import simulate
+
+    ds = simulate("vehicles", paths=1, dt=1e-5, horizon=1e-3, record_every=1e-3,
+                  progress=False, noise="philox")
+    with pytest.raises(ScenarioError, match=r"path = 1: the result has 1 path"):
+        stiffness_along("vehicles", ds, path=1)
+    with pytest.raises(ScenarioError, match=r"start = 0.5 > stop = 0.1"):
+        stiffness_along("vehicles", ds, start=0.5, stop=0.1)

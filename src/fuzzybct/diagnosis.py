@@ -38,7 +38,7 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "coupling_modes",
            "coupling_modes_along", "diagnose",
-           "drift_jacobian", "em_growth_rate", "explicit_stability_limit"]
+           "drift_jacobian", "em_growth_rate", "explicit_stability_limit", "stiffness_along"]
 
 _FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differences
 
@@ -361,22 +361,23 @@ class Diagnosis:
     recommendations: tuple = field(default_factory=tuple)
 
 
-def _state_at(ds, sc: Scenario, k: int) -> np.ndarray:
-    """Rebuild path 0's state vector at record ``k`` of a result."""
+def _state_at(ds, sc: Scenario, k: int, path: int = 0) -> np.ndarray:
+    """Rebuild the state vector of path (position) `path` at record ``k`` of a result."""
     from fuzzybct.controller import block_layout
 
     boff = _block_offsets(sc)
     s = np.empty(boff[-1])
+    p = path
     for i, a in enumerate(sc.agents):
         n = a.order
         lay = block_layout(n)
         blk = np.empty(3 * n + 2)
-        blk[lay["x"]] = ds["x"].values[0, k, i, :n]
-        blk[lay["alpha_star"]] = ds["alpha_star"].values[0, k, i, :n - 1]
-        blk[lay["eta"]] = ds["eta"].values[0, k, i, :n]
-        blk[lay["theta_hat"]] = ds["theta_hat"].values[0, k, i]
-        blk[lay["vartheta_hat"]] = ds["vartheta_hat"].values[0, k, i]
-        blk[lay["phi_hat"]] = ds["phi_hat"].values[0, k, i]
+        blk[lay["x"]] = ds["x"].values[p, k, i, :n]
+        blk[lay["alpha_star"]] = ds["alpha_star"].values[p, k, i, :n - 1]
+        blk[lay["eta"]] = ds["eta"].values[p, k, i, :n]
+        blk[lay["theta_hat"]] = ds["theta_hat"].values[p, k, i]
+        blk[lay["vartheta_hat"]] = ds["vartheta_hat"].values[p, k, i]
+        blk[lay["phi_hat"]] = ds["phi_hat"].values[p, k, i]
         s[boff[i]:boff[i + 1]] = blk
     return s
 
@@ -539,6 +540,98 @@ def coupling_modes_along(scenario, ds, *, samples: int = _RUN_SAMPLES) -> list:
         except ScenarioError:  # a difference step leaves the funnel: no Jacobian there
             continue
     return sorted(found, key=lambda c: -c.eigenvalue.real)
+
+
+def stiffness_along(scenario, ds, *, path: int = 0, start: float | None = None,
+                    stop: float | None = None):
+    """The drift's fastest mode and explicit Euler-Maruyama's stability limit at every
+    record of one path of a result: what tells an explicit run's divergence from the
+    loop's own failure.
+
+    Run the path with an implicit method (A-stable: it follows the loop through modes
+    far faster than its step), then read the explicit limit along that trajectory.  An
+    explicit run of the same Brownian path that diverges where this limit has fallen
+    below its step diverged by its own instability; one that diverges where the limit is
+    far above its step, or at the same time whatever its step, is the loop's failure
+    (``docs/results/noise_numerical.md``, "Printed noise: the loop's failure told from
+    the integrator's").  The Jacobian is that of :func:`drift_jacobian` (the whole
+    network, central differences, the ``sgn`` terms left out).
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+        The scenario the result was simulated from (its own ``noise_scale`` does not
+        enter: the drift has none).
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulation.simulate`.
+    path : int
+        Position of the path along the ``path`` dimension (not its label).
+    start, stop : float, optional
+        Only the records with ``start <= time <= stop`` [s] (default: all).
+
+    Returns
+    -------
+    xarray.Dataset
+        Over the selected records (``time``): ``fastest_real``, ``fastest_imag``
+        (the eigenvalue of largest modulus [1/s]), ``explicit_limit`` (the largest
+        step for which explicit Euler is stable on every decaying mode [s],
+        :func:`explicit_stability_limit`), ``max_growth_rate`` (the largest real part
+        [1/s]: a positive one is a locally growing mode), ``max_abs_u`` and
+        ``max_z_over_sigma`` (over the agents).  NaN at records whose state is not
+        finite or where a difference step leaves the funnel.
+
+    Raises
+    ------
+    ScenarioError
+        When `path` is outside the result or `start` > `stop`.
+    """
+    import xarray as xr
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    npaths = int(ds.sizes["path"])
+    if not 0 <= int(path) < npaths:
+        raise ScenarioError(f"path = {path}: the result has {npaths} path(s) "
+                            f"(positions 0 .. {npaths - 1})")
+    if start is not None and stop is not None and start > stop:
+        raise ScenarioError(f"start = {start} > stop = {stop}: no record can lie between")
+    p = int(path)
+    t = ds["time"].values
+    sel = np.ones(t.shape, bool)
+    if start is not None:
+        sel &= t >= start
+    if stop is not None:
+        sel &= t <= stop
+    ks = np.nonzero(sel)[0]
+    out = {name: np.full(ks.size, np.nan) for name in
+           ("fastest_real", "fastest_imag", "explicit_limit", "max_growth_rate",
+            "max_abs_u", "max_z_over_sigma")}
+    smooth = _without_sign_terms(sc)
+    sig = np.broadcast_to(ds["sigma"].values, t.shape)
+    for j, k in enumerate(ks):
+        s = _state_at(ds, sc, int(k), p)
+        if not np.all(np.isfinite(s)):
+            continue
+        out["max_abs_u"][j] = float(np.max(np.abs(ds["u"].values[p, k])))
+        out["max_z_over_sigma"][j] = float(np.max(np.abs(ds["z"].values[p, k])) / sig[k])
+        try:
+            lam = np.linalg.eigvals(_jacobian(smooth, s, float(t[k]), None))
+        except ScenarioError:  # a difference step leaves the funnel: no Jacobian there
+            continue
+        f = _fastest(lam)
+        out["fastest_real"][j] = f.real
+        out["fastest_imag"][j] = f.imag
+        out["explicit_limit"][j] = explicit_stability_limit(lam)
+        out["max_growth_rate"][j] = float(np.max(lam.real))
+    units = {"fastest_real": "1/s", "fastest_imag": "1/s", "explicit_limit": "s",
+             "max_growth_rate": "1/s", "max_abs_u": "", "max_z_over_sigma": "1"}
+    res = xr.Dataset({k: ("time", v, {"units": units[k]}) for k, v in out.items()},
+                     coords={"time": t[ks]})
+    # the path's index among its seed's paths (a run with first_path = a labels its
+    # paths 0, 1, ... and records a)
+    res.attrs.update(scenario=sc.name, path=int(ds["path"].values[p])
+                     + int(ds.attrs.get("first_path", 0)),
+                     jacobian="whole network, central differences, sgn terms left out")
+    return res
 
 
 def _persistent_coupling(at0, run):
