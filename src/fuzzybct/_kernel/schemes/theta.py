@@ -576,7 +576,13 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         else:
                             rate = dn[l] / dnp[l]          # contraction of this iteration
                             brok[l] = 1 if rate < BROYDEN_RATE else 0
-                            est = dnp[l] < np.inf and rate < 1.0 and rate / (1.0 - rate) * dn[l] <= 1.0
+                            # the contraction estimate only where this correction and the
+                            # one before came from the same Newton matrix (a chord
+                            # iteration); across a new Jacobian, a secant update or a
+                            # re-pinning their ratio is no contraction rate (measured: an
+                            # iterate 28x the Newton tolerance off the root was taken)
+                            est = (dnp[l] < np.inf and refac[l] == 0 and rate < 1.0
+                                   and rate / (1.0 - rate) * dn[l] <= 1.0)
                             if dn[l] <= 1.0 or est:
                                 work[l] = 0                # converged (estimated remaining error)
                             elif rate > REFRESH_RATE or (
