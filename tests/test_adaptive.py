@@ -14,7 +14,10 @@ from fuzzybct._kernel.testproblem import linear_model
 def test_adaptive_converges_on_geometric_brownian_motion():
     # X_T = exp((lam - mu^2/2) T + mu W_T) on the same tree; a step controller that
     # rejected on the dW-dependent estimate stalled at 0.13 here for every rtol
-    lam, mu, T, P = -1.0, 1.0, 1.0, 128
+    # 1024 paths: with 128 the ratios moved between 1.4 and 1.8 for the first decade when
+    # only the partition changed (a step controller rule that keeps the same step counts);
+    # at 1024 they are 1.90-1.93 and 2.7-2.9 under either rule
+    lam, mu, T, P = -1.0, 1.0, 1.0, 1024
     keys = path_keys(5, P)
     exact = np.exp((lam - mu ** 2 / 2) * T + mu * value_at(keys, 0, T))
     errs = []
@@ -25,7 +28,7 @@ def test_adaptive_converges_on_geometric_brownian_motion():
         # multiplicative noise: err never rejects a step (unsolved steps would, none here)
         assert r["rejected"].sum() == 0
         errs.append(np.mean(np.abs(r["x"][0] - exact)))
-    # strictly decreasing by at least 1.5x per decade of rtol (measured ~2.2x, ~2.5x)
+    # strictly decreasing by at least 1.5x per decade of rtol (measured 1.9x, 2.7x)
     assert errs[0] > 1.5 * errs[1] > 2.25 * errs[2]
     assert errs[2] < 0.03
 
@@ -107,3 +110,36 @@ def test_bad_arguments_name_the_field():
         simulate_lanes(m, path_keys(0, 1), np.ones(1), 1.0, "trapezoidal", adaptive=False)
     with pytest.raises(ValueError, match="horizon"):
         simulate_lanes(m, path_keys(0, 1), np.ones(1), 1e5, "trapezoidal", adaptive=True)
+
+
+def test_a_step_cut_short_keeps_its_proposal_and_an_untested_one_is_not_grown():
+    from fuzzybct._kernel.stepsize import accepted_step
+
+    # a record cut a 1e-2 proposal to 1e-4, with a tiny error (fac = 5): the proposal
+    # stays 1e-2 (it was multiplied by 5 at every such cut before, up to dt_max)
+    assert accepted_step(1e-4, 1e-2, 5.0, 1, 1e-10, 20.0) == 1e-2
+    # an uncut step grows by its factor
+    assert accepted_step(1e-2, 1e-2, 5.0, 1, 1e-10, 20.0) == 5e-2
+    # an error asking for less shrinks from the step that was tested, not the proposal
+    assert accepted_step(1e-4, 1e-2, 0.5, 1, 1e-10, 20.0) == 5e-5
+    # right after a rejection nothing is kept; dt_min and dt_max bound the result
+    assert accepted_step(1e-4, 1e-2, 1.0, 0, 1e-10, 20.0) == 1e-4
+    assert accepted_step(1e-9, 1e-9, 0.2, 1, 1e-9, 20.0) == 1e-9
+    assert accepted_step(10.0, 10.0, 5.0, 1, 1e-10, 20.0) == 20.0
+
+
+def test_a_shorter_horizon_takes_the_same_steps():
+    """A run over [0, T_1] is the first part of a run over [0, T_2] bit for bit, though
+    the default dt_max is the horizon.  Before the controller kept cut proposals as they
+    were, records every 2^-12 s grew the proposal to dt_max, and this path of
+    `numerical` at the printed noise parted at t = 0.093 s."""
+    from fuzzybct.simulation import simulate
+
+    kw = dict(paths=1, first_path=2, seed=0, dt=2 ** -17, noise_scale=1.0, rtol=1e-3,
+              method="trapezoidal", record_every=2 ** -12, progress=False)
+    a = simulate("numerical", horizon=0.125, **kw)
+    b = simulate("numerical", horizon=0.1875, **kw)
+    n = a.sizes["time"]
+    assert b.sizes["time"] > n and b.accepted_steps.values[0] > a.accepted_steps.values[0]
+    for v in ("x", "eta", "alpha_star", "theta_hat", "phi_hat", "u"):
+        np.testing.assert_array_equal(a[v].values, b[v].values[:, :n])

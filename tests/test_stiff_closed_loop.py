@@ -230,7 +230,14 @@ def test_one_sweep_solves_an_acyclic_network_in_topological_order():
                        "trapezoidal", adaptive=True, lanes=4)
     assert np.all(r["status"] == 0)
     s = np.ascontiguousarray(r["x"])
-    t0, h = 0.02, 2.0 ** -13
+    # a step that Newton solves from all four states: from the states of the present step
+    # controller, lane 1's Newton does not converge at 2^-13 s (the loop would reject
+    # that step and retry at a quarter; the states of the controller before it solved
+    # there), and the claim here is the sweep's, not Newton's reach.  At 2^-14 s this
+    # lane is also the case that made Newton's stopping test use the contraction
+    # estimate only for chord iterations: with it after a new Jacobian, an iterate 28x
+    # the Newton tolerance off the root was taken as converged (block 3, the x_2 row)
+    t0, h = 0.02, 2.0 ** -14
     dW = np.sqrt(h) * np.random.default_rng(2).standard_normal((m.R, 4))
     x1, info, count, f, g, ws = _theta_step(m, s, t0, h, dW)
     assert np.all(info == 0)

@@ -83,7 +83,7 @@ from .schemes.problems import network_rhs
 from .schemes.theta import theta_core, theta_workspace_rows
 from .status import (DIVERGED, FUNNEL_EXIT, INFO_FUNNEL, INFO_STATUS_OFFSET, STEP_UNDERFLOW,
                      info_agent, info_status)
-from .stepsize import FMAX, breakpoints, pi_factor, reject_factor
+from .stepsize import FMAX, accepted_step, breakpoints, pi_factor, reject_factor
 
 __all__ = ["METHOD_IDS", "run_blocks", "LaneRun", "simulate_lanes", "DIVERGENCE_LIMIT",
            "additive_noise"]
@@ -272,7 +272,7 @@ def _lane_block(sid, m, keys, s, t, h, errp, grow, act, bpi, kg, ri, fresh, t_st
                     fac = fac if (reject_on_err or e <= 1.0) else reject_factor(e, k_err)
                     # never below dt_min after an accepted step: only a rejection may
                     # ask for less (and then the path stops)
-                    h[l] = max(dt_min, min(dt_max, max(hs[l], h[l] if grow[l] else hs[l]) * fac))
+                    h[l] = accepted_step(hs[l], h[l], fac, grow[l], dt_min, dt_max)
                     errp[l] = max(e, 1e-4)
                     grow[l] = 1
                 else:
