@@ -25,8 +25,10 @@ block Gauss-Seidel sweeps:
   scaled correction ``dn = max_r |delta_r| / (atol_n + rtol_n |X_r|)`` (a
   ``NEWTON_KAPPA = 0.01`` share of the step's error tolerance, :func:`newton_tolerances`) is at
   most 1, or the remaining error estimated from the contraction ``rho = dn_k / dn_{k-1}``,
-  ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test), at most ``NEWTON_MAXIT``
-  iterations.  ``J_i`` is the block Jacobian by forward differences (step
+  ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test, used only where both corrections
+  came from the same Newton matrix: across a fresh Jacobian, a secant update or a
+  re-pinned row their ratio is no contraction rate, and it once took an iterate 28x the
+  Newton tolerance off the root as converged), at most ``NEWTON_MAXIT`` iterations.  ``J_i`` is the block Jacobian by forward differences (step
   ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
   ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
   against a second-order reference, so it is as good as an exact one for Newton).  Its
