@@ -28,10 +28,17 @@ block Gauss-Seidel sweeps:
   ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test, used only where both corrections
   came from the same Newton matrix: across a fresh Jacobian, a secant update or a
   re-pinned row their ratio is no contraction rate, and it once took an iterate 28x the
-  Newton tolerance off the root as converged), at most ``NEWTON_MAXIT`` iterations.  ``J_i`` is the block Jacobian by forward differences (step
+  Newton tolerance off the root as converged), at most ``NEWTON_MAXIT`` iterations.
+  ``J_i`` is the block Jacobian by forward differences (step
   ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
   ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
-  against a second-order reference, so it is as good as an exact one for Newton).  Its
+  against a second-order reference; against the exact Jacobian by forward-mode
+  differentiation, ``benchmarks/jacobian_accuracy.py``: 1.4-1.9e-8 median, 2-4e-7
+  worst at states of fine EM, but 0.4-2.6e-6 median and up to 1.6e-5 worst at relative
+  perturbations of 1e-3 .. 1e-2 of them, where one column, ``d/dx_2`` of agent 3 in the
+  high-gain zone of eq. (33), is 2.8e-3 off: truncation, linear in the step, which central
+  differences at the same step reduce to 2e-8.  Newton's result does not depend on it
+  (the stopping test bounds the correction), only its iterations).  Its
   columns are taken from the last row to the first, and a column evaluates only what
   depends on its row (:func:`.problems.block_rhs_reuse`): the error transformation, the
   fuzzy norms, their cube roots and the plant's dynamics of the rows before it are read
