@@ -147,7 +147,7 @@ from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVE
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_KAPPA", "NEWTON_RTOL", "NEWTON_ATOL",
            "NEWTON_MAXIT", "newton_tolerances",
-           "GS_MAXIT", "REFRESH_RATE", "BROYDEN_MAX", "BROYDEN_RATE", "JAC_REUSE",
+           "GS_MAXIT", "REFRESH_RATE", "NEWTON_SMALL", "BROYDEN_MAX", "BROYDEN_RATE", "JAC_REUSE",
            "theta_jacobians"]
 
 NEWTON_KAPPA = 1e-2
@@ -179,6 +179,11 @@ converged) was measured cheapest on the lane blocks, because a refresh in any la
 the block's evaluations for all lanes: on 16 lanes of ``vehicles`` at the printed noise,
 block evaluations per step at h = 2^-11 / 2^-13 / 2^-15: 718 / 188 / 148 with 0,
 643 / 240 / 249 with 0.05, 885 / 283 / 245 with 0.12, 944 / 323 / - with 0.25."""
+NEWTON_SMALL = 0.01
+"""A Newton correction at most this share of the Newton tolerance ends the iteration
+without a contraction estimate (the first one, or one where corrections stall at
+rounding); a larger one within the tolerance needs the estimate of the error left
+(Hairer and Wanner's test) from the iteration before."""
 BROYDEN_MAX = 8
 """Secant (Broyden) updates of a block's Jacobian in a row before it is differenced afresh
 (0: a fresh difference Jacobian for every stale one)."""
@@ -585,14 +590,20 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                         else:
                             rate = dn[l] / dnp[l]          # contraction of this iteration
                             brok[l] = 1 if rate < BROYDEN_RATE else 0
-                            # the contraction estimate only where this correction and the
-                            # one before came from the same Newton matrix (a chord
-                            # iteration); across a new Jacobian, a secant update or a
-                            # re-pinning their ratio is no contraction rate (measured: an
-                            # iterate 28x the Newton tolerance off the root was taken)
-                            est = (dnp[l] < np.inf and refac[l] == 0 and rate < 1.0
+                            # converged when the correction is within the tolerance and
+                            # so is the error left after it, estimated from the
+                            # contraction (Hairer and Wanner; scipy's Radau): never on the
+                            # first correction, and never on a small correction alone
+                            # (measured, the network of the sweep test at 2^-14 s: a last
+                            # correction within the tolerance at a contraction near 1 left
+                            # the iterate 46x the tolerance from the root)
+                            est = (dnp[l] < np.inf and rate < 1.0
                                    and rate / (1.0 - rate) * dn[l] <= 1.0)
-                            if dn[l] <= 1.0 or est:
+                            # a correction a hundredth of the tolerance is taken as it is
+                            # (where corrections stall at rounding, their ratio is noise
+                            # near 1: without this, `numerical` at the printed noise
+                            # stopped with step underflow at 3 ms)
+                            if dn[l] <= 1.0 and (dn[l] <= NEWTON_SMALL or (it >= 1 and est)):
                                 work[l] = 0                # converged (estimated remaining error)
                             elif rate > REFRESH_RATE or (
                                     dn[l] * rate ** (NEWTON_MAXIT - 1 - it) > 1.0 - rate):
