@@ -234,9 +234,9 @@ def test_one_sweep_solves_an_acyclic_network_in_topological_order():
     # controller, lane 1's Newton does not converge at 2^-13 s (the loop would reject
     # that step and retry at a quarter; the states of the controller before it solved
     # there), and the claim here is the sweep's, not Newton's reach.  At 2^-14 s this
-    # lane is also the case that made Newton's stopping test use the contraction
-    # estimate only for chord iterations: with it after a new Jacobian, an iterate 28x
-    # the Newton tolerance off the root was taken as converged (block 3, the x_2 row)
+    # network is also where Newton's stopping test was found to take unconverged
+    # iterates (28x and 46x the Newton tolerance off the root, block 3, the x_2 row):
+    # the check below failed before the test required the estimate of the error left
     t0, h = 0.02, 2.0 ** -14
     dW = np.sqrt(h) * np.random.default_rng(2).standard_normal((m.R, 4))
     x1, info, count, f, g, ws = _theta_step(m, s, t0, h, dW)

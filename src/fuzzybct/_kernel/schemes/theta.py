@@ -24,11 +24,14 @@ block Gauss-Seidel sweeps:
 - Newton, block ``i``: ``(I - theta h J_i) delta = -F_i``, ``X_i += delta``, until the
   scaled correction ``dn = max_r |delta_r| / (atol_n + rtol_n |X_r|)`` (a
   ``NEWTON_KAPPA = 0.01`` share of the step's error tolerance, :func:`newton_tolerances`) is at
-  most 1, or the remaining error estimated from the contraction ``rho = dn_k / dn_{k-1}``,
-  ``rho / (1 - rho) dn_k``, is (Hairer and Wanner's test, used only where both corrections
-  came from the same Newton matrix: across a fresh Jacobian, a secant update or a
-  re-pinned row their ratio is no contraction rate, and it once took an iterate 28x the
-  Newton tolerance off the root as converged), at most ``NEWTON_MAXIT`` iterations.
+  most 1 and so is the error left after it, estimated from the contraction
+  ``rho = dn_k / dn_{k-1}`` as ``rho / (1 - rho) dn_k`` (Hairer and Wanner's test, as in
+  scipy's Radau), or until a correction is at most ``NEWTON_SMALL`` (a hundredth) of the
+  tolerance, at most ``NEWTON_MAXIT`` iterations.  (Before, a correction within the
+  tolerance ended the iteration on its own, and the estimate alone did too: measured on
+  the test network of ``tests/test_stiff_closed_loop.py``, the first left an iterate 46x
+  the tolerance from the root at a contraction near 1, the second 28x after a change of
+  the Newton matrix.)
   ``J_i`` is the block Jacobian by forward differences (step
   ``1.49e-8 max(1, |x|)``, backward where the forward point leaves the funnel; measured on
   ``vehicles`` at the printed noise: 4e-8 median, 6e-7 worst relative (Frobenius) error
