@@ -367,7 +367,7 @@ def _state_at(ds, sc: Scenario, k: int, path: int = 0) -> np.ndarray:
 
     boff = _block_offsets(sc)
     s = np.empty(boff[-1])
-    p = path
+    p = int(path)
     for i, a in enumerate(sc.agents):
         n = a.order
         lay = block_layout(n)
@@ -589,12 +589,12 @@ def stiffness_along(scenario, ds, *, path: int = 0, start: float | None = None,
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     npaths = int(ds.sizes["path"])
-    if not 0 <= int(path) < npaths:
+    p = int(path)
+    if not 0 <= p < npaths:
         raise ScenarioError(f"path = {path}: the result has {npaths} path(s) "
                             f"(positions 0 .. {npaths - 1})")
     if start is not None and stop is not None and start > stop:
         raise ScenarioError(f"start = {start} > stop = {stop}: no record can lie between")
-    p = int(path)
     t = ds["time"].values
     sel = np.ones(t.shape, bool)
     if start is not None:

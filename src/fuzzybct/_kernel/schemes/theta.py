@@ -595,18 +595,18 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             brok[l] = 1 if rate < BROYDEN_RATE else 0
                             # converged when the correction is within the tolerance and
                             # so is the error left after it, estimated from the
-                            # contraction (Hairer and Wanner; scipy's Radau): never on the
-                            # first correction, and never on a small correction alone
-                            # (measured, the network of the sweep test at 2^-14 s: a last
-                            # correction within the tolerance at a contraction near 1 left
-                            # the iterate 46x the tolerance from the root)
+                            # contraction (Hairer and Wanner; scipy's Radau; needs the
+                            # correction before: dnp is inf at the first and after a
+                            # re-pinning), or when it is NEWTON_SMALL of the tolerance
+                            # (where corrections stall at rounding their ratio is noise
+                            # near 1: without this, `numerical` at the printed noise
+                            # stopped with step underflow at 3 ms).  Not on a small
+                            # correction alone: measured on the sweep test's network at
+                            # 2^-14 s, one within the tolerance at a contraction near 1
+                            # left the iterate 46x the tolerance from the root
                             est = (dnp[l] < np.inf and rate < 1.0
                                    and rate / (1.0 - rate) * dn[l] <= 1.0)
-                            # a correction a hundredth of the tolerance is taken as it is
-                            # (where corrections stall at rounding, their ratio is noise
-                            # near 1: without this, `numerical` at the printed noise
-                            # stopped with step underflow at 3 ms)
-                            if dn[l] <= 1.0 and (dn[l] <= NEWTON_SMALL or (it >= 1 and est)):
+                            if dn[l] <= 1.0 and (dn[l] <= NEWTON_SMALL or est):
                                 work[l] = 0                # converged (estimated remaining error)
                             elif rate > REFRESH_RATE or (
                                     dn[l] * rate ** (NEWTON_MAXIT - 1 - it) > 1.0 - rate):
