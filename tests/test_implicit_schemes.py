@@ -12,7 +12,8 @@ import pytest
 
 from fuzzybct._kernel.brownian import grid_increments, new_walker, walker_init
 from fuzzybct._kernel.rng import path_keys
-from fuzzybct._kernel.schemes.theta import newton_tolerances, theta_workspace_rows
+from fuzzybct._kernel.schemes.theta import (NEWTON_MAXIT_FIRST, newton_tolerances,
+                                           theta_workspace_rows)
 from fuzzybct._kernel.testproblem import (be_step, em_step, linear_model, rhs_network,
                                           run_fixed, tr_step, tr_step_jfac)
 
@@ -97,6 +98,44 @@ def test_a_solve_that_does_not_converge_is_flagged_never_ignored():
     # a Newton matrix of the wrong sign: the iteration diverges
     x, info, count, _, _ = _one_step(tr_step_jfac, m, s, dW, 1e-2, -1.0)
     assert np.all(info == 2)
+
+
+def test_a_first_attempt_is_capped_and_its_retry_may_iterate_longer():
+    # a 2x wrong Newton matrix: the iteration contracts by about a half, so it needs more
+    # than NEWTON_MAXIT_FIRST iterations and fewer than NEWTON_MAXIT
+    m, s, dW = _coupled(L=4, seed=3)
+    ns, L = s.shape
+    h = 1e-2
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    rhs_network(m, np.zeros(L), s, f, g, np.zeros((4, L)), np.zeros(L, np.int64))
+    ws = np.zeros((theta_workspace_rows(ns, m.rmax, 3, m.N), L))   # kept: the lanes' history
+
+    def attempt(active):
+        x = np.zeros((ns, L))
+        info = np.zeros(L, np.int64)
+        count = np.zeros(4, np.int64)
+        tr_step_jfac(2.0, m, np.zeros(L), np.full(L, h), s, f, g, dW, active, ws, x,
+                     np.zeros(L), info, count)
+        return x, info, count
+
+    x, info, count = attempt(np.ones(L, np.uint8))
+    assert np.all(info == 2)
+    assert count[2] == NEWTON_MAXIT_FIRST      # every lane gave up in the first block
+    # the retry from the same start (what the time loop does after h /= 4; here at the
+    # same h) gets NEWTON_MAXIT iterations and converges to the root
+    x, info, count = attempt(np.ones(L, np.uint8))
+    assert np.all(info == 0)
+    assert count[2] > NEWTON_MAXIT_FIRST
+    want = _closed_form(m, s, dW, h, 0.5, f, g)
+    ntr, nta = newton_tolerances(m)
+    assert np.all(np.abs(x - want) <= 10 * (nta + ntr * np.abs(want)))
+    # the cap is each lane's own: lane 0's next step from this start is a first attempt
+    # again once it has solved it, the others' records are untouched while masked
+    x, info, count = attempt(np.array([1, 0, 0, 0], np.uint8))
+    assert info[0] == 2 and count[2] == NEWTON_MAXIT_FIRST
+    _, info, _ = attempt(np.array([0, 1, 1, 1], np.uint8))
+    assert np.all(info[1:] == 2)
 
 
 def test_a_lane_does_not_depend_on_its_block():

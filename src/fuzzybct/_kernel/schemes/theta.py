@@ -27,7 +27,8 @@ block Gauss-Seidel sweeps:
   most 1 and so is the error left after it, estimated from the contraction
   ``rho = dn_k / dn_{k-1}`` as ``rho / (1 - rho) dn_k`` (Hairer and Wanner's test, as in
   scipy's Radau), or until a correction is at most ``NEWTON_SMALL`` (a hundredth) of the
-  tolerance, at most ``NEWTON_MAXIT`` iterations.  (Before, a correction within the
+  tolerance, at most ``NEWTON_MAXIT_FIRST`` iterations (``NEWTON_MAXIT`` on the retry of
+  a step that was not solved).  (Before, a correction within the
   tolerance ended the iteration on its own, and the estimate alone did too: measured on
   the test network of ``tests/test_stiff_closed_loop.py``, the first left an iterate 46x
   the tolerance from the root at a contraction near 1, the second 28x after a change of
@@ -149,7 +150,7 @@ from ..status import (FUNNEL_EXIT, INFO_AGENT_STRIDE, INFO_FUNNEL, INFO_NO_CONVE
                       INFO_STATUS_OFFSET, NONFINITE_DYNAMICS)
 
 __all__ = ["theta_core", "theta_workspace_rows", "NEWTON_KAPPA", "NEWTON_RTOL", "NEWTON_ATOL",
-           "NEWTON_MAXIT", "newton_tolerances",
+           "NEWTON_MAXIT", "NEWTON_MAXIT_FIRST", "newton_tolerances",
            "GS_MAXIT", "REFRESH_RATE", "NEWTON_SMALL", "BROYDEN_MAX", "BROYDEN_RATE", "JAC_REUSE",
            "theta_jacobians"]
 
@@ -170,9 +171,23 @@ NEWTON_RTOL = 1e-10
 NEWTON_ATOL = 1e-12
 """The floor of the absolute Newton tolerance."""
 NEWTON_MAXIT = 20
-"""Newton iterations per block and sweep before the step is declared unsolved (10 left
-lanes unsolved at ``h = 2^-11`` on ``vehicles`` with the noise on, where Newton from the
-predictor first contracts by only ~0.8 per iteration, then quadratically)."""
+"""Newton iterations per block and sweep before the retry of a step that a lane could not
+solve within ``NEWTON_MAXIT_FIRST`` is declared unsolved too (10 left lanes unsolved at
+``h = 2^-11`` on ``vehicles`` with the noise on, where Newton from the predictor first
+contracts by only ~0.8 per iteration, then quadratically)."""
+NEWTON_MAXIT_FIRST = 10
+"""Newton iterations per block and sweep on a lane's first attempt at a step; a lane not
+converged by then is unsolved (the loop retries it at a quarter of the step, with
+``NEWTON_MAXIT`` iterations), as Hairer and Wanner's RADAU5 gives up after 7 and halves
+the step.  Why a cap below ``NEWTON_MAXIT``: on a block of lanes every iteration any lane
+still needs costs the block's evaluations for all lanes.  Measured on ``vehicles`` at the
+printed noise (16 lanes over 2 s, adaptive ``rtol = 1e-2``, ``NEWTON_MAXIT = 20`` for
+every attempt): a lane's block solve converges after 2, 3, 4, 5 iterations in 33, 26,
+24, 9 % of the solves and after more than 7 in 2.6 %, but the block iterates until its
+slowest lane has converged, 11.2 times a step (3.8 a lane), with 7.3 difference Jacobians
+(0.9 a lane).  With this cap: 7.9 iterations and 4.7 Jacobians a block, 11 % more steps,
+20 % less wall (docs/results/stiff_convergence.md, section "A first attempt capped at 10
+Newton iterations")."""
 GS_MAXIT = 30
 """Block Gauss-Seidel sweeps before the step is declared unsolved."""
 REFRESH_RATE = 0.0
@@ -376,6 +391,7 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
     bwd = np.zeros(L, np.uint8)
     cand = np.zeros(L, np.uint8)
     valid = np.zeros(L, np.uint8)
+    cap = np.zeros(L, np.int64)
     refac = np.zeros(L, np.uint8)
     repin = np.zeros(L, np.uint8)
     pin = np.zeros((N, lmax, L), np.uint8)
@@ -399,6 +415,10 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
         cont = jt1[l] > 0.0 and abs(t[l] - jt1[l]) <= 4.0 * _EPS * abs(t[l]) and s[0, l] == jx1[l]
         retry = t[l] == jt0[l] and s[0, l] == jx0[l] and jt1[l] > 0.0    # solved, rejected
         valid[l] = 1 if (JAC_REUSE and (cont or retry)) else 0
+        # the retry of an unsolved attempt (same start, its step not solved) may iterate
+        # NEWTON_MAXIT times, a first attempt NEWTON_MAXIT_FIRST
+        unsolved = t[l] == jt0[l] and s[0, l] == jx0[l] and not (jt1[l] > 0.0)
+        cap[l] = NEWTON_MAXIT if unsolved else NEWTON_MAXIT_FIRST
         if active[l]:
             # a masked lane keeps its records: whether it waits while its block mates
             # step must not change its own next solve
@@ -609,11 +629,15 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                             if dn[l] <= 1.0 and (dn[l] <= NEWTON_SMALL or est):
                                 work[l] = 0                # converged (estimated remaining error)
                             elif rate > REFRESH_RATE or (
-                                    dn[l] * rate ** (NEWTON_MAXIT - 1 - it) > 1.0 - rate):
+                                    dn[l] * rate ** (cap[l] - 1 - it) > 1.0 - rate):
                                 # stale Jacobian (slow, or too slow to converge within the
                                 # iterations left): difference afresh
                                 refresh[l] = 1
                         dnp[l] = dn[l]
+                        if work[l] and it + 1 >= cap[l]:   # not converged within its cap
+                            info[l] = INFO_NO_CONVERGENCE
+                            alive[l] = 0
+                            work[l] = 0
                 # sgn rows straddling 0: is eta = 0 the set-valued root of the row?
                 if it >= 1:
                     for r in range(sr0, sr0 + sn):
