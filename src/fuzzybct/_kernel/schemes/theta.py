@@ -634,7 +634,9 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                                 # iterations left): difference afresh
                                 refresh[l] = 1
                         dnp[l] = dn[l]
-                        if work[l] and it + 1 >= cap[l]:   # not converged within its cap
+                        # not converged within its cap (cap <= NEWTON_MAXIT: every lane
+                        # still iterating is stopped here by its last iteration)
+                        if work[l] and it + 1 >= cap[l]:
                             info[l] = INFO_NO_CONVERGENCE
                             alive[l] = 0
                             work[l] = 0
@@ -654,10 +656,6 @@ def theta_core(theta, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, 
                                 if cand[l]:
                                     repin[l] = 1           # refactor with the pinned row
                                     dnp[l] = np.inf
-            for l in range(L):
-                if work[l]:                            # Newton did not converge
-                    info[l] = INFO_NO_CONVERGENCE
-                    alive[l] = 0
         for l in range(L):
             if alive[l] and not done[l] and (one_sweep or (sweep > 0 and moved[l] <= 1.0)):
                 done[l] = 1
