@@ -279,8 +279,9 @@ class SimulationCfg(_Base):
                             range="> dt_min")
     stages: int = _f(10, d="method sk-rock: Chebyshev stages per step (right-hand-side "
                            "evaluations); stable for dt |lambda| up to about 1.93 stages^2 "
-                           "(10 was validated on vehicles at dt = 2^-13 s: "
-                           "docs/results/stiff_convergence.md)", units="count",
+                           "(10 was validated on vehicles at dt = 2^-13 s; the need grows "
+                           "with the noise, there 2 stages held without noise and 7 at the "
+                           "printed noise: docs/results/stiff_convergence.md)", units="count",
                      range=f"1 .. {MAX_STAGES}")
 
 
