@@ -107,10 +107,12 @@ _ANNOUNCING_CLI = textwrap.dedent("""
 """)
 
 
-def _default_sigint():
-    # a shell may start background jobs with SIGINT ignored; Python then never
-    # raises KeyboardInterrupt
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+def _default_signals():
+    # a shell may start background jobs with SIGINT ignored (Python then never raises
+    # KeyboardInterrupt), and nohup starts them with SIGHUP ignored, which the CLI
+    # respects (it leaves an ignored signal ignored): the child starts as from a terminal
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
 
 
 def _wait_for(proc, text: str, limit_s: float) -> str:
@@ -142,7 +144,7 @@ def test_ctrl_c_during_run_writes_the_partial_result(tmp_path):
         [sys.executable, "-c", _ANNOUNCING_CLI, "run", "vehicles", "--horizon", "20",
          "--dt", "1e-5", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        preexec_fn=_default_sigint, cwd=tmp_path)
+        preexec_fn=_default_signals, cwd=tmp_path)
     try:
         # the compilation (~20 s, more on a loaded machine) comes before chunk 1
         _wait_for(proc, "test-hook: chunk 2", limit_s=400)
@@ -498,7 +500,7 @@ _STAND_IN_CLI = textwrap.dedent("""
 
 def _start(script, args, cwd):
     return subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals,
                             cwd=cwd)
 
 
@@ -693,3 +695,22 @@ def test_sweep_and_tune_refuse_a_second_writer_at_once(tmp_path, capsys, argv):
         rc, _, err = _run_cli(argv + ["--out", str(out)], capsys)
     assert "is being written by process" in _one_line_error(rc, err)
     assert not out.exists()
+
+
+def test_an_ignored_sighup_stays_ignored_during_a_run():
+    """``nohup fuzzybct run ...``: the run must not take over the SIGHUP that nohup
+    ignores (a hang-up then ends nothing), while SIGTERM still gets the handler; both
+    dispositions are restored afterwards."""
+    from fuzzybct.cli import _Signals
+
+    before_hup = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    before_term = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        with _Signals() as s:
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) == s._handle
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGHUP, before_hup)
+        signal.signal(signal.SIGTERM, before_term)
