@@ -202,11 +202,21 @@ def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, cou
             # every lane takes its new state: trade the buffers instead of copying
             s, s_new = s_new, s
         else:
+            # both values loaded before the select: `sr[l] = snr[l] if ... else sr[l]`
+            # loads `snr[l]` on one branch only, which LLVM may not hoist (it cannot
+            # prove the load safe), so it kept a branch per lane and row and the loop
+            # scalar; a block with stopped or unused lanes (the last block of 1000
+            # paths) took this path at every step.  (`st` is free once the scheme has
+            # stepped.)
+            for l in range(L):
+                st[l] = 1 if (act[l] == 1) & (info[l] == 0) else 0
             for a in range(ns):
                 sr = s[a]
                 snr = s_new[a]
                 for l in range(L):
-                    sr[l] = snr[l] if (act[l] == 1 and info[l] == 0) else sr[l]
+                    new = snr[l]
+                    old = sr[l]
+                    sr[l] = new if st[l] != 0 else old
         for l in range(L):
             act[l] = 0 if (act[l] == 1 and (bad[l] != 0.0 or info[l] != 0)) else act[l]
     if s is not s_home:  # an odd number of trades: the states are in the other buffer

@@ -240,7 +240,11 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         zout = out[i]
         esout = out[N + i]
         mu_clip = m.mu_clip
-        clip = mu_clip < 1.0
+        # the funnel flags as 0/1 factors: with `bad and not clip` (a short-circuit `and`)
+        # and stores of a row's own old value, LLVM kept branches in this loop and left it
+        # scalar, the hottest loop of the kernel (a fifth of an explicit step)
+        fexit = 0.0 if mu_clip < 1.0 else 1.0
+        fsat = 1.0 - fexit
         for l in range(L):
             z = q * x1[l] - sum_ay[l] - b * yr[l]
             mu = z / sigma[l]
@@ -255,9 +259,11 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
             xiq_r[l] = xi * q
             es_r[l] = e
             zout[l] = z
-            esout[l] = np.nan if (bad and not clip) else e
-            ex_r[l] = 1.0 if (bad and not clip) else ex_r[l]
-            sat_r[l] = 1.0 if (bad and clip) else sat_r[l]
+            badf = 1.0 if bad else 0.0
+            bx = badf * fexit
+            esout[l] = np.nan if bx != 0.0 else e
+            ex_r[l] = max(ex_r[l], bx)
+            sat_r[l] = max(sat_r[l], badf * fsat)
         # ---- fuzzy norms for step 1 (R5): X_i12 = [x_i1, x_m1], X_i11 = [.., x_m2]
         for l in range(L):
             t1[l] = x1[l] + s1n[l]
