@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from fuzzybct._kernel.fastmath import fcbrt, fexp, flog, ftan, ftanh
+from fuzzybct._kernel.fastmath import FSIN_LIMIT, fcbrt, fexp, flog, fsin, ftan, ftanh
 
 
 @numba.njit(error_model="numpy")
@@ -27,13 +27,22 @@ def _eval(which, x, out):
             out[i] = ftan(v)
         elif which == 3:
             out[i] = ftanh(v)
-        else:
+        elif which == 4:
             out[i] = fcbrt(v)
+        else:
+            out[i] = fsin(v)
 
 
 def _logu(rng, lo, hi, n, signed=False):
     x = 10.0 ** rng.uniform(lo, hi, n)
     return x * rng.choice([-1.0, 1.0], n) if signed else x
+
+
+def _multiples(rng, kmax, n):
+    """Nonzero integers ``1 <= |k| < kmax`` (sin is 0 at k = 0, where a relative error
+    has no meaning)."""
+    k = np.round(rng.uniform(-kmax, kmax, n))
+    return np.where(k == 0, 1.0, k)
 
 
 def cases(n=2_000_000, seed=0):
@@ -53,6 +62,10 @@ def cases(n=2_000_000, seed=0):
         ("cbrt", 4, np.cbrt, "kernel: xi, ||Phi||^2: [1e-8, 1e16]", _logu(rng, -8, 16, n)),
         ("cbrt", 4, np.cbrt, "all normal: [1e-300, 1e300], both signs",
          _logu(rng, -300, 300, n, signed=True)),
+        ("sin", 5, np.sin, "kernel: [-10, 10] (the models' arguments)", rng.uniform(-10, 10, n)),
+        ("sin", 5, np.sin, f"all: |x| < {FSIN_LIMIT:.0e}", rng.uniform(-FSIN_LIMIT, FSIN_LIMIT, n)),
+        ("sin", 5, np.sin, "near k pi/2, 1 <= |k| < 6e4", _multiples(rng, 6e4, n) * half_pi
+         * (1 + 1e-12 * rng.standard_normal(n))),
     ]
 
 

@@ -1,4 +1,4 @@
-"""Branch-free, vectorisable exp, log, tan, tanh and cbrt for the lane loops.
+"""Branch-free, vectorisable exp, log, sin, tan, tanh and cbrt for the lane loops.
 
 The llvmlite wheels have no vector math library (SVML), so a call to libm's
 ``exp`` inside a loop over lanes keeps that loop scalar.  The functions here are
@@ -23,7 +23,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["fexp", "flog", "ftan", "ftanh", "fcbrt"]
+__all__ = ["fexp", "flog", "fsin", "ftan", "ftanh", "fcbrt", "FSIN_LIMIT"]
 
 _OPTS = dict(cache=True, error_model="numpy", inline="never")
 
@@ -192,6 +192,34 @@ def ftan(x):
     den = sn if big else cs
     t = num / den
     return t if x >= 0.0 else -t
+
+
+# pi/2 in three parts (fdlibm's pio2_1, pio2_2, pio2_2t): the first two have 33
+# significant bits, so k * part is exact for |k| < 2^20
+_PIO2_1 = 1.57079632673412561417e+00
+_PIO2_2 = 6.07710050630396597660e-11
+_PIO2_2T = 2.02226624879595063154e-21
+_TWO_OVER_PI = 6.36619772367581382433e-01
+FSIN_LIMIT = 1.0e5
+"""Largest ``|x|`` for which :func:`fsin` is valid; a lane loop sends larger (and
+non-finite) arguments to libm's ``sin`` in a pass of its own."""
+
+
+@numba.njit(**_OPTS)
+def fsin(x):
+    """``sin(x)`` for ``|x| < FSIN_LIMIT``: ``x = k pi/2 + r``, ``|r| <= pi/4`` (Cody-Waite
+    in three parts, ``k`` rounded with the shifter), then ``sin r``, ``cos r``, ``-sin r``
+    or ``-cos r`` by ``k mod 4`` (selects) from the series of ``_sincos_small``.
+
+    Outside ``|x| < FSIN_LIMIT`` (and for NaN) the result is not ``sin(x)``: callers test
+    the argument and use libm there (the built-in models' dynamics do).
+    """
+    kf = (x * _TWO_OVER_PI + _SHIFTER) - _SHIFTER
+    r = ((x - kf * _PIO2_1) - kf * _PIO2_2) - kf * _PIO2_2T
+    sn, cs = _sincos_small(r)
+    q = numba.int64(kf) & 3
+    v = cs if (q & 1) != 0 else sn
+    return -v if q >= 2 else v
 
 
 @numba.njit(**_OPTS)

@@ -1,7 +1,8 @@
 """Agent dynamics (eq. (9)) and the leader signal over a block of lanes.
 
 Built-in models have fixed ids (``BUILTIN_IDS``) and lane versions written here
-(the vehicle's vectorises; the others call libm ``sin`` per lane).  A user's
+(they vectorise: the sines of the numerical and chain models are
+:func:`~fuzzybct._kernel.fastmath.fsin`, with libm for arguments beyond its range).  A user's
 model (id >= ``N_BUILTIN``) is called lane by lane with the scalar contract of
 :mod:`fuzzybct.agents`: ``dynamics(x, p, f, g)``.
 
@@ -20,6 +21,8 @@ import numba
 import numpy as np
 
 from fuzzybct.agents import chain_dynamics, numerical_dynamics, vehicle_dynamics
+
+from .fastmath import FSIN_LIMIT, fsin
 
 # <user-imports>
 # </user-imports>
@@ -66,18 +69,44 @@ def dynamics_lanes(mid, x, p, f, g, xb, fb, gb):
             g0[l] = 0.0
             g1[l] = s
     elif mid == 0:  # numerical example (Section VI)
+        # the vectorisable sine; arguments beyond its range (and non-finite ones) are
+        # evaluated again with libm in a pass of their own (libm's sin in this loop kept it
+        # scalar: a quarter of an explicit `numerical` step)
+        nfar = 0
         for l in range(L):
             x0 = x[0, l]
             x1 = x[1, l]
+            a0 = p[4] * x0
+            a1 = p[4] * x0 * x1
             f[0, l] = p[0] * x0
             f[1, l] = p[1] * x0 * x1
-            g[0, 0, l] = p[2] * math.sin(p[4] * x0)
-            g[1, 0, l] = p[3] * math.sin(p[4] * x0 * x1)
-    elif mid == 2:  # generic chain
+            g[0, 0, l] = p[2] * fsin(a0)
+            g[1, 0, l] = p[3] * fsin(a1)
+            nfar += 0 if (abs(a0) < FSIN_LIMIT) & (abs(a1) < FSIN_LIMIT) else 1
+        if nfar > 0:
+            for l in range(L):
+                a0 = p[4] * x[0, l]
+                a1 = p[4] * x[0, l] * x[1, l]
+                if not (abs(a0) < FSIN_LIMIT and abs(a1) < FSIN_LIMIT):
+                    g[0, 0, l] = p[2] * math.sin(a0)
+                    g[1, 0, l] = p[3] * math.sin(a1)
+    elif mid == 2:  # generic chain (the sines as in the numerical example)
+        nfar = 0
         for j in range(n):
             for l in range(L):
-                f[j, l] = p[0] * math.sin(x[j, l]) + p[1] * x[0, l] * x[j, l]
-                g[j, 0, l] = p[2] * math.sin(x[0, l])
+                xj = x[j, l]
+                x0 = x[0, l]
+                f[j, l] = p[0] * fsin(xj) + p[1] * x0 * xj
+                g[j, 0, l] = p[2] * fsin(x0)
+                nfar += 0 if (abs(xj) < FSIN_LIMIT) & (abs(x0) < FSIN_LIMIT) else 1
+        if nfar > 0:
+            for j in range(n):
+                for l in range(L):
+                    xj = x[j, l]
+                    x0 = x[0, l]
+                    if not (abs(xj) < FSIN_LIMIT and abs(x0) < FSIN_LIMIT):
+                        f[j, l] = p[0] * math.sin(xj) + p[1] * x0 * xj
+                        g[j, 0, l] = p[2] * math.sin(x0)
     else:
         r = gb.shape[1]
         for l in range(L):
