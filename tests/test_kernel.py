@@ -228,6 +228,40 @@ def test_fast_transcendentals_match_libm():
         assert np.isnan(out[0])
 
 
+@pytest.mark.parametrize("model", ["numerical", "chain"])
+def test_model_lanes_match_the_scalar_models_past_the_fast_sine_range(model):
+    """The lane versions of the models with a sine (`fsin`, libm beyond `FSIN_LIMIT` and for
+    non-finite arguments) against the scalar model functions (NumPy's sine), lane by lane."""
+    from fuzzybct import agents
+    from fuzzybct._kernel.fastmath import FSIN_LIMIT
+    from fuzzybct._kernel.models import BUILTIN_IDS, dynamics_lanes
+
+    rng = np.random.default_rng(4)
+    n, L = (2, 37) if model == "numerical" else (3, 37)
+    x = rng.uniform(-3.0, 3.0, (n, L))
+    far = [5, 9, 11, 20]            # lanes where libm must take over
+    x[0, 5] = 1e12                  # far beyond the fast range (where `fsin` is wrong)
+    x[1, 9] = 1e12 / 3.0            # numerical: p4 x_1 x_2 beyond it; chain: x_2
+    x[0, 11] = np.nan
+    x[n - 1, 20] = -np.inf
+    assert abs(x[1, 9] * x[0, 9] * 6.0) > FSIN_LIMIT
+    p = (np.array([0.2, 0.2, 0.2, 0.2, 6.0]) if model == "numerical"
+         else np.array([0.3, -0.1, 0.5]))
+    f = np.empty((n, L))
+    g = np.empty((n, 1, L))
+    dynamics_lanes(BUILTIN_IDS[model], x, p, f, g, np.empty(n), np.empty(n), np.empty((n, 1)))
+    scalar = agents.numerical_dynamics if model == "numerical" else agents.chain_dynamics
+    for lane in range(L):
+        fs, gs = np.empty(n), np.empty((n, 1))
+        scalar(x[:, lane].copy(), p, fs, gs)
+        if lane in far:  # libm's own value there
+            np.testing.assert_array_equal(f[:, lane], fs)
+            np.testing.assert_array_equal(g[:, 0, lane], gs[:, 0])
+        else:            # within the fast sine's few ulps
+            np.testing.assert_allclose(f[:, lane], fs, rtol=1e-15, atol=1e-300)
+            np.testing.assert_allclose(g[:, 0, lane], gs[:, 0], rtol=1e-15, atol=1e-300)
+
+
 _INC_SC = load_scenario("numerical").replace(dt=1e-5, horizon=0.004, noise_scale=0.5)
 _INC_KW = dict(paths=3, seed=9, progress=False)
 _INC_COMMON = dict(seed=9, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
