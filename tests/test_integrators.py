@@ -155,3 +155,21 @@ def test_lu_factor_and_solve_match_numpy():
             lu_solve_in_place(LU, piv, x)
             np.testing.assert_allclose(A @ x, b, rtol=1e-9, atol=1e-10)
     assert not lu_factor_in_place(np.zeros((3, 3)), np.zeros(3, np.int64))
+
+
+def test_brownian_increments_into_a_buffer_are_the_same_draws():
+    """`out=` fills the caller's buffer with the values the allocating call returns (the
+    kernel's loop reuses one buffer for every chunk), and refuses a wrong shape."""
+    import pytest
+
+    def gens():
+        return [np.random.default_rng(s) for s in (3, 4, 5)]
+
+    for substeps in (1, 4):
+        want = brownian_increments(gens(), 7, 2, 1e-3, substeps)
+        buf = np.full((3, 7, 2), np.nan)
+        got = brownian_increments(gens(), 7, 2, 1e-3, substeps, out=buf)
+        assert got is buf
+        np.testing.assert_array_equal(buf, want)
+    with pytest.raises(ValueError, match="out: shape"):
+        brownian_increments(gens(), 7, 2, 1e-3, out=np.empty((3, 6, 2)))

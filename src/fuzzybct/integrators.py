@@ -110,7 +110,8 @@ import fuzzybct._numba_cache  # noqa: F401,E402 - before any cached function (st
 import numpy as np  # noqa: E402
 
 
-def brownian_increments(generators, nsteps: int, dim: int, dt: float, substeps: int = 1):
+def brownian_increments(generators, nsteps: int, dim: int, dt: float, substeps: int = 1,
+                        out=None):
     """Draw the Brownian increments of the next `nsteps` steps for every path.
 
     Path ``p`` draws ``nsteps * substeps * dim`` standard normals from
@@ -131,19 +132,28 @@ def brownian_increments(generators, nsteps: int, dim: int, dt: float, substeps: 
         Coarse step.
     substeps : int
         Fine increments per coarse step.
+    out : ndarray of float64, shape (paths, nsteps, dim), optional
+        Filled in place and returned (the same values as without it); each ``out[p]``
+        must be C-contiguous.  The kernel's loop passes one buffer for every chunk of a
+        run, so that no chunk allocates (and the system zeroes) a fresh array.
 
     Returns
     -------
     ndarray, shape (paths, nsteps, dim)
         Increments ``W(t_{k+1}) - W(t_k)``.
     """
-    out = np.empty((len(generators), nsteps, dim))
+    if out is None:
+        out = np.empty((len(generators), nsteps, dim))
+    elif out.shape != (len(generators), nsteps, dim) or out.dtype != np.float64:
+        raise ValueError(f"out: shape {out.shape} and dtype {out.dtype}; expected "
+                         f"{(len(generators), nsteps, dim)} and float64")
+    scale = np.sqrt(dt / substeps)
     for p, gen in enumerate(generators):
         if substeps == 1:
-            out[p] = gen.standard_normal((nsteps, dim))
+            gen.standard_normal(out=out[p])  # the draws of standard_normal((nsteps, dim))
         else:
             out[p] = gen.standard_normal((nsteps, substeps, dim)).sum(axis=1)
-    out *= np.sqrt(dt / substeps)
+        out[p] *= scale
     return out
 
 

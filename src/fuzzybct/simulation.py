@@ -425,7 +425,7 @@ def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
     paths = len(gens)
     workers = min(numba.get_num_threads(), max(1, paths // 16))
     if workers <= 1:
-        dW[:paths] = brownian_increments(gens, nsteps, dim, dt, substeps)
+        brownian_increments(gens, nsteps, dim, dt, substeps, out=dW[:paths])
         return
     from concurrent.futures import ThreadPoolExecutor
 
@@ -433,7 +433,7 @@ def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
 
     def part(w):
         a, b = edges[w], edges[w + 1]
-        dW[a:b] = brownian_increments(gens[a:b], nsteps, dim, dt, substeps)
+        brownian_increments(gens[a:b], nsteps, dim, dt, substeps, out=dW[a:b])
 
     with ThreadPoolExecutor(workers) as ex:
         list(ex.map(part, range(workers)))
@@ -512,11 +512,17 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     _compile_lanes(mod, m, scheme.id, S, ws_rows)
     t_start = _time.perf_counter()
     bar = _Progress(n_steps, enabled=progress)
+    # one buffer for every chunk's increments: a fresh np.zeros of 32 MB a chunk (1000
+    # paths) made the system zero its pages again each time, 46 % of the samples of a
+    # default-increment run of `vehicles` at 1000 paths; the padding lanes are zero
+    rows_dw = Pp if not (tree or grid) else 1
+    dw_buf = np.zeros(rows_dw * min(chunk, n_steps + 1) * max(R, 1))
     try:
         k0 = 0
         while k0 <= n_steps and active.any():
             nsteps = min(chunk, n_steps + 1 - k0)  # the last "step" only records t = horizon
-            dW = np.zeros((Pp if not (tree or grid) else 1, nsteps, max(R, 1)))
+            dW = dw_buf[:rows_dw * nsteps * max(R, 1)].reshape(rows_dw, nsteps, max(R, 1))
+            dW[paths:] = 0.0  # (a shorter last chunk maps other elements to the padding)
             if tree or grid:
                 pass
             elif increments is None:
