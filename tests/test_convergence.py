@@ -266,11 +266,18 @@ def test_full_vehicles_study():
     em = table.sel({"method": "euler-maruyama"})
     assert int(em.sel(dt=1e-4).acceptable) == 0          # DESIGN.md 3: unstable at 1e-4
     assert summary["largest_acceptable_dt"]["euler-maruyama"] != pytest.approx(1e-4)
-    # the implicit scheme is stable on the whole grid; its strong error falls with dt
+    # the implicit scheme is stable on the whole grid; its strong error falls with dt down
+    # to the reference's own resolution: EM at 2 ref_dt is 4.6e-5 from the reference in
+    # this metric, and the trapezoidal rule at 3e-5 and 1e-5 s is as close (4.4e-5,
+    # 4.5e-5), so the study cannot order those two (it asserted e[1] > e[2] before, which
+    # failed by 2 %; with Newton solved to 1e-10 the two stay at 4.4e-5 and 4.5e-5)
     imp = table.sel({"method": "trapezoidal"})
     assert int(imp.n_div.sum()) == 0
     e = imp.strong_error.sel(dt=[1e-4, 3e-5, 1e-5]).values
-    assert np.all(np.isfinite(e)) and e[0] > e[1] > e[2] > 0
+    floor = summary["reference_check"]["strong_error_ref2"]
+    assert np.all(np.isfinite(e)) and np.all(e > 0)
+    assert e[0] > 2 * floor > e[1]      # resolved at 1e-4, at the floor from 3e-5 on
+    assert e[2] < 2 * floor
 
 
 def test_stopped_paths_are_counted_not_averaged():
