@@ -439,21 +439,36 @@ def _draw_increments(dW, gens, nsteps, dim, dt, substeps):
         list(ex.map(part, range(workers)))
 
 
-LANES_MIN, LANES_MAX, LANES_MAX_IMPLICIT = 1, 256, 64
-"""Lanes per block of the kernel (contract section 1): the smallest power of two that
-gives every thread one block, within these bounds (results do not depend on it).  A
-few paths use fewer lanes rather than computing padding.  For the explicit loop 256
-lanes a block are fastest per lane here (vehicles, philox, one thread, 1024 paths:
-2.15-2.17e7 agent-steps/s against 2.07-2.11e7 at 128 and 2.06-2.16e7 at 512, since the
-step loop trades its state buffers instead of copying them; before that change 128 was
-fastest, 1.53e7 against 1.41e7 at 64 and 1.22e7 at 32); the implicit steps keep 64."""
+LANES_MIN, LANES_MAX, LANES_MAX_IMPLICIT = 1, 512, 64
+"""Bounds of the lanes per block of the kernel (contract section 1); the count within
+them is :func:`_lanes_for`'s (results do not depend on it)."""
+
+LANE_MULTIPLE = 8
+"""Blocks of more lanes than this hold a multiple of it (8 doubles: one AVX-512 register,
+a 64-byte row segment)."""
 
 
 def _lanes_for(paths: int, cap: int = LANES_MAX) -> int:
-    per_thread = -(-paths // max(1, numba.get_num_threads()))
-    L = LANES_MIN
-    while L < per_thread and L < cap:
-        L *= 2
+    """Lanes per block for `paths` paths: as few blocks as `cap` allows, as many as the
+    threads (and a multiple of them), the paths spread evenly over them, rounded up to a
+    multiple of :data:`LANE_MULTIPLE`.
+
+    Why (explicit EM, ``vehicles``, philox, one thread, two blocks of ``L`` lanes, medians
+    of 3; ``benchmarks/lanes.py``): every block-step has a cost that does not grow with
+    its lanes (the loops' run-time alias checks, the calls' arguments), about 4 us here,
+    so the rate grows with the block up to about 400 lanes (5.1e7 agent-steps/s at 200,
+    5.65e7 at 256, 5.7-6.0e7 from 384 to 520) and is flat beyond.  1000 paths were 4
+    blocks of 256 before (1024 lanes computed); they are 2 blocks of 504 (1008):
+    5.1-5.3e7 against 5.9-6.0e7.  The implicit steps keep at most 64 lanes (a lane's
+    Newton iterations are paid by the whole block).
+    """
+    threads = max(1, numba.get_num_threads())
+    paths = max(int(paths), 1)
+    blocks = max(-(-paths // cap), min(threads, paths))
+    blocks = -(-blocks // threads) * threads if blocks > threads else blocks
+    L = max(LANES_MIN, -(-paths // blocks))
+    if L > LANE_MULTIPLE:
+        L = min(cap, -(-L // LANE_MULTIPLE) * LANE_MULTIPLE)
     return L
 
 
