@@ -114,7 +114,7 @@ def time_functions(m, t, tmp, status):
 
 
 @numba.njit(**_NOREF)
-def _norms(m, s1, d, want1, want2, o1, o2, tmp):
+def _norms(inv2w2, halfgrid, ntab, hmax, hpoly, c1, c2, s1, d, want1, want2, o1, o2, gr):
     """``||Phi_1||^2`` and ``||Phi_2||^2`` of eq. (8) on one input per lane (R5).
 
     Half-grid centres: one ``exp`` per lane and ``Q(G^2) / P(G)^2`` with the two
@@ -123,14 +123,18 @@ def _norms(m, s1, d, want1, want2, o1, o2, tmp):
     ulps); lanes outside its range (and every lane when the centres are not on the
     half grid) take the log-domain evaluation of
     :func:`fuzzybct.fuzzy.basis_norm_sq_from_sums`.
+
+    Its arguments are the model's fields it reads (``m.inv2w2``, ``m.halfgrid``,
+    ``m.k1tab.shape[0]``, ``m.hmax``, ``m.hpoly``, ``m.c1``, ``m.c2``) and a scratch row
+    `gr`, not the model: numba passes a namedtuple of arrays as every word of every
+    array (about 350 here), pushed on the stack at each of the twelve calls a step of
+    ``vehicles`` makes; with the model, those pushes were a tenth of the samples of a
+    64-lane block.
     """
     L = s1.shape[0]
-    inv2w2 = m.inv2w2
-    use_grid = m.halfgrid == 1 and d < m.k1tab.shape[0]
+    use_grid = halfgrid == 1 and d < ntab
     nbad = 0
     if use_grid:
-        hmax = m.hmax
-        gr = tmp[34]
         for l in range(L):
             a = inv2w2 * s1[l]
             ok = abs(a) * hmax < HALFGRID_LOG_LIMIT
@@ -140,20 +144,20 @@ def _norms(m, s1, d, want1, want2, o1, o2, tmp):
             if (which == 0 and not want1) or (which == 1 and not want2):
                 continue
             out = o1 if which == 0 else o2
-            pc = m.hpoly[which, d, 0]
-            qc = m.hpoly[which, d, 1]
+            pc = hpoly[which, d, 0]
+            qc = hpoly[which, d, 1]
             for l in range(L):
                 g = gr[l]
                 out[l] = horner9(qc, g * g) / horner9(pc, g) ** 2
     if not use_grid or nbad > 0:
         for l in range(L):
             a = inv2w2 * s1[l]
-            if use_grid and abs(a) * m.hmax < HALFGRID_LOG_LIMIT:
+            if use_grid and abs(a) * hmax < HALFGRID_LOG_LIMIT:
                 continue
             if want1:
-                o1[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, m.c1, inv2w2)
+                o1[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, c1, inv2w2)
             if want2:
-                o2[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, m.c2, inv2w2)
+                o2[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, c2, inv2w2)
 
 
 @numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
@@ -171,7 +175,36 @@ def tmp_rows(m):
 
 
 @numba.njit(**_NOREF)
-def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
+def rhs_block_eval(m, i0, i1, net, t, s, f, g, out, status, tmp, xb, fb, gb):
+    """The blocks of agents ``i0 .. i1 - 1`` (:func:`_block_eval`, in turn).
+
+    With `net` (the network evaluation, :func:`rhs_eval`) each agent's funnel flags
+    ``tmp[_EXIT]`` are cleared before its block and turned into ``status`` 1 and the
+    agent row of ``out`` after it; without it they are left to the caller
+    (:func:`rhs_block_cached`, one block).  One call for all agents rather than one a
+    block: numba passes the model as every word of every array it holds (about 350),
+    pushed on the stack at each call, and with a call a block those pushes were a
+    measured part of every block-step's fixed cost.
+    """
+    L = s.shape[1]
+    N = m.N
+    M = m.M
+    ex_r = tmp[_EXIT]
+    agent_row = out[2 * N + 2 * M + 1]
+    for i in range(i0, i1):
+        if net:
+            for l in range(L):
+                ex_r[l] = 0.0
+        _block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb)
+        if net:
+            for l in range(L):
+                hit = ex_r[l] != 0.0 and status[l] == 0
+                status[l] = FUNNEL_EXIT if hit else status[l]
+                agent_row[l] = i if hit else agent_row[l]
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     """Agent `i`'s block of the drift ``f`` and diffusion ``g`` at ``(t, s)``, per lane.
 
     Contract section 3, with the scratch made explicit: ``tmp`` (``tmp_rows(m)``, L)
@@ -209,6 +242,14 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     # kernel were about 3 s of its first compile (the same code, the same bits).
     yes = deg >= 0
     no = not yes
+    ivw = m.inv2w2     # what `_norms` reads of the model (see there)
+    hg = m.halfgrid
+    ntab = m.k1tab.shape[0]
+    hmx = m.hmax
+    hpo = m.hpoly
+    cc1 = m.c1
+    cc2 = m.c2
+    gr = tmp[34]
     x1 = s[o]
     mu_r = tmp[_MU]
     xi_r = tmp[_XI]
@@ -268,12 +309,14 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         for l in range(L):
             t1[l] = x1[l] + s1n[l]
         if deg == 0:  # no neighbours: X_i11 = X_i12 = [x_i1], one G for both bases
-            _norms(m, t1, 1 + deg, yes, yes, n1, n2, tmp)
+            _norms(ivw, hg, ntab, hmx, hpo, cc1, cc2, t1, 1 + deg, yes, yes, n1, n2, gr)
         else:
-            _norms(m, t1, 1 + deg, no, yes, n1, n2, tmp)       # n12 in n2
+            # n12 in n2, then n11 in n1
+            _norms(ivw, hg, ntab, hmx, hpo, cc1, cc2, t1, 1 + deg, no, yes, n1, n2, gr)
             for l in range(L):
                 t1[l] = t1[l] + s1n2[l]
-            _norms(m, t1, 1 + 2 * deg, yes, no, n1, n2, tmp)   # n11 in n1
+            _norms(ivw, hg, ntab, hmx, hpo, cc1, cc2, t1, 1 + 2 * deg, yes, no, n1,
+                   n2, gr)
         for l in range(L):
             nn = n1[l]
             c11[l] = fcbrt(nn * nn)
@@ -345,7 +388,8 @@ def rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
         cn1 = tmp[cj + 2 * (j - 1)]
         cn2 = tmp[cj + 2 * (j - 1) + 1]
         if j >= q0:     # step j's bases read the plant rows 0 .. j
-            _norms(m, sx1, j + 1, yes, yes, n1, n2, tmp)
+            _norms(ivw, hg, ntab, hmx, hpo, cc1, cc2, sx1, j + 1, yes, yes, n1, n2,
+                   gr)
             for l in range(L):
                 nn = n1[l]
                 cn1[l] = fcbrt(nn * nn)
@@ -554,14 +598,7 @@ def rhs_eval(m, t, s, f, g, out, status, tmp, xb, fb, gb):
     for l in range(L):
         sat_r[l] = 0.0
         agent_row[l] = -1.0
-    for i in range(N):
-        for l in range(L):
-            ex_r[l] = 0.0
-        rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb)
-        for l in range(L):
-            hit = ex_r[l] != 0.0 and status[l] == 0
-            status[l] = FUNNEL_EXIT if hit else status[l]
-            agent_row[l] = i if hit else agent_row[l]
+    rhs_block_eval(m, 0, N, True, t, s, f, g, out, status, tmp, xb, fb, gb)
     sr = out[2 * N + 2 * M]
     for l in range(L):
         sr[l] = sat_r[l]
@@ -663,7 +700,7 @@ def _block_cached(m, i, t, s, fb_out, gb_out, out, status, scr, q0):
         tmp[_SAT, l] = 0.0
     tmp[_CTL, 0] = q0
     tmp[_CTL, 1] = 1.0
-    rhs_block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb)
+    rhs_block_eval(m, i, i + 1, False, t, s, f, g, out, status, tmp, xb, fb, gb)
     tmp[_CTL, 0] = 0.0
     tmp[_CTL, 1] = 0.0
     for l in range(L):
