@@ -236,7 +236,7 @@ def test_halfgrid_polynomial_norms_match_eq8_and_the_kernel():
     """The half-grid form Q(G^2) / P(G)^2 (controller.halfgrid_norm_sq, the kernel's
     _norms) against eq. (8) written out, over the whole range where it is used."""
     from fuzzybct._kernel.fastmath import fexp
-    from fuzzybct._kernel.rhs import _norms, scratch
+    from fuzzybct._kernel.rhs import norms_of, scratch
     from fuzzybct.config import load_scenario
     from fuzzybct.controller import HALFGRID_LOG_LIMIT, halfgrid_norm_sq
     from fuzzybct.simulation import _kernel_model
@@ -253,7 +253,7 @@ def test_halfgrid_polynomial_norms_match_eq8_and_the_kernel():
         X += ((s1 - X.sum(axis=1)) / d)[:, None]
         o1, o2 = np.zeros(L), np.zeros(L)
         tmp = scratch(m, L)[0]
-        _norms(m, X.sum(axis=1), d, True, True, o1, o2, tmp)
+        norms_of(m, X.sum(axis=1), d, True, True, o1, o2, tmp)
         for which, (cent, out) in enumerate(((m.c1, o1), (m.c2, o2))):
             want = np.array([np.sum(direct(x, cent, 1.0 / np.sqrt(2 * m.inv2w2)) ** 2)
                              for x in X])

@@ -104,15 +104,37 @@ def test_blocks_lanes_threads_and_path_offsets_do_not_matter():
     common = dict(paths=5, seed=8, first_path=0, mu_clip=1.0, on_funnel_exit="stop",
                   brownian_substeps=1, threads=None, progress=False, chunk_steps=None)
     scr = sc.replace(dt=1e-5, horizon=0.01, noise_scale=0.4)
-    for lanes in (8, 32):
+    for lanes in (8, 32, 3, 24):  # (and lane counts that are not powers of two)
         c = simmod._simulate_lanes(scr, lanes=lanes, **common)
         np.testing.assert_array_equal(a.x.values, c.x.values)
         np.testing.assert_array_equal(a.iae_transient.values, c.iae_transient.values)
 
 
+def test_the_lane_rule_takes_few_even_blocks_one_per_thread_at_least():
+    import numba
+    before = numba.get_num_threads()
+    try:
+        for threads in (1, 2):
+            numba.set_num_threads(threads)
+            for paths in (1, 2, 3, 7, 17, 100, 256, 1000, 1024, 1030, 4097):
+                for cap in (simmod.LANES_MAX, simmod.LANES_MAX_IMPLICIT):
+                    L = simmod._lanes_for(paths, cap)
+                    blocks = -(-paths // L)
+                    assert 1 <= L <= cap
+                    assert L <= simmod.LANE_MULTIPLE or L % simmod.LANE_MULTIPLE == 0
+                    assert blocks >= min(threads, paths)          # every thread a block
+                    assert blocks * L - paths < simmod.LANE_MULTIPLE * blocks  # even spread
+                    if threads == 1:
+                        assert blocks == -(-paths // cap)         # as few as cap allows
+        numba.set_num_threads(1)
+        assert simmod._lanes_for(1000) == 504  # 2 blocks of 504, not 4 of 256
+    finally:
+        numba.set_num_threads(before)
+
+
 def test_thread_count_splits_blocks_and_draws_bit_identically():
-    # one thread: one block of 64 lanes and the draws in this thread; two threads: two
-    # blocks of 32 run by two threads, the paths' draws split over two threads too
+    # one thread: one block of 48 lanes and the draws in this thread; two threads: two
+    # blocks of 24 run by two threads, the paths' draws split over two threads too
     sc = load_scenario("vehicles")
     kw = dict(seed=5, dt=1e-5, horizon=0.002, noise_scale=0.4, progress=False)
     a = simulate(sc, paths=48, threads=1, **kw)

@@ -18,11 +18,11 @@ _PROBE = """
 import numpy as np
 from fuzzybct.config import load_scenario
 from fuzzybct.simulation import _kernel_model
-from fuzzybct._kernel.rhs import _norms, scratch
+from fuzzybct._kernel.rhs import norms_of, scratch
 _, m = _kernel_model(load_scenario("numerical"), noise_scale=1.0, mu_clip=1.0)
 x = np.linspace(-1.0, 1.0, 4)
 o1, o2 = np.zeros(4), np.zeros(4)
-_norms(m, x, 1, True, True, o1, o2, scratch(m, 4)[0])
+norms_of(m, x, 1, True, True, o1, o2, scratch(m, 4)[0])
 print(repr(float(o1[1])))
 """
 

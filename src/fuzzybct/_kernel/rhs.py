@@ -160,6 +160,15 @@ def _norms(inv2w2, halfgrid, ntab, hmax, hpoly, c1, c2, s1, d, want1, want2, o1,
                 o2[l] = basis_norm_sq_from_sums(s1[l], 0.0, d, c2, inv2w2)
 
 
+@numba.njit(**_NOREF)
+def norms_of(m, s1, d, want1, want2, o1, o2, tmp):
+    """:func:`_norms` with the fields read from model `m` and the scratch row of `tmp`
+    that :func:`rhs_block_eval` gives it (for tests and checks; the kernel calls
+    :func:`_norms` itself)."""
+    _norms(m.inv2w2, m.halfgrid, m.k1tab.shape[0], m.hmax, m.hpoly, m.c1, m.c2, s1, d,
+           want1, want2, o1, o2, tmp[34])
+
+
 @numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
 def _copy_row(a, b):
     for l in range(a.shape[0]):
