@@ -6,7 +6,8 @@ Change it only together with every piece that relies on it.
 1. Lanes (paths innermost)
 --------------------------
 A *lane* is one Monte Carlo path.  The kernel advances a *block* of ``L`` lanes
-(``L`` = 8 .. 64, a runtime size; 16 by default) with every per-path quantity
+(``L`` a runtime size: up to 512 for the explicit loop and 64 for the implicit steps,
+chosen by ``fuzzybct.simulation._lanes_for``) with every per-path quantity
 stored lanes-last, C-contiguous, so that the innermost loop of every computation
 is ``for l in range(L)`` over contiguous memory and vectorises (AVX-512: 8
 doubles a register).  Agents, equations and state components are outer loops.
