@@ -743,8 +743,12 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
     profile : BenchProfile
     record_samples : int
         The full run records ``record_samples + 1`` samples (``record_every =
-        20 s / record_samples``); a shortened run records as many over its
-        shorter horizon, so that its memory is that of the full run.
+        20 s / record_samples``).  A shortened run is timed with the full run's record
+        stride (at most its own length), so that its time per step is the full run's;
+        its memory (`memory`) is measured in one more run that records as many samples
+        as the full run over its shorter horizon.  (Timed with that many samples, a
+        quick profile's W2 recorded every step and ran 3.5x slower per step than the
+        workload does.)
     memory : bool
         Also measure the peak resident memory of the call.
     log : callable
@@ -777,7 +781,9 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
     steps = int(round(HORIZON / dt))
     N = sc.n_agents
     p_run, s_run = _plan(paths, N, steps, profile)
-    stride = max(1, s_run // record_samples)
+    exact = (p_run, s_run) == (paths, steps)
+    stride_mem = max(1, s_run // record_samples)                # the full run's samples
+    stride = min(max(1, steps // record_samples), s_run)        # the full run's stride
     rec = stride * dt
     loops, calls, rss, rss0 = [], [], [], []
     for rep in range(profile.repeats):
@@ -802,8 +808,18 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
     done_total = float(max(done.sum(), 1.0))
     factor = (paths * steps) / done_total
     loop_m, call_m = _median(loops), _median(calls)
-    exact = (p_run, s_run) == (paths, steps)
-    wall = call_m if exact else (call_m - loop_m) + loop_m * factor
+    assembly = call_m - loop_m
+    if stride_mem != stride:
+        # as many samples as the full run over the shorter horizon: the full run's memory
+        # and result assembly (packing, records, dataset)
+        with PeakRSS() as mem:
+            loop_f, call_f, _ = _kernel_run(sc, paths=p_run, nsteps=s_run, dt=dt,
+                                            method=method, noise_scale=noise,
+                                            seed=profile.seed, record_every=stride_mem * dt,
+                                            noise=source, stages=stages)
+        rss, rss0 = [mem.peak_mb], [mem.rss_before_mb]
+        assembly = call_f - loop_f
+    wall = call_m if exact else assembly + loop_m * factor
     out = {"scenario": scenario, "paths": paths, "horizon": HORIZON, "method": method,
            "dt": dt, "stages": stages, "noise_scale": noise, "noise": source,
            "accuracy_choice": choice["source"],
@@ -819,11 +835,12 @@ def workload(name: str, scenario: str, *, paths: int, noise_scale: float | None,
             "paths": p_run, "steps": s_run, "horizon": s_run * dt, "loop_s": loop_m,
             "call_s": call_m, "path_steps_done": done_total, "factor": factor,
             "rule": "wall = (call - loop) + loop * (paths * steps) / (path-steps done in the "
-                    "measured run): the time-stepping loop scales linearly in path-steps, "
-                    "the packing and result assembly are kept as measured (the shortened "
-                    "run records as many samples as the full one); every path is assumed to "
-                    "run the whole 20 s (paths that leave the funnel earlier stop, so the "
-                    "real run is at most this long)"}
+                    "measured run): the time-stepping loop scales linearly in path-steps "
+                    "(it is timed recording at the full run's stride), the packing and "
+                    "result assembly are kept as measured in a run that records as many "
+                    "samples as the full one; every path is assumed to run the whole 20 s "
+                    "(paths that leave the funnel earlier stop, so the real run is at most "
+                    "this long)"}
     if memory:
         out["peak_rss_mb"] = _median(rss)
         out["peak_rss_repeats_mb"] = rss

@@ -131,6 +131,31 @@ def test_peak_rss_sees_an_allocation():
     assert m.peak_mb - m.rss_before_mb > 250
 
 
+def test_a_shortened_workload_is_timed_at_the_full_runs_record_stride(monkeypatch):
+    # timed recording as many samples as the full run over 250 steps, a quick W2 recorded
+    # every step and ran 3.5x slower per step than the workload; the full run's samples
+    # go to one more run (memory and result assembly)
+    calls = []
+    real = bench._kernel_run
+
+    def spy(sc, **kw):
+        calls.append((kw["nsteps"], kw["record_every"]))
+        return real(sc, **kw)
+
+    monkeypatch.setattr(bench, "_kernel_run", spy)
+    choice = {"method": "euler-maruyama", "dt": 1e-5, "source": "test"}
+    out = bench.workload("W2", "vehicles", paths=2, noise_scale=None, profile=bench.TINY,
+                         memory=True, log=lambda line: None, choice=choice)
+    steps = int(round(bench.HORIZON / 1e-5))
+    s_run = out["wall_s_extrapolated_from"]["steps"]
+    timed, extra = calls[:-1], calls[-1]
+    assert len(timed) == bench.TINY.repeats
+    full_stride = min(steps // 200, s_run)
+    assert all(n == s_run and rec == pytest.approx(full_stride * 1e-5) for n, rec in timed)
+    assert extra[1] == pytest.approx(max(1, s_run // 200) * 1e-5)
+    assert out["wall_s"] > 0 and out["peak_rss_mb"] > 0
+
+
 def _fake_study(folder, **summary):
     folder.mkdir(parents=True)
     xr.Dataset(attrs={"summary": json.dumps(summary)}).to_netcdf(folder / "convergence.nc")
