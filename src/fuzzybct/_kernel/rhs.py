@@ -127,9 +127,8 @@ def _norms(inv2w2, halfgrid, ntab, hmax, hpoly, c1, c2, s1, d, want1, want2, o1,
     Its arguments are the model's fields it reads (``m.inv2w2``, ``m.halfgrid``,
     ``m.k1tab.shape[0]``, ``m.hmax``, ``m.hpoly``, ``m.c1``, ``m.c2``) and a scratch row
     `gr`, not the model: numba passes a namedtuple of arrays as every word of every
-    array (about 350 here), pushed on the stack at each of the twelve calls a step of
-    ``vehicles`` makes; with the model, those pushes were a tenth of the samples of a
-    64-lane block.
+    array (about 300 words), pushed on the stack at each of the eight calls a step of
+    ``vehicles`` makes (docs/kernel.md, "The fixed cost of a block-step").
     """
     L = s1.shape[0]
     use_grid = halfgrid == 1 and d < ntab
@@ -191,7 +190,7 @@ def rhs_block_eval(m, i0, i1, net, t, s, f, g, out, status, tmp, xb, fb, gb):
     ``tmp[_EXIT]`` are cleared before its block and turned into ``status`` 1 and the
     agent row of ``out`` after it; without it they are left to the caller
     (:func:`rhs_block_cached`, one block).  One call for all agents rather than one a
-    block: numba passes the model as every word of every array it holds (about 350),
+    block: numba passes the model as every word of every array it holds (about 300),
     pushed on the stack at each call, and with a call a block those pushes were a
     measured part of every block-step's fixed cost.
     """
