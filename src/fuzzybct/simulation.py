@@ -453,13 +453,14 @@ def _lanes_for(paths: int, cap: int = LANES_MAX) -> int:
     threads (and a multiple of them), the paths spread evenly over them, rounded up to a
     multiple of :data:`LANE_MULTIPLE`.
 
-    Why (explicit EM, ``vehicles``, philox, one thread, two blocks of ``L`` lanes, medians
-    of 3; ``benchmarks/lanes.py``): every block-step has a cost that does not grow with
-    its lanes (the loops' run-time alias checks, the calls' arguments), about 4 us here,
-    so the rate grows with the block up to about 400 lanes (5.1e7 agent-steps/s at 200,
-    5.65e7 at 256, 5.7-6.0e7 from 384 to 520) and is flat beyond.  1000 paths were 4
-    blocks of 256 before (1024 lanes computed); they are 2 blocks of 504 (1008):
-    5.1-5.3e7 against 5.9-6.0e7.  The implicit steps keep at most 64 lanes (a lane's
+    Why (explicit EM, ``vehicles``, philox, one thread, ``benchmarks/lanes.py``;
+    docs/kernel.md, "The fixed cost of a block-step"): every block-step has a cost that
+    does not grow with its lanes (the loops' run-time alias checks and set-up, the calls'
+    arguments), about 2.7 us here, so the rate grows with the block (two blocks of
+    ``L``, medians of 3: 4.2e7 agent-steps/s at 64 lanes, 5.4e7 at 128, 6.1-6.4e7 from
+    256 to 512) and falls beyond 512 (5.6e7 at 1024, the block no longer in L2).  1000
+    paths: 2 blocks of 504 (1008 lanes computed), 6.2e7 against 5.8e7 as 4 blocks of 256
+    or 2 of 512 (medians of 5).  The implicit steps keep at most 64 lanes (a lane's
     Newton iterations are paid by the whole block).
     """
     threads = max(1, numba.get_num_threads())

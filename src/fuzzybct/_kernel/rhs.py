@@ -54,6 +54,7 @@ _HALF_PI = 0.5 * math.pi
 # eq. (12), (N_j1, N_j2) of steps 2 .. n_max, the plant's raw f (n_max rows) and g
 # (n_max * r_max rows).
 _CTL = 26
+_GR = 34  # the fuzzy bases' G per lane (`_norms`' scratch row)
 N_TMP = 25 + 9 + 4
 _C11, _C12, _CXI, _CEX, _CSAT = N_TMP, N_TMP + 1, N_TMP + 2, N_TMP + 3, N_TMP + 4
 
@@ -165,7 +166,7 @@ def norms_of(m, s1, d, want1, want2, o1, o2, tmp):
     that :func:`rhs_block_eval` gives it (for tests and checks; the kernel calls
     :func:`_norms` itself)."""
     _norms(m.inv2w2, m.halfgrid, m.k1tab.shape[0], m.hmax, m.hpoly, m.c1, m.c2, s1, d,
-           want1, want2, o1, o2, tmp[34])
+           want1, want2, o1, o2, tmp[_GR])
 
 
 @numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
@@ -257,7 +258,7 @@ def _block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
     hpo = m.hpoly
     cc1 = m.c1
     cc2 = m.c2
-    gr = tmp[34]
+    gr = tmp[_GR]
     x1 = s[o]
     mu_r = tmp[_MU]
     xi_r = tmp[_XI]
