@@ -87,7 +87,7 @@ def _scheme_step_ov(token, m, t, h, s, f, g, dW, active, ws, s_new, err, info, c
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
 def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, count, k0, nsteps,
              n_total, dt, dW, rec_stride, rec_s, rec_o, f, g, out, s_new, err, info, st, t, h,
-             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep, kt, zb,
+             dWb, ws, bad, tmp, xb, fb, gb, noise_mode, kb, tb, widx, wval, wdep, kt,
              substeps):
     """The steps of one block (no allocation: compiled without reference counting)."""
     ns = s.shape[0]
@@ -164,14 +164,9 @@ def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, cou
         if noise_mode == 1:  # the paths' virtual Brownian trees, on the grid k dt
             for l in range(L):
                 tb[l] = (k + 1) * dt
-            increments(kb, t, tb, act, widx, wval, wdep, dWb)
+            increments(kb, t, tb, act, widx, wval, wdep, dWb[:R])
         elif noise_mode == 2:  # counter-based normals on the grid (rng.grid_normals)
-            grid_normals(kt[0], kt[1], k, substeps, gscale, zb)
-            for r in range(R):  # zb has R rounded up to even rows
-                zr = zb[r]
-                dr = dWb[r]
-                for l in range(L):
-                    dr[l] = zr[l]
+            grid_normals(kt[0], kt[1], k, substeps, gscale, dWb)  # R rounded up to even rows
         else:  # external increments
             for l in range(L):
                 p = p0 + l
@@ -294,7 +289,7 @@ def run_chunk(m, token, S, active, status, stop_time, stop_agent, sat, stats, co
         st = np.zeros(L, np.int64)
         t = np.zeros(L)
         h = np.zeros(L)
-        dWb = np.zeros((R, L))
+        dWb = np.zeros((R + (R & 1), L))  # even rows for `grid_normals`' pairs
         ws = np.zeros((max(ws_rows, 1), L))
         bad = np.zeros(L)
         tmp = np.zeros((tmp_rows(m), L))
@@ -311,7 +306,6 @@ def run_chunk(m, token, S, active, status, stop_time, stop_agent, sat, stats, co
         for l in range(L):
             kt[0, l] = kb[l, 0]
             kt[1, l] = kb[l, 1]
-        zb = np.zeros((R + (R & 1), L))
         if noise_mode == INIT_FILTERS:
             _init_block(m, S[b], f, g, out, st, t, tmp, xb, fb, gb)
             continue
@@ -320,7 +314,7 @@ def run_chunk(m, token, S, active, status, stop_time, stop_agent, sat, stats, co
         _advance(m, token, b, S[b], active[b], status[b], stop_time[b], stop_agent[b], sat[b],
                  stats[b], count[b], k0, nsteps, n_total, dt, dW, rec_stride, rec_s, rec_o, f,
                  g, out, s_new, err, info, st, t, h, dWb, ws, bad, tmp, xb, fb, gb, noise_mode,
-                 kb, tb, widx, wval, wdep, kt, zb, substeps)
+                 kb, tb, widx, wval, wdep, kt, substeps)
 
 
 def run_chunk_threaded(threads, m, sid, S, active, status, stop_time, stop_agent, sat, stats,

@@ -216,22 +216,25 @@ def grid_normals(k0, k1, k, sub, scale, out):
         pair is written to the extra row).
     """
     R, L = out.shape
-    for r in range(R):
-        for l in range(L):
-            out[r, l] = 0.0
     for c in range(0, R - 1, 2):
         stream = GRID_TAG | np.uint64(c // 2)
         oa = out[c]
         ob = out[c + 1]
+        # the sum from 0.0 in the order of the substeps, times `scale` with the last one
+        # (times 1.0, exact, before): one pass over the rows at ``sub = 1``, not three
         for j in range(sub):
             cnt = np.uint64(k * sub + j)
-            for l in range(L):
-                z0, z1 = normal_pair_lanes(k0[l], k1[l], stream, cnt)
-                oa[l] += z0
-                ob[l] += z1
-    for r in range(R):
-        for l in range(L):
-            out[r, l] *= scale
+            fac = scale if j == sub - 1 else 1.0
+            if j == 0:
+                for l in range(L):
+                    z0, z1 = normal_pair_lanes(k0[l], k1[l], stream, cnt)
+                    oa[l] = (0.0 + z0) * fac
+                    ob[l] = (0.0 + z1) * fac
+            else:
+                for l in range(L):
+                    z0, z1 = normal_pair_lanes(k0[l], k1[l], stream, cnt)
+                    oa[l] = (oa[l] + z0) * fac
+                    ob[l] = (ob[l] + z1) * fac
 
 
 def path_keys(seed: int, start: int, stop: int | None = None) -> np.ndarray:
