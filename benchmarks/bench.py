@@ -386,7 +386,7 @@ def peer_agreement(cases=(("vehicles", 1.0), ("numerical", 0.1)), seeds=(0, 1, 2
         sc = load_scenario(name)
         for seed in seeds:
             ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=nsteps * dt,
-                          record_every=dt, noise_scale=noise, progress=False)
+                          record_every=dt, noise_scale=noise, progress=False, noise="pcg64")
             runs[(name, noise, seed)] = (sc, ds)
     for which in peers:
         if which == "jax":
@@ -494,9 +494,10 @@ def throughput(profile: BenchProfile, log: Callable[[str], None] = print) -> dic
     peer, the JAX peer, the kernel with one thread and with two are timed in
     turn, so that a change of the machine's load affects them alike.  The JAX
     chunk is compiled ahead (``compile_s``, not part of the timings).  The kernel
-    runs twice per thread count: with the default increments (``noise="pcg64"``,
-    drawn in NumPy like the peers' draws) and with ``noise="philox"`` (drawn inside
-    the kernel), keys ``kernel_1thread_philox`` and ``kernel_2threads_philox``.
+    runs twice per thread count: with ``noise="pcg64"`` (drawn in NumPy like the peers'
+    draws), keys ``kernel_1thread`` and ``kernel_2threads``, and with the default
+    ``noise="philox"`` (drawn inside the kernel), keys ``kernel_1thread_philox`` and
+    ``kernel_2threads_philox``.
 
     Parameters
     ----------
@@ -1559,9 +1560,10 @@ def bench_table(res: dict):
     tp = res.get("throughput")
     if tp is not None:
         names = {"peer_numpy": "NumPy peer", "peer_jax": "JAX peer",
-                 "kernel_1thread": "kernel, 1 thread", "kernel_2threads": "kernel, 2 threads",
-                 "kernel_1thread_philox": "kernel, 1 thread, philox",
-                 "kernel_2threads_philox": "kernel, 2 threads, philox"}
+                 "kernel_1thread": "kernel, 1 thread, pcg64",
+                 "kernel_2threads": "kernel, 2 threads, pcg64",
+                 "kernel_1thread_philox": "kernel, 1 thread, philox (default)",
+                 "kernel_2threads_philox": "kernel, 2 threads, philox (default)"}
         for P, row in tp["by_paths"].items():
             for key, label in names.items():
                 if key not in row:  # a result written before the philox rows
@@ -1578,14 +1580,14 @@ def bench_table(res: dict):
                           f"{f(d['cpu_cores_used'], digits=2)} cores busy, median of "
                           f"{len(d['repeats'])}{extra}")
             r = row["ratios"]
-            t.add_row(f"ratios, {P} paths",
+            t.add_row(f"ratios, pcg64, {P} paths",
                       f"{f(r['kernel_1thread_over_numpy_per_core'])} / "
                       f"{f(r['kernel_1thread_over_jax_per_core'])} / "
                       f"{f(r['kernel_2threads_over_1thread_wall'])}",
                       "kernel/NumPy, kernel/JAX (1 thread, per core), 2 threads/1 thread "
                       "(wall); medians of same-repeat ratios")
             if r.get("kernel_1thread_philox_over_numpy_per_core") is not None:
-                t.add_row(f"ratios, philox, {P} paths",
+                t.add_row(f"ratios, philox (default), {P} paths",
                           f"{f(r['kernel_1thread_philox_over_numpy_per_core'])} / "
                           f"{f(r['kernel_1thread_philox_over_jax_per_core'])} / "
                           f"{f(r['kernel_2threads_philox_over_1thread_wall'])}",

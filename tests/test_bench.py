@@ -43,8 +43,10 @@ def _compiled_kernel():
 
 
 def _kernel(sc, seed, noise, paths=2):
+    # the peers draw each path's increments from its NumPy PCG64 stream: the kernel reads
+    # the same ones with noise="pcg64" (its own, the default philox ones, are another path)
     return simulate(sc, paths=paths, seed=seed, dt=DT, horizon=STEPS * DT, record_every=DT,
-                    noise_scale=noise, progress=False)
+                    noise_scale=noise, progress=False, noise="pcg64")
 
 
 @pytest.mark.parametrize("name, noise, seeds", [("vehicles", 1.0, (3, 11, 2024)),

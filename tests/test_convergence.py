@@ -298,3 +298,18 @@ def test_stopped_paths_are_counted_not_averaged():
     assert cell["zmax_mean"][0] == pytest.approx(1.5) and cell["zmax_n"][0] == 2
     assert cell["umax_mean"][0] == pytest.approx(1.0)
     assert cell["n_exit"] == 1 and cell["p_exit"] == pytest.approx(1 / 3)
+
+
+def test_the_study_reads_each_paths_pcg64_increments_not_the_default(monkeypatch):
+    # its documented results were computed on them (docs/results/convergence_*.md)
+    import fuzzybct.simulation as simmod
+    from fuzzybct.studies import convergence as conv
+
+    seen = []
+    monkeypatch.setattr(simmod, "simulate", lambda *a, **kw: seen.append(kw) or 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        conv._run("vehicles", method="euler-maruyama", dt=1e-5, substeps=2, paths=1, seed=0,
+                  noise_scale=1.0, horizon=1e-3, record_every=1e-3, progress=False,
+                  threads=1, on_funnel_exit="stop")
+    assert seen[0]["noise"] == "pcg64" and seen[0]["brownian_substeps"] == 2
+

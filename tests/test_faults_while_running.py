@@ -141,8 +141,9 @@ def test_ctrl_c_during_run_writes_the_partial_result(tmp_path):
     the second chunk keeps the first (about 10.5 s) and NaN after it."""
     out = tmp_path / "r.nc"
     proc = subprocess.Popen(
+        # the hook announces each chunk's NumPy draw of its increments: pcg64 ones
         [sys.executable, "-c", _ANNOUNCING_CLI, "run", "vehicles", "--horizon", "20",
-         "--dt", "1e-5", "--out", str(out)],
+         "--dt", "1e-5", "--noise", "pcg64", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=_default_signals, cwd=tmp_path)
     try:
@@ -556,7 +557,7 @@ def test_sigterm_during_a_real_run_writes_the_partial_result(tmp_path):
     Ctrl-C test above, with SIGTERM and exit status 143."""
     out = tmp_path / "r.nc"
     proc = _start(_ANNOUNCING_CLI, ["run", "vehicles", "--horizon", "20", "--dt", "1e-5",
-                                    "--out", str(out)], tmp_path)
+                                    "--noise", "pcg64", "--out", str(out)], tmp_path)
     try:
         _wait_for(proc, "test-hook: chunk 2", limit_s=900)
         proc.send_signal(signal.SIGTERM)

@@ -82,7 +82,8 @@ def test_lane_kernel_follows_the_numpy_oracle_em(name):
     # the antagonistic vehicles need dt = 1e-7 in their first microseconds (DESIGN.md 3)
     dt, n = (1e-7 if name == "vehicles-antagonistic" else 1e-5), 60
     sc = sc.replace(noise_scale=0.5)
-    ds = simulate(sc, paths=2, seed=3, dt=dt, horizon=n * dt, record_every=dt, progress=False)
+    ds = simulate(sc, paths=2, seed=3, dt=dt, horizon=n * dt, record_every=dt, progress=False,
+                  noise="pcg64")  # the oracle draws each path's NumPy PCG64 increments
     ref = _oracle_em(sc, 2, 3, n, dt)
     pk = _pack(sc)
     for i, a in enumerate(sc.agents):
@@ -300,7 +301,8 @@ def _in_kernel_increments_run(noise, reference):
     c = simulate(_INC_SC, noise=noise, threads=1, chunk_steps=100,
                  **{**_INC_KW, "paths": 2}, first_path=1)
     np.testing.assert_array_equal(a.x.values[1:], c.x.values)
-    assert not np.array_equal(a.x.values, simulate(_INC_SC, **_INC_KW).x.values)
+    other = "pcg64" if noise != "pcg64" else "philox"
+    assert not np.array_equal(a.x.values, simulate(_INC_SC, noise=other, **_INC_KW).x.values)
     return a
 
 
@@ -338,6 +340,8 @@ def test_in_kernel_philox_increments_are_sqrt_dt_times_the_grid_normals():
 
     a = _in_kernel_increments_run("philox", philox_increments)
     assert a.attrs["noise"] == "philox"
+    # the default source of the increments
+    np.testing.assert_array_equal(a.x.values, simulate(_INC_SC, **_INC_KW).x.values)
     # lanes and threads do not matter either
     d = simmod._simulate_lanes(_INC_SC, paths=3, noise="philox", lanes=2,
                                **{**_INC_COMMON, "threads": 2, "chunk_steps": 64})

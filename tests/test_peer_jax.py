@@ -42,8 +42,9 @@ def _compiled_kernel():
 
 
 def _kernel(sc, seed, noise, paths=2, steps=STEPS):
+    # the peers' increments: each path's NumPy PCG64 stream (noise="pcg64")
     return simulate(sc, paths=paths, seed=seed, dt=DT, horizon=steps * DT, record_every=DT,
-                    noise_scale=noise, progress=False)
+                    noise_scale=noise, progress=False, noise="pcg64")
 
 
 @pytest.mark.parametrize("name, noise, seed", [("vehicles", 1.0, 3), ("numerical", 0.1, 5)])

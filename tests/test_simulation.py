@@ -180,8 +180,9 @@ def test_ctrl_c_keeps_what_is_done(monkeypatch):
         return real(*args, **kw)
 
     monkeypatch.setattr(simmod, "brownian_increments", interrupting)
+    # the interrupt comes from the NumPy draw of the third chunk's (pcg64) increments
     ds = simulate("vehicles", paths=2, horizon=0.5, dt=1e-5, noise_scale=0.1,
-                  chunk_steps=1000, progress=False)
+                  chunk_steps=1000, progress=False, noise="pcg64")
     assert ds.attrs["partial"] == 1
     done = np.isfinite(ds.x.isel(path=0, agent=0, state=0)).values
     assert done[:20].all() and not done[-1]

@@ -256,7 +256,7 @@ def test_noise_study_reads_the_tree_and_whole_records_when_asked(monkeypatch):
     assert kw["record_every"] == 1310 * 2.0 ** -17          # floor(0.01 / 2^-17) steps
     seen.clear()
     ns.noise_study("numerical", [0.3], paths=2, horizon=1.0, executor=object())
-    assert seen[0]["simulate"]["noise"] == "pcg64"
+    assert seen[0]["simulate"]["noise"] == "philox"  # the default: the kernel's own
     assert seen[0]["simulate"]["record_every"] == pytest.approx(0.01, rel=1e-12)
     seen.clear()
     ns.noise_study("numerical", [0.3], paths=2, horizon=1.0, noise="philox", executor=object())

@@ -40,10 +40,10 @@ err_console = Console(stderr=True)
 _STATE = {"debug": False}
 _NOISE_SOURCES = ("pcg64", "philox", "tree")  # fuzzybct.simulation.NOISE_SOURCES (not
 # imported here: the simulation module's imports take a second, after the checks)
-_NOISE_HELP = ("Brownian increments of explicit EM: pcg64 (each path's NumPy generator, "
-               "as earlier versions), philox (drawn inside the kernel from counter-based "
-               "normals: fastest, a different path for the same seed) or tree (each path's "
-               "virtual Brownian tree, as the implicit methods read).")
+_NOISE_HELP = ("Brownian increments of the explicit methods: philox (drawn inside the kernel "
+               "from counter-based normals: fastest), pcg64 (each path's NumPy generator, "
+               "the default of earlier versions: a different path for the same seed) or "
+               "tree (each path's virtual Brownian tree, as the implicit methods read).")
 _SCHEDULER_HELP = ("Address of a running Dask scheduler (tcp://host:8786) to run on "
                    "instead of a local cluster; default $FUZZYBCT_SCHEDULER.")
 _PPT_HELP = "Paths of one task (a block of a point); the results do not depend on it."
@@ -242,7 +242,7 @@ def run(
     on_funnel_exit: str = typer.Option("stop", help="stop (a path ends when |z_i1| >= "
                                                     "sigma) or saturate (|z / sigma| is "
                                                     "clipped and the path goes on)."),
-    noise: str = typer.Option("pcg64", help=_NOISE_HELP),
+    noise: str = typer.Option("philox", help=_NOISE_HELP),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),
     out: Path = typer.Option(Path("result.nc"), help="netCDF output file (.nc)."),
     mat: Optional[Path] = typer.Option(None, help="Also write a MATLAB .mat file."),
@@ -502,7 +502,7 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
     say(f"{state}: {paths} path(s), dt = {ds.attrs['dt']:g} s, method = "
         f"{ds.attrs['method']}"
         + (f" ({ds.attrs['stages']} stages)" if "stages" in ds.attrs else "")
-        + (f", noise = {noise}" if noise and noise != "pcg64" else "")
+        + (f", noise = {noise}" if noise else "")  # the default changed (philox): always said
         + f", horizon {ds.attrs['horizon']:g} s, wall {ds.attrs['wall_time_s']:.1f} s")
     if "accepted_steps" in ds.attrs:
         mode = (f"adaptive (rtol {ds.attrs['rtol']:g}, atol {ds.attrs['atol']:g})"
@@ -677,7 +677,7 @@ def study_noise(
     atol: Optional[float] = typer.Option(None, help="Absolute tolerance of the adaptive "
                                                     "implicit methods."),
     seed: int = typer.Option(0, help="Root seed (the same Brownian paths at every scale)."),
-    noise: str = typer.Option("pcg64", help=_NOISE_HELP),
+    noise: str = typer.Option("philox", help=_NOISE_HELP),
     record_every: Optional[float] = typer.Option(None, help="Sampling interval [s] (default: "
                                                             "0.01 s in whole steps)."),
     threads: Optional[int] = typer.Option(None, help="Number of kernel threads."),

@@ -264,7 +264,7 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
              atol: float | None = None, dt_min: float | None = None,
              dt_max: float | None = None, adaptive: bool | None = None,
              max_steps: float | None = None, first_path: int = 0,
-             noise: str = "pcg64", stages: int | None = None) -> xr.Dataset:
+             noise: str = "philox", stages: int | None = None) -> xr.Dataset:
     """Simulate the closed loop for many Monte Carlo paths.
 
     Parameters
@@ -278,16 +278,19 @@ def simulate(scenario, *, paths: int = 1, seed: int = 0, dt: float | None = None
         ``SeedSequence(seed, spawn_key=(first_path + p,))``, which is
         ``SeedSequence(seed).spawn(n)[first_path + p]`` for any ``n``.
     noise : {"pcg64", "philox", "tree"}
-        Source of the Brownian increments (explicit schemes).  ``"pcg64"``: drawn in
-        NumPy from each path's ``PCG64`` generator (as every earlier version).
-        ``"philox"``: drawn inside the kernel, ``sqrt(dt)`` times counter-based normals
+        Source of the Brownian increments (explicit schemes).  ``"philox"`` (the
+        default): drawn inside the kernel, ``sqrt(dt)`` times counter-based normals
         (Philox4x32-10 and a vectorised Box-Muller, :func:`fuzzybct._kernel.rng.grid_normals`)
         keyed by the path's ``SeedSequence``, the noise column and the step index: no
-        serial draws in Python, the fastest source for fixed steps (a different path
-        from ``"pcg64"`` for the same seed; results do not depend on threads, lanes or
-        chunks).  ``"tree"``: drawn inside the kernel from each path's virtual Brownian
-        tree (counter-based normals keyed by the path's ``SeedSequence``), the path that
-        runs at any step size or adaptive steps read; ``brownian_substeps`` must be 1.
+        serial draws in Python, the fastest source for fixed steps (results do not
+        depend on threads, lanes or chunks).  ``"pcg64"``: drawn in NumPy from each
+        path's ``PCG64`` generator and fed to the kernel, a different sample path for
+        the same seed: the default before the switch, which earlier runs (such as
+        the reproduction in ``docs/results``) were made with; the convergence study
+        keeps it, and it is what the NumPy and JAX peers draw.  ``"tree"``: drawn
+        inside the kernel from each path's virtual Brownian tree (counter-based normals
+        keyed by the path's ``SeedSequence``), the path that runs at any step size or
+        adaptive steps read; ``brownian_substeps`` must be 1.
         The implicit methods always read the tree (this option is for the explicit
         schemes, EM and ``"sk-rock"``).
     first_path : int
@@ -475,7 +478,7 @@ def _lanes_for(paths: int, cap: int = LANES_MAX) -> int:
 
 def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
                     brownian_substeps, threads, progress, chunk_steps, lanes=None,
-                    increments=None, noise="pcg64"):
+                    increments=None, noise="philox"):
     """The driver of the lane kernel (explicit schemes of :mod:`fuzzybct._kernel`)."""
     from fuzzybct._kernel import registry, schemes  # noqa: F401 - registers the schemes
     from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT

@@ -212,6 +212,10 @@ def _run(sc, *, method, dt, substeps, paths, seed, noise_scale, horizon, record_
          progress, threads, on_funnel_exit, **extra) -> dict:
     from fuzzybct.simulation import simulate
 
+    # the increments drawn by NumPy from each path's PCG64 stream and fed to the kernel,
+    # not the kernel's own (the default): the study's documented results
+    # (docs/results/convergence_*.md) were computed on these paths
+    extra.setdefault("noise", "pcg64")
     ds = simulate(sc, paths=paths, seed=seed, dt=dt, horizon=horizon, noise_scale=noise_scale,
                   method=method, record_every=record_every, brownian_substeps=substeps,
                   progress=progress, threads=threads, on_funnel_exit=on_funnel_exit, **extra)

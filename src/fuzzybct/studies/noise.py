@@ -219,7 +219,7 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
                 dt: float | None = None, horizon: float | None = None, seed: int = 0,
                 method: str | None = None, rtol: float | None = None,
                 atol: float | None = None, record_every: float | None = None,
-                noise: str = "pcg64", threads: int | None = None,
+                noise: str = "philox", threads: int | None = None,
                 progress: bool | None = None,
                 log: Callable[[str], None] | None = None, workers: int = 1,
                 scheduler: str | None = None, paths_per_task: int | None = None,
@@ -254,7 +254,9 @@ def noise_study(scenario, scales: Sequence[float] = DEFAULT_SCALES, *, paths: in
         steps of ``dt``).
     noise : {"pcg64", "philox", "tree"}
         Brownian increments of explicit EM (:func:`fuzzybct.simulation.simulate`):
-        ``"philox"`` draws them inside the kernel (fastest); ``"tree"`` reads each path's virtual Brownian tree, the paths that the implicit
+        ``"philox"`` (the default) draws them inside the kernel (fastest); ``"pcg64"``
+        in NumPy from each path's generator (the default of earlier versions);
+        ``"tree"`` reads each path's virtual Brownian tree, the paths that the implicit
         methods and the stiff convergence study read, so EM rows and implicit rows of
         one study share their Brownian paths.
     threads : int, optional
