@@ -145,7 +145,7 @@ def test_cell_equals_separate_simulate_calls(vehicles):
     t, _ = vehicles
     kw = dict(paths=VEH["paths"], seed=VEH["seed"], horizon=VEH["horizon"],
               noise_scale=VEH["noise_scale"], record_every=VEH["record_every"],
-              method="euler-maruyama", progress=False)
+              method="euler-maruyama", progress=False, noise="pcg64")  # the study's
     ref = simulate("vehicles", dt=5e-6, brownian_substeps=1, **kw)
     run = simulate("vehicles", dt=3e-5, brownian_substeps=6, **kw)
     cell = t.sel({"method": "euler-maruyama"}).sel(dt=3e-5)

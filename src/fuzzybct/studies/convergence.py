@@ -521,8 +521,8 @@ def convergence_study(scenario, methods: Sequence[str] = ("euler-maruyama", "tra
 
     def run_kw(meth, m):
         """The per-run options: the tree for every run when an implicit scheme is in."""
-        if not tree:
-            return {"method": meth, "dt": step_of[m], "brownian_substeps": m}
+        if not tree:  # each path's NumPy PCG64 increments (see `_run`)
+            return {"method": meth, "dt": step_of[m], "brownian_substeps": m, "noise": "pcg64"}
         kw = {"method": meth, "dt": step_of[m], "brownian_substeps": 1, "noise": "tree"}
         if meth in IMPLICIT_METHODS:
             kw["adaptive"] = False
