@@ -161,7 +161,12 @@ def test_kernel_agrees_with_class(x, which, width):
     work = np.full(7, -1.0)
     got = basis_norm_sq(x, c, b.inv2w2, work)
     assert got == pytest.approx(b.norm(x, 2.0), rel=1e-12)
-    assert_allclose(work, b(x), rtol=1e-12, atol=1e-300)
+    # each value is exp of a log-weight ``-d (m - c)^2 / (2 w^2)`` rounded to a few ulps
+    # of its own size: far out in the tails (|log| ~ 650, values ~ 1e-286) that alone
+    # is ~1e-13 relative, so the bound grows with |log Phi_r| there
+    want = b(x)
+    tol = (1e-12 + 16 * np.finfo(float).eps * np.abs(np.log(np.maximum(want, 1e-300)))) * want
+    assert np.all(np.abs(work - want) <= tol + 1e-300), (work, want)
     s1, s2 = float(np.sum(x)), float(np.sum(x * x))
     from_sums = basis_norm_sq_from_sums(s1, s2, x.size, c, b.inv2w2)
     assert from_sums == pytest.approx(got, rel=1e-12)
