@@ -147,17 +147,8 @@ def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, cou
             else:
                 for l in range(L):
                     s2[l] = s2[l] + abs(zr[l]) * dt if act[l] == 1 else s2[l]
-            for a in range(m.aoff[i], m.aoff[i + 1]):
-                ur = out[2 * N + a]
-                for l in range(L):
-                    au = abs(ur[l])
-                    s1[l] = au if (act[l] == 1 and au > s1[l]) else s1[l]
-            o = m.boff[i]
-            for j in range(m.order[i]):
-                xr = s[o + j]
-                for l in range(L):
-                    ax = abs(xr[l])
-                    s3[l] = ax if (act[l] == 1 and ax > s3[l]) else s3[l]
+            _running_max(out, 2 * N + m.aoff[i], 2 * N + m.aoff[i + 1], act, s1)
+            _running_max(s, m.boff[i], m.boff[i] + m.order[i], act, s3)
         if k >= n_total:
             break  # the last point only records t = horizon
         # this step's increments (lanes = paths p0 .. p0 + L - 1)
@@ -174,13 +165,7 @@ def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, cou
                     dWb[r, l] = dW[p, kk, r]
         scheme_step(token, m, t, h, s, f, g, dWb, act, ws, s_new, err, info, count, out, st,
                     tmp, xb, fb, gb)
-        for l in range(L):
-            bad[l] = 0.0
-        for a in range(ns):
-            sr = s_new[a]
-            for l in range(L):
-                v = sr[l]
-                bad[l] = bad[l] if abs(v) < DIVERGENCE_LIMIT else 1.0
+        _diverged_rows(s_new, bad)
         nclean = 0
         for l in range(L):
             on = act[l] == 1
@@ -220,6 +205,57 @@ def _advance(m, token, b, s, act, status, stop_time, stop_agent, sat, stats, cou
             snr = s[a]
             for l in range(L):
                 sr[l] = snr[l]
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _running_max(rows, a0, a1, act, acc):
+    """``acc[l] <- max(acc[l], |rows[a, l]|)`` over rows ``a0 .. a1 - 1`` for the active
+    lanes, the rows taken in order (NaN never replaces a value), two rows a pass: the
+    same selects in the same order as a pass a row, with half the loads and stores of
+    ``acc``."""
+    L = acc.shape[0]
+    a = a0
+    while a + 2 <= a1:
+        r0 = rows[a]
+        r1 = rows[a + 1]
+        for l in range(L):
+            c = acc[l]
+            x0 = abs(r0[l])
+            c = x0 if x0 > c else c
+            x1 = abs(r1[l])
+            c = x1 if x1 > c else c
+            acc[l] = c if act[l] == 1 else acc[l]
+        a += 2
+    if a < a1:
+        r0 = rows[a]
+        for l in range(L):
+            x0 = abs(r0[l])
+            acc[l] = x0 if (act[l] == 1 and x0 > acc[l]) else acc[l]
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _diverged_rows(s_new, bad):
+    """``bad[l] = 1`` where a row of lane ``l`` is non-finite or beyond
+    ``DIVERGENCE_LIMIT``, else 0: eight rows a pass over the lanes (a pass a row loaded
+    and stored ``bad`` once a row, a measured few per cent of an explicit step)."""
+    ns, L = s_new.shape
+    for l in range(L):
+        bad[l] = 0.0
+    lim = DIVERGENCE_LIMIT
+    a = 0
+    while a + 8 <= ns:
+        r0, r1, r2, r3 = s_new[a], s_new[a + 1], s_new[a + 2], s_new[a + 3]
+        r4, r5, r6, r7 = s_new[a + 4], s_new[a + 5], s_new[a + 6], s_new[a + 7]
+        for l in range(L):
+            ok = ((abs(r0[l]) < lim) & (abs(r1[l]) < lim) & (abs(r2[l]) < lim)
+                  & (abs(r3[l]) < lim) & (abs(r4[l]) < lim) & (abs(r5[l]) < lim)
+                  & (abs(r6[l]) < lim) & (abs(r7[l]) < lim))
+            bad[l] = bad[l] if ok else 1.0
+        a += 8
+    for a2 in range(a, ns):
+        sr = s_new[a2]
+        for l in range(L):
+            bad[l] = bad[l] if abs(sr[l]) < lim else 1.0
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)

@@ -27,6 +27,19 @@ def add_noise(m, g, dW, acc, out):
         o = m.boff[i]
         for j in range(m.order[i]):
             a = o + j
+            sn = out[a]
+            # one and two columns in one pass (the same sums, in the same order), more
+            # through the accumulator row
+            if r == 1:
+                ga, dw = g[a, 0], dW[r0]
+                for l in range(L):
+                    sn[l] += ns_scale * (0.0 + ga[l] * dw[l])
+                continue
+            if r == 2:
+                ga, dw, gb, dv = g[a, 0], dW[r0], g[a, 1], dW[r0 + 1]
+                for l in range(L):
+                    sn[l] += ns_scale * ((0.0 + ga[l] * dw[l]) + gb[l] * dv[l])
+                continue
             for l in range(L):
                 acc[l] = 0.0
             for rr in range(r):
@@ -34,7 +47,6 @@ def add_noise(m, g, dW, acc, out):
                 dw = dW[r0 + rr]
                 for l in range(L):
                     acc[l] += ga[l] * dw[l]
-            sn = out[a]
             for l in range(L):
                 sn[l] += ns_scale * acc[l]
 
