@@ -1429,20 +1429,23 @@ def _goals(res: dict) -> dict:
     tp = res.get("throughput", {}).get("by_paths", {})
     for P, row in tp.items():
         r = row["ratios"]
-        for tag in ("", "_philox"):  # default increments, then in-kernel ones
+        # the in-kernel increments (the default, `_philox` keys), then NumPy's pcg64 ones
+        # (keys without a tag in the results; `_pcg64` in the goals' names, which were
+        # `kernel_ge_...` before the default changed)
+        for tag, name in (("_philox", "_philox"), ("", "_pcg64")):
             v = r.get(f"kernel_1thread{tag}_over_numpy_per_core")
             if v is not None:
-                goals[f"kernel{tag}_ge_10x_numpy_per_core_{P}_paths"] = {
+                goals[f"kernel{name}_ge_10x_numpy_per_core_{P}_paths"] = {
                     "target": 10.0, "value": v, "met": v >= 10.0}
             v = r.get(f"kernel_1thread{tag}_over_jax_per_core")
             if v is not None:
-                goals[f"kernel{tag}_ge_5x_jax_per_core_{P}_paths"] = {
+                goals[f"kernel{name}_ge_5x_jax_per_core_{P}_paths"] = {
                     "target": 5.0, "value": v, "met": v >= 5.0}
     if "1000" in tp:
-        for tag in ("", "_philox"):
+        for tag, name in (("_philox", "_philox"), ("", "_pcg64")):
             v = tp["1000"]["ratios"].get(f"kernel_2threads{tag}_over_1thread_wall")
             if v is not None:
-                goals[f"2threads{tag}_ge_1.8x_1thread_1000_paths"] = {
+                goals[f"2threads{name}_ge_1.8x_1thread_1000_paths"] = {
                     "target": 1.8, "value": v, "met": v >= 1.8}
     for key, prefix in (("W2", ""), ("W2_validated", "W2_validated_")):
         w = res.get(key)

@@ -280,12 +280,12 @@ def test_tiny_bench_has_every_key_with_finite_numbers(tmp_path):
     assert set(data["work"]["work_per_agent_step"]) == set(bench.OPS)
     assert "roofline" not in data and "no roofline" in data["work"]["no_roofline_reason"]
     P = bench.TINY.throughput_paths[0]
-    expected = {f"kernel_ge_10x_numpy_per_core_{P}_paths",
+    expected = {f"kernel_pcg64_ge_10x_numpy_per_core_{P}_paths",
                 f"kernel_philox_ge_10x_numpy_per_core_{P}_paths", "W2_wall_s_le_60",
                 "speedup_vs_peer_ge_100", "scaling_exponent_le_1.05",
                 "W2_validated_wall_s_le_60", "W2_validated_speedup_vs_peer_ge_100"}
     if row["peer_jax"].get("available", True):
-        expected |= {f"kernel_ge_5x_jax_per_core_{P}_paths",
+        expected |= {f"kernel_pcg64_ge_5x_jax_per_core_{P}_paths",
                      f"kernel_philox_ge_5x_jax_per_core_{P}_paths"}
     assert set(data["goals"]) == expected
 
