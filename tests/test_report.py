@@ -165,6 +165,8 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     row = next(r for r in runs_rows if r[0] == "`numerical`")
     assert row[runs_head.index("dt [s]")] == an.fmt(ds.attrs["dt"])
     assert row[runs_head.index("paths")] == str(ds.sizes["path"])
+    # the seed alone does not fix the paths: the source of the increments is said
+    assert row[runs_head.index("increments")] == ds.attrs["noise"] == "philox"
     assert row[runs_head.index("note")] == f"tiny: {ds.sizes['path']} paths, dt {an.fmt(1e-5)}"
     noise_head, noise_rows = next(t for t in _tables(md) if t[0][0] == "noise scale")
     assert [r[0] for r in noise_rows] == ["0.01", "1"]

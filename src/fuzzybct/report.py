@@ -696,8 +696,8 @@ def report_markdown(out) -> str:
           "`figures/<run>/`. Topologies are reconstructions (Figs. 1 and 9 of the paper are "
           "missing; ruling R13); the comparison FTPF is an inferred form (R2).", ""]
     head = ["run", "scenario", "topology (R13 reconstruction)", "FTPF", "noise scale",
-            "method", "dt [s]", "horizon [s]", "paths", "record every [s]", "seed",
-            "wall [s]", "left the funnel", "diverged", "step underflow", "note"]
+            "method", "increments", "dt [s]", "horizon [s]", "paths", "record every [s]",
+            "seed", "wall [s]", "left the funnel", "diverged", "step underflow", "note"]
     rows = []
     total = 0.0
     for ds in runs:
@@ -706,7 +706,9 @@ def report_markdown(out) -> str:
         rows.append([_esc(x) for x in (
             f"`{_rid(ds)}`", ds.attrs.get("scenario", ""), ds.attrs.get("reconstruction", ""),
             ds.attrs.get("performance", ""), an.fmt(ds.attrs["noise_scale"]),
-            ds.attrs.get("method", ""), an.fmt(ds.attrs["dt"]), an.fmt(ds.attrs["horizon"]),
+            # files written before the source was recorded drew NumPy's pcg64 increments
+            ds.attrs.get("method", ""), ds.attrs.get("noise", "pcg64"),
+            an.fmt(ds.attrs["dt"]), an.fmt(ds.attrs["horizon"]),
             str(int(ds.sizes["path"])), an.fmt(ds.attrs.get("record_every", float("nan"))),
             str(ds.attrs.get("seed", "")), f"{float(ds.attrs.get('wall_time_s', 0)):.1f}",
             f"{fe['exited']}/{fe['n']}", f"{fe['diverged']}/{fe['n']}",
