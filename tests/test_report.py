@@ -28,6 +28,11 @@ def tiny_plan():
         report.RunSpec("numerical-classic", "numerical", "numerical", "comparison",
                        ftpf="classic", noise_scale=0.01, dt=1e-5, horizon=1.0, paths=2,
                        figures=False),
+        # the loop of this variant stiffens past the solver at about 0.72 s (noise 0.01)
+        report.RunSpec("numerical-antagonistic", "numerical-antagonistic", "numerical",
+                       "variant", noise_scale=0.01, dt=2.0 ** -17, horizon=1.0, paths=1,
+                       record_every=2.0 ** -8, method="trapezoidal", rtol=1e-3,
+                       check_rtol=1e-4, figures=False, note="rtol {rtol}"),
     )
     noise = report.NoisePlan(scales=(0.01, 1.0), paths=2, dt=1e-5, horizon=0.9)
     return report.Plan(runs=runs, noise=noise)
@@ -163,7 +168,7 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     runs_head, runs_rows = next(t for t in _tables(md) if t[0][0] == "run")
     ds = load_result(repro / "results" / "numerical.nc")
     row = next(r for r in runs_rows if r[0] == "`numerical`")
-    assert row[runs_head.index("dt [s]")] == an.fmt(ds.attrs["dt"])
+    assert row[runs_head.index("step")] == f"dt = {an.fmt(ds.attrs['dt'])} s"
     assert row[runs_head.index("paths")] == str(ds.sizes["path"])
     # the seed alone does not fix the paths: the source of the increments is said
     assert row[runs_head.index("increments")] == ds.attrs["noise"] == "philox"
@@ -178,8 +183,72 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
             f"{int(np.isfinite(nds.funnel_exit_time.values).sum())}/{n}"
         assert r[noise_head.index("diverged")] == \
             f"{int(np.isfinite(nds.diverged_time.values).sum())}/{n}"
+    ads = load_result(repro / "results" / "numerical-antagonistic.nc")
+    row = next(r for r in runs_rows if r[0] == "`numerical-antagonistic`")
+    assert row[runs_head.index("step")] == f"adaptive, rtol = {an.fmt(ads.attrs['rtol'])}"
+    assert row[runs_head.index("note")] == "rtol 0.001"
     # the comparison FTPF is labelled as the inference it is (R2)
     assert "R2" in md and "inferred" in md
+
+
+def test_a_check_run_compares_the_stops_and_stays_out_of_the_claims(repro):
+    md = (repro / "report.md").read_text()
+    a = load_result(repro / "results" / "numerical-antagonistic.nc")
+    b = load_result(repro / "results" / "numerical-antagonistic-check.nc")
+    assert (a.attrs["rtol"], b.attrs["rtol"]) == (1e-3, 1e-4)
+    assert b.attrs["reproduce_check_of"] == "numerical-antagonistic"
+    assert not (repro / "figures" / "numerical-antagonistic-check").exists()
+    head, _ = _claims_table(md)
+    assert any(h.startswith("`numerical-antagonistic`") for h in head)
+    assert not any(h.startswith("`numerical-antagonistic-check`") for h in head)
+    runs_head, runs_rows = next(t for t in _tables(md) if t[0][0] == "run")
+    assert any(r[0] == "`numerical-antagonistic-check`" for r in runs_rows)
+    # the stops table, recomputed from the two files by their own fields
+    shead, srows = next(t for t in _tables(md) if t[0][:2] == ["run", "path"])
+    assert len(srows) == a.sizes["path"]
+    for r in srows:
+        p = int(r[1])
+        ta, tb = float(a.stop_time.values[p]), float(b.stop_time.values[p])
+        assert r[shead.index("stop")] == ("step underflow" if a.status.values[p] == 3
+                                          else r[shead.index("stop")])
+        if np.isfinite(ta) and np.isfinite(tb):
+            assert r[shead.index("difference [ms]")] == an.fmt(abs(ta - tb) * 1e3)
+            assert r[shead.index("time [s]")] == f"{ta:.5g}"
+            ok = (a.status.values[p] == b.status.values[p]
+                  and abs(ta - tb) <= 5e-3 + 0.03 * max(ta, tb))
+            assert r[-1] == ("yes" if ok else "**no**")
+    # this variant's loop stops the path at both tolerances (docs/results)
+    assert int(a.status.values[0]) == int(b.status.values[0]) == 3
+
+
+def _stop_ds(status, stop_time, **attrs):
+    import xarray as xr
+
+    st = np.asarray(status)
+    t = np.asarray(stop_time, float)
+    ds = xr.Dataset({"status": ("path", st), "stop_time": ("path", t)},
+                    coords={"path": np.arange(st.size)})
+    ds.attrs.update({"scenario": "x", "seed": 0, "first_path": 0, **attrs})
+    return ds
+
+
+def test_stop_agreement_by_kind_and_time():
+    nan = float("nan")
+    # ran / ran; underflow 0.700 / 0.720 (within 5 ms + 3 % = 26.6 ms); underflow
+    # 0.5 / 0.6 (moved); exit / underflow at the same time; ran / underflow
+    a = _stop_ds([0, 3, 3, 1, 0], [nan, 0.700, 0.5, 0.3, nan])
+    b = _stop_ds([0, 3, 3, 3, 3], [nan, 0.720, 0.6, 0.3, 0.9])
+    rows = an.stop_agreement(a, b)
+    assert [r["agree"] for r in rows] == [True, True, False, False, False]
+    assert rows[1]["difference"] == pytest.approx(0.02)
+    assert rows[3]["kind_a"] == "left the funnel" and rows[3]["kind_b"] == "step underflow"
+    assert rows[0]["kind_a"] == "ran to the horizon" and math.isnan(rows[0]["time_a"])
+    # the threshold is the stated one
+    assert an.stop_agreement(a, b, atol=0.0, rtol=0.02)[1]["agree"] is False
+    with pytest.raises(ValueError, match="seed"):
+        an.stop_agreement(a, _stop_ds([0] * 5, [nan] * 5, seed=1))
+    with pytest.raises(ValueError, match="paths"):
+        an.stop_agreement(a, _stop_ds([0], [nan]))
 
 
 def test_reproduce_refuses_to_overwrite(repro, capsys):
@@ -199,10 +268,19 @@ def test_default_plan_and_estimate():
     est = report.estimate_seconds(plan, cores=2)
     # 4 paths of 20 s at dt = 1e-5 and 4 agents, two at a time, at 1e6 agent-steps/s
     assert est["vehicles"] == pytest.approx(4 * 20 / 1e-5 * 4 / 2e6 + report.FIGURE_SECONDS)
+    # the stiff variants: adaptive trapezoidal, each with a check run at a tighter rtol
+    for rid in ("numerical-printed-noise", "numerical-antagonistic", "vehicles-cooperative",
+                "vehicles-antagonistic"):
+        r = next(r for r in plan.runs if r.id == rid)
+        assert r.method == "trapezoidal" and r.adaptive and r.check_rtol < r.rtol
+        assert f"{rid}-check" in est
+        assert est[f"{rid}-check"] == pytest.approx(
+            r.paths * r.horizon * report.ADAPTIVE_STEPS_PER_SECOND
+            / (report.IMPLICIT_THROUGHPUT * 2))
     assert sum(est.values()) < 15 * 60
     assert report.default_plan(12).runs[0].paths == 12
     lines = report.plan_lines(plan)
-    assert any("dt 1e-07" in line for line in lines)
+    assert any("trapezoidal rtol 0.001" in line for line in lines)
     assert lines[-1].startswith("estimated total")
 
 

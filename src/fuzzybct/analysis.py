@@ -58,7 +58,7 @@ __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci
            "sup_mean_abs_z", "tracking_error_after_settling", "observed_bipartition",
            "actuator_fault_check", "fault_window_tracking", "transient_metrics",
            "compare_transient", "signal_bounds", "eta_decay", "funnel_exit_probability",
-           "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
+           "stop_agreement", "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
            "TRANSIENT_MEASURED", "SIGNALS"]
 
 PAPER_V1 = (1, 3, 4)
@@ -775,6 +775,71 @@ def funnel_exit_probability(ds: xr.Dataset) -> dict:
             "median_exit_time": med(st["exited"]),
             "median_div_time": med(st["diverged"]),
             "median_under_time": med(st["underflow"])}
+
+
+def _stop_kinds(ds: xr.Dataset) -> np.ndarray:
+    st = path_status(ds)
+    kind = np.full(st["n"], "ran to the horizon", dtype=object)
+    kind[st["exited"]] = "left the funnel"
+    kind[st["diverged"]] = "diverged"
+    kind[st["underflow"]] = "step underflow"
+    return kind
+
+
+def stop_agreement(a: xr.Dataset, b: xr.Dataset, *, atol: float = 5e-3,
+                   rtol: float = 0.03) -> list[dict]:
+    """Per path, whether two runs on the same Brownian paths stop alike.
+
+    A path's stop is the loop's, not the integrator's tolerance, when runs at
+    two tolerances stop it the same way at about the same time; a stop that
+    moves with the tolerance (or vanishes) is the solver's.  This is the test
+    behind the verdicts of ``docs/results`` ("two tolerances agree").
+
+    Parameters
+    ----------
+    a, b : xarray.Dataset
+        Results of :func:`fuzzybct.simulate` of the same scenario, seed and
+        paths (``first_path`` included), e.g. the adaptive trapezoidal rule
+        at two ``rtol``.
+    atol, rtol : float
+        Two stops agree when their kinds are the same and
+        ``|t_a - t_b| <= atol + rtol * max(t_a, t_b)`` [s]; two paths that
+        both ran to the horizon agree.
+
+    Returns
+    -------
+    list of dict
+        One per path: ``path``, ``kind_a``, ``kind_b`` (``"ran to the horizon"``, ``"left
+        the funnel"``, ``"diverged"``, ``"step underflow"``), ``time_a``,
+        ``time_b`` (s, NaN for a path that ran to the horizon), ``difference`` (s) and
+        ``agree`` (bool).
+
+    Raises
+    ------
+    ValueError
+        If the runs are not of the same scenario, seed and paths.
+    """
+    for key in ("scenario", "seed", "first_path"):
+        va, vb = a.attrs.get(key), b.attrs.get(key)
+        if va is not None and vb is not None and str(va) != str(vb):
+            raise ValueError(f"stop_agreement: the runs differ in {key!r} ({va!r} and "
+                             f"{vb!r}): they do not share their Brownian paths")
+    na, nb_ = int(a.sizes.get("path", 1)), int(b.sizes.get("path", 1))
+    if na != nb_:
+        raise ValueError(f"stop_agreement: the runs have {na} and {nb_} paths")
+    ka, kb = _stop_kinds(a), _stop_kinds(b)
+    ta, tb = stop_times(a), stop_times(b)
+    out = []
+    for p in range(na):
+        d = abs(float(ta[p]) - float(tb[p]))
+        if ka[p] == kb[p] == "ran to the horizon":
+            agree, d = True, float("nan")
+        else:
+            agree = bool(ka[p] == kb[p] and d <= atol + rtol * max(ta[p], tb[p]))
+        out.append({"path": int(a["path"].values[p]) if "path" in a.coords else p,
+                    "kind_a": str(ka[p]), "kind_b": str(kb[p]), "time_a": float(ta[p]),
+                    "time_b": float(tb[p]), "difference": d, "agree": agree})
+    return out
 
 
 def stopped_text(st: dict) -> str:

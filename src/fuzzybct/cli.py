@@ -631,8 +631,8 @@ def study_convergence(
 @app.command()
 def reproduce(
     out: Path = typer.Option(Path("reproduction"), help="Output folder."),
-    paths: int = typer.Option(4, help="Paths per run (the stiff vehicle variants get "
-                                      "paths // 4; the noise study paths per scale)."),
+    paths: int = typer.Option(4, help="Paths per run (the noise study: paths per "
+                                      "scale)."),
     topologies: bool = typer.Option(False, help="Also run the topology studies (slow); "
                                                 "otherwise include the saved tables."),
     overwrite: bool = typer.Option(False, help="Replace an earlier reproduction in OUT."),

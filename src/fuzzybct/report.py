@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import csv
 import html
+import math
 import os
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -46,6 +47,17 @@ __all__ = ["RunSpec", "NoisePlan", "Plan", "default_plan", "estimate_seconds", "
 EXAMPLES = ("numerical", "vehicles")
 THROUGHPUT = 1.0e6
 """Kernel speed assumed by :func:`estimate_seconds` [agent-steps / s / thread]."""
+IMPLICIT_THROUGHPUT = 1.5e4
+"""Speed assumed by :func:`estimate_seconds` for an adaptive implicit run
+[lane-steps / s / thread]: the adaptive trapezoidal rule on the stiff runs of
+:func:`default_plan` at rtol 1e-4 (1.7e4 measured on 2 cores)."""
+ADAPTIVE_STEPS_PER_SECOND = 3.0e5
+"""Steps per simulated second assumed for an adaptive run: the stiff runs of
+:func:`default_plan` at rtol 1e-4 take 2-8e5 before their stops (rtol 1e-3 about
+a fifth of that; a calm loop far fewer)."""
+STOP_AGREEMENT = (5e-3, 0.03)
+"""``(atol, rtol)``: two runs of a path agree on its stop when they stop the
+same way and ``|t_a - t_b| <= atol + rtol * max(t_a, t_b)`` [s]."""
 FIGURE_SECONDS = 20.0
 """Assumed cost of plot_all for one run [s] (six figures, PNG 300 dpi + PDF)."""
 COMPILE_SECONDS = 30.0
@@ -70,6 +82,14 @@ class RunSpec:
     dt, horizon, record_every : float
     paths, seed : int
     method : str
+    rtol : float or None
+        Relative tolerance of an adaptive implicit `method` (None: the
+        scenario's).
+    check_rtol : float or None
+        If set, the run is repeated at this tolerance on the same Brownian
+        paths (run ``<id>-check``, no figures, not in the claims tables) and
+        the report compares each path's stop at the two tolerances (section
+        "Stops at two tolerances").
     note : str
         Why the run is set up so; ``{dt}``, ``{horizon}``, ``{paths}``,
         ``{noise_scale}``, ``{settling_time}`` are filled in from the result
@@ -92,6 +112,24 @@ class RunSpec:
     seed: int = 0
     note: str = ""
     figures: bool = True
+    rtol: float | None = None
+    check_rtol: float | None = None
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether the run takes adaptive steps (an implicit method with `rtol`)."""
+        return self.rtol is not None
+
+    def check(self) -> "RunSpec":
+        """The run repeated at `check_rtol` (same seed and paths, no figures)."""
+        return replace(self, id=f"{self.id}-check", role="check", rtol=self.check_rtol,
+                       check_rtol=None, figures=False,
+                       note=f"{self.id} repeated at rtol {self.check_rtol:g} on the same "
+                            "Brownian paths, to tell the loop's stop from the tolerance's")
+
+    def expanded(self) -> tuple:
+        """This run, and its check run when `check_rtol` is set."""
+        return (self, self.check()) if self.check_rtol is not None else (self,)
 
 
 @dataclass(frozen=True)
@@ -129,6 +167,11 @@ class Plan:
     runs: tuple
     noise: NoisePlan | None = field(default_factory=NoisePlan)
 
+    @property
+    def all_runs(self) -> tuple:
+        """Every simulation of the plan: each run followed by its check run, if any."""
+        return tuple(x for r in self.runs for x in r.expanded())
+
 
 _NOTE_NOISE = ("noise scaled by {noise_scale}: at the printed noise explicit EM paths leave "
                "the funnel or diverge early (run numerical-printed-noise, noise study)")
@@ -136,14 +179,19 @@ _NOTE_CLASSIC = ("comparison FTPF of refs [25]-[28] in its inferred form (R2), s
                  "and seed as the paper's FTPF run")
 
 
+_NOTE_STIFF = ("the adaptive trapezoidal rule at rtol {rtol}: where the loop stiffens past "
+               "what it follows, a path stops at the step floor (step underflow), told apart "
+               "from a funnel exit; explicit EM diverges there at a time that moves with its "
+               "step, which cannot be told from the loop's failure")
+
+
 def default_plan(paths: int = 4) -> Plan:
-    """The default reproduction (about 10 minutes on 2 cores).
+    """The default reproduction (about 12 minutes on 2 cores).
 
     Parameters
     ----------
     paths : int
-        Paths of every run (the stiff vehicle variants get ``max(1, paths // 4)``;
-        the noise study ``paths`` per scale).
+        Paths of every run (the noise study: ``paths`` per scale).
 
     Returns
     -------
@@ -151,13 +199,14 @@ def default_plan(paths: int = 4) -> Plan:
         - ``numerical`` and ``numerical-classic``: 20 s, explicit EM at
           dt = 1e-5, noise scale 0.01 (the largest of the noise study at which
           dt = 1e-5 holds);
-        - ``numerical-printed-noise``: noise scale 1, dt = 1e-6, 1 s;
+        - ``numerical-printed-noise``: noise scale 1, 1 s, the adaptive
+          trapezoidal rule at rtol 1e-3, checked at 1e-4;
         - ``vehicles`` and ``vehicles-classic``: 20 s, dt = 1e-5, printed noise;
-        - ``numerical-leader-only`` (20 s, dt = 1e-5, noise 0.01),
-          ``numerical-antagonistic`` (dt = 1e-6, 2 s: it leaves the funnel or
-          diverges well before), ``vehicles-cooperative`` and
-          ``vehicles-antagonistic`` (dt = 1e-7, 0.3 s: too stiff for larger
-          steps, ends before T_s);
+        - ``numerical-leader-only`` (20 s, dt = 1e-5, noise 0.01);
+          ``numerical-antagonistic`` (noise 0.01, 1 s), ``vehicles-cooperative``
+          and ``vehicles-antagonistic`` (printed noise, 2 s, past T_s = 1.5 s):
+          the adaptive trapezoidal rule at rtol 1e-3, each checked at 1e-4
+          (their loops stiffen past explicit EM's reach well before the horizon);
         - the noise study of ``numerical``: scales 0.01 .. 1, dt = 1e-6, 2 s.
 
     Raises
@@ -168,36 +217,33 @@ def default_plan(paths: int = 4) -> Plan:
     if int(paths) != paths or paths < 1:
         raise ScenarioError("must be an integer >= 1", field="--paths", value=paths)
     P = int(paths)
-    stiff = max(1, P // 4)
+    implicit = {"method": "trapezoidal", "dt": 2.0 ** -17, "rtol": 1e-3, "check_rtol": 1e-4}
     runs = (
         RunSpec("numerical", "numerical", "numerical", "paper", noise_scale=0.01, paths=P,
                 note=_NOTE_NOISE),
         RunSpec("numerical-classic", "numerical", "numerical", "comparison", ftpf="classic",
                 noise_scale=0.01, paths=P, note=_NOTE_CLASSIC + "; " + _NOTE_NOISE),
         RunSpec("numerical-printed-noise", "numerical", "numerical", "printed-noise",
-                noise_scale=1.0, dt=1e-6, horizon=1.0, paths=P,
-                note="the printed noise; dt = {dt} s because explicit EM at larger steps "
-                     "diverges sooner with noise; {horizon} s suffice: the paths stop early"),
+                noise_scale=1.0, horizon=1.0, paths=P, record_every=2.0 ** -10,
+                note="the printed noise; " + _NOTE_STIFF + "; {horizon} s suffice: the "
+                     "paths stop early", **implicit),
         RunSpec("numerical-leader-only", "numerical-leader-only", "numerical", "variant",
                 noise_scale=0.01, paths=P, note="R13 variant; " + _NOTE_NOISE),
         RunSpec("numerical-antagonistic", "numerical-antagonistic", "numerical", "variant",
-                noise_scale=0.01, dt=1e-6, horizon=2.0, paths=P,
-                note="R13 variant; dt = {dt} s and {horizon} s: explicit EM at larger steps "
-                     "diverges before the loop shows its behaviour, and the paths stop well "
-                     "before the horizon; " + _NOTE_NOISE),
+                noise_scale=0.01, horizon=1.0, paths=P, record_every=2.0 ** -10,
+                note="R13 variant; " + _NOTE_STIFF + "; {horizon} s suffice: the paths "
+                     "stop before it; " + _NOTE_NOISE, **implicit),
         RunSpec("vehicles", "vehicles", "vehicles", "paper", paths=P),
         RunSpec("vehicles-classic", "vehicles", "vehicles", "comparison", ftpf="classic",
                 paths=P, note=_NOTE_CLASSIC),
         RunSpec("vehicles-cooperative", "vehicles-cooperative", "vehicles", "variant",
-                dt=1e-7, horizon=0.3, paths=stiff, record_every=0.001,
-                note="R13 variant, too stiff for explicit EM at larger steps (inputs of about "
-                     "1e6 in the first microseconds): dt = {dt} s, {paths} path(s), "
-                     "{horizon} s, which ends before T_s = {settling_time} s"),
+                horizon=2.0, paths=P, record_every=2.0 ** -10,
+                note="R13 variant; " + _NOTE_STIFF + "; {paths} path(s) over {horizon} s, "
+                     "past T_s = {settling_time} s", **implicit),
         RunSpec("vehicles-antagonistic", "vehicles-antagonistic", "vehicles", "variant",
-                dt=1e-7, horizon=0.3, paths=stiff, record_every=0.001,
-                note="R13 variant, too stiff for explicit EM at larger steps: dt = {dt} s, "
-                     "{paths} path(s), {horizon} s, which ends before T_s = "
-                     "{settling_time} s"),
+                horizon=2.0, paths=P, record_every=2.0 ** -10,
+                note="R13 variant; " + _NOTE_STIFF + "; {paths} path(s) over {horizon} s, "
+                     "past T_s = {settling_time} s", **implicit),
     )
     return Plan(runs=runs, noise=NoisePlan(paths=P))
 
@@ -222,21 +268,33 @@ def estimate_seconds(plan: Plan, *, cores: int | None = None) -> dict[str, float
     dict
         run id (and ``"noise study"``, ``"compile"``) -> seconds, from
         ``paths * horizon / dt * N`` agent-steps at :data:`THROUGHPUT` per
-        thread (paths run in parallel over the cores), plus
-        :data:`FIGURE_SECONDS` per plotted run.  Paths that stop early cost
-        less; a loaded machine costs more.
+        thread (paths run in parallel over the cores), an adaptive run
+        ``paths * horizon *`` :data:`ADAPTIVE_STEPS_PER_SECOND` lane-steps at
+        :data:`IMPLICIT_THROUGHPUT`, plus :data:`FIGURE_SECONDS` per plotted
+        run.  Paths that stop early cost less; a loaded machine costs more.
     """
     cores = int(cores or os.cpu_count() or 1)
     out = {"compile": COMPILE_SECONDS}
-    for r in plan.runs:
-        steps = r.paths * r.horizon / r.dt * _n_agents(r.scenario)
-        out[r.id] = steps / (THROUGHPUT * min(cores, r.paths)) + (FIGURE_SECONDS if r.figures
-                                                                    else 0.0)
+    for r in plan.all_runs:
+        par = min(cores, r.paths)
+        if r.adaptive:
+            sec = r.paths * r.horizon * ADAPTIVE_STEPS_PER_SECOND / (IMPLICIT_THROUGHPUT * par)
+        else:
+            sec = r.paths * r.horizon / r.dt * _n_agents(r.scenario) / (THROUGHPUT * par)
+        out[r.id] = sec + (FIGURE_SECONDS if r.figures else 0.0)
     if plan.noise is not None:
         n = plan.noise
         steps = len(n.scales) * n.paths * n.horizon / n.dt * _n_agents(n.scenario)
         out["noise study"] = steps / (THROUGHPUT * min(cores, n.paths)) + 5.0
     return out
+
+
+def _noise_text(r: RunSpec) -> str:
+    return "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
+
+
+def _step_text(r: RunSpec) -> str:
+    return f"{r.method} rtol {r.rtol:g}" if r.adaptive else f"{r.method} dt {r.dt:g} s"
 
 
 def plan_lines(plan: Plan) -> list[str]:
@@ -252,10 +310,9 @@ def plan_lines(plan: Plan) -> list[str]:
     """
     est = estimate_seconds(plan)
     lines = ["plan:"]
-    for r in plan.runs:
-        noise = "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
-        lines.append(f"  {r.id:26s} {r.scenario:24s} FTPF {r.ftpf:8s} noise {noise:7s} "
-                     f"{r.method} dt {r.dt:g} s, {r.horizon:g} s, {r.paths} path(s)"
+    for r in plan.all_runs:
+        lines.append(f"  {r.id:26s} {r.scenario:24s} FTPF {r.ftpf:8s} noise "
+                     f"{_noise_text(r):7s} {_step_text(r)}, {r.horizon:g} s, {r.paths} path(s)"
                      f"  ~{est[r.id]:.0f} s")
     if plan.noise is not None:
         n = plan.noise
@@ -340,22 +397,25 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     t0 = time.perf_counter()
     for line in plan_lines(plan):
         say(line)
-    n_steps = len(plan.runs) + (plan.noise is not None) + 2 * bool(topologies)
-    for k, r in enumerate(plan.runs):
-        noise = "printed" if r.noise_scale is None else f"{r.noise_scale:g}"
-        say(f"[{k + 1}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise {noise}, "
-            f"dt {r.dt:g} s, {r.horizon:g} s, {r.paths} path(s)")
+    specs = plan.all_runs
+    n_steps = len(specs) + (plan.noise is not None) + 2 * bool(topologies)
+    for k, r in enumerate(specs):
+        say(f"[{k + 1}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise "
+            f"{_noise_text(r)}, {_step_text(r)}, {r.horizon:g} s, {r.paths} path(s)")
     runs = [{"scenario": load_scenario(r.scenario), "paths": r.paths,
              "simulate": {"seed": r.seed, "dt": r.dt, "horizon": r.horizon,
                           "noise_scale": r.noise_scale, "method": r.method,
-                          "record_every": r.record_every, "ftpf": r.ftpf}}
-            for r in plan.runs]
+                          "record_every": r.record_every, "ftpf": r.ftpf,
+                          **({"rtol": r.rtol} if r.adaptive else {})}}
+            for r in specs]
 
     def finished(k: int, ds: xr.Dataset) -> None:
-        r = plan.runs[k]
+        r = specs[k]
         ds.attrs.update({"reproduce_run": r.id, "reproduce_role": r.role,
                          "reproduce_example": r.example, "reproduce_ftpf": r.ftpf,
                          "reproduce_note": r.note, "reproduce_order": k})
+        if r.role == "check":
+            ds.attrs["reproduce_check_of"] = r.id[:-len("-check")]
         save_dataset(ds, out / "results" / f"{r.id}.nc", overwrite=overwrite)
         fe = an.funnel_exit_probability(ds)
         say(f"    {r.id} simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
@@ -372,7 +432,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
             from fuzzybct.studies.noise import noise_study, write_noise
 
             n = plan.noise
-            say(f"[{len(plan.runs) + 1}/{n_steps}] noise study of {n.scenario}")
+            say(f"[{len(specs) + 1}/{n_steps}] noise study of {n.scenario}")
             res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt,
                               horizon=n.horizon, seed=n.seed, record_every=n.record_every,
                               log=lambda line: say("    " + line), executor=ex,
@@ -382,7 +442,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
             from fuzzybct.studies.topologies import topology_study, write_topologies
 
             for j, ex_name in enumerate(EXAMPLES):
-                say(f"[{len(plan.runs) + 2 + j}/{n_steps}] topology study of {ex_name}")
+                say(f"[{len(specs) + 2 + j}/{n_steps}] topology study of {ex_name}")
                 res, meta = topology_study(ex_name, log=lambda line: say("    " + line),
                                            workers=max(1, ex.workers), executor=ex)
                 write_topologies(res, meta, out, overwrite=overwrite)
@@ -440,12 +500,24 @@ def _ex(ds: xr.Dataset) -> str:
 def _note(ds: xr.Dataset) -> str:
     note = str(ds.attrs.get("reproduce_note", ""))
     vals = {"dt": an.fmt(ds.attrs["dt"]), "horizon": an.fmt(ds.attrs["horizon"]),
+            "rtol": an.fmt(ds.attrs.get("rtol", float("nan"))),
             "paths": str(int(ds.sizes["path"])), "noise_scale": an.fmt(ds.attrs["noise_scale"]),
             "settling_time": an.fmt(ds.attrs.get("settling_time", float("nan")))}
     try:
         return note.format(**vals)
     except (KeyError, IndexError, ValueError):
         return note
+
+
+def _step(ds: xr.Dataset) -> str:
+    """The run's step: ``dt = ...`` or ``adaptive, rtol ...``."""
+    if int(ds.attrs.get("adaptive", 0)):
+        return f"adaptive, rtol = {an.fmt(ds.attrs.get('rtol', float('nan')))}"
+    return f"dt = {an.fmt(ds.attrs['dt'])} s"
+
+
+def _is_check(ds: xr.Dataset) -> bool:
+    return ds.attrs.get("reproduce_role") == "check"
 
 
 def _esc(text: str) -> str:
@@ -490,7 +562,7 @@ def _run_header(ds: xr.Dataset) -> str:
     noise = an.fmt(ds.attrs["noise_scale"])
     return _esc(f"`{_rid(ds)}` — topology: {ds.attrs.get('reconstruction') or 'not recorded'}; "
                 f"FTPF: {ds.attrs.get('performance', '?')}; noise scale {noise}; "
-                f"{ds.attrs.get('method', '?')}, dt = {an.fmt(ds.attrs['dt'])} s; "
+                f"{ds.attrs.get('method', '?')}, {_step(ds)}; "
                 f"{int(ds.sizes['path'])} path(s); horizon {an.fmt(ds.attrs['horizon'])} s")
 
 
@@ -640,6 +712,57 @@ def _summary_table(runs: list[xr.Dataset]) -> list[str]:
     return _md_table(["claim"] + [f"{ex} example" for ex in exs], rows)
 
 
+def _t5(t: float) -> str:
+    """A stop time to 5 significant digits (stops 0.1 ms apart stay apart)."""
+    return "n/a" if not math.isfinite(t) else f"{t:.5g}"
+
+
+def _stops_section(runs: list[xr.Dataset]) -> list[str]:
+    """Section "Stops at two tolerances": each run beside its check run, path by path."""
+    checks = [ds for ds in runs if _is_check(ds)]
+    if not checks:
+        return []
+    atol, rtol = STOP_AGREEMENT
+    L = ["## Stops at two tolerances", "",
+         "A path that stops at the step floor (step underflow) is neither held nor failed in "
+         "the claims above.  Each run below was repeated at a tighter tolerance on the same "
+         "Brownian paths (its `-check` run, not in the claims tables).  Where both runs stop "
+         "a path the same way at about the same time (within "
+         f"{an.fmt(atol * 1e3)} ms + {an.fmt(rtol * 100)} % of the time), the loop, not the "
+         "tolerance, sets the stop: the loop stiffens past what the solver follows there.  "
+         "A stop that moves with the tolerance, or a path that holds at one tolerance only, "
+         "is the solver's.", ""]
+    head = ["run", "path", "stop", "time [s]", "check run", "stop", "time [s]",
+            "difference [ms]", "agree"]
+    body = []
+    summary = []
+    by_id = {_rid(ds): ds for ds in runs}
+    for c in checks:
+        base = by_id.get(str(c.attrs.get("reproduce_check_of", "")))
+        if base is None:
+            continue
+        rows = an.stop_agreement(base, c, atol=atol, rtol=rtol)
+        ra = an.fmt(base.attrs.get("rtol", float("nan")))
+        rb = an.fmt(c.attrs.get("rtol", float("nan")))
+        for r in rows:
+            body.append([f"`{_rid(base)}` (rtol {ra})", str(r["path"]), r["kind_a"],
+                         _t5(r["time_a"]), f"`{_rid(c)}` (rtol {rb})", r["kind_b"],
+                         _t5(r["time_b"]), an.fmt(r["difference"] * 1e3),
+                         "yes" if r["agree"] else "**no**"])
+        n_agree = sum(r["agree"] for r in rows)
+        stopped = [r for r in rows if r["agree"] and r["kind_a"] != "ran to the horizon"]
+        text = f"`{_rid(base)}`: {n_agree}/{len(rows)} paths agree"
+        if stopped:
+            kinds = sorted({r["kind_a"] for r in stopped})
+            t = [r["time_a"] for r in stopped]
+            text += (f"; {len(stopped)} of them stop ({', '.join(kinds)}) at "
+                     f"{_t5(min(t))} .. {_t5(max(t))} s at both tolerances")
+        summary.append(text + ".")
+    L += _md_table(head, body) + [""]
+    L += ["- " + t for t in summary] + [""]
+    return L
+
+
 def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -685,6 +808,7 @@ def report_markdown(out) -> str:
 
     out = Path(out)
     runs = load_runs(out)
+    claim_runs = [ds for ds in runs if not _is_check(ds)]
     L: list[str] = []
     L += ["# Reproduction of Section VI of the paper", "",
           f"Written by `fuzzybct reproduce` (fuzzybct {__version__}). Every number below is "
@@ -696,7 +820,7 @@ def report_markdown(out) -> str:
           "`figures/<run>/`. Topologies are reconstructions (Figs. 1 and 9 of the paper are "
           "missing; ruling R13); the comparison FTPF is an inferred form (R2).", ""]
     head = ["run", "scenario", "topology (R13 reconstruction)", "FTPF", "noise scale",
-            "method", "increments", "dt [s]", "horizon [s]", "paths", "record every [s]",
+            "method", "increments", "step", "horizon [s]", "paths", "record every [s]",
             "seed", "wall [s]", "left the funnel", "diverged", "step underflow", "note"]
     rows = []
     total = 0.0
@@ -708,7 +832,7 @@ def report_markdown(out) -> str:
             ds.attrs.get("performance", ""), an.fmt(ds.attrs["noise_scale"]),
             # files written before the source was recorded drew NumPy's pcg64 increments
             ds.attrs.get("method", ""), ds.attrs.get("noise", "pcg64"),
-            an.fmt(ds.attrs["dt"]), an.fmt(ds.attrs["horizon"]),
+            _step(ds), an.fmt(ds.attrs["horizon"]),
             str(int(ds.sizes["path"])), an.fmt(ds.attrs.get("record_every", float("nan"))),
             str(ds.attrs.get("seed", "")), f"{float(ds.attrs.get('wall_time_s', 0)):.1f}",
             f"{fe['exited']}/{fe['n']}", f"{fe['diverged']}/{fe['n']}",
@@ -733,12 +857,12 @@ def report_markdown(out) -> str:
     L += ["### Summary", "",
           "Per claim and example, over all runs of the example (a run counts as failing a "
           "claim when any of the claim's rows fails for it); details in the tables below.", ""]
-    L += _summary_table(runs) + [""]
+    L += _summary_table(claim_runs) + [""]
     all_cells = []
     for ex in EXAMPLES:
-        if not any(_ex(ds) == ex for ds in runs):
+        if not any(_ex(ds) == ex for ds in claim_runs):
             continue
-        header, rows, cells = claims_table(runs, ex)
+        header, rows, cells = claims_table(claim_runs, ex)
         for v in cells.values():
             all_cells += v
         title = "numerical example (Figs. 2-8)" if ex == "numerical" else \
@@ -746,6 +870,7 @@ def report_markdown(out) -> str:
         L += [f"### Claims: {title}", ""]
         L += _md_table(header, rows)
         L += [""]
+    L += _stops_section(runs)
     # --- C6 comparison
     L += ["## C6: the paper's FTPF against the comparison FTPF", "",
           "The comparison FTPF of refs. [25]-[28] is not printed in the paper; it is inferred "
@@ -754,7 +879,7 @@ def report_markdown(out) -> str:
           "path. Smaller is better for every metric; **holds** = the interval of the "
           "difference (paper - comparison) lies below 0.", ""]
     for ex in EXAMPLES:
-        sel = [ds for ds in runs if _ex(ds) == ex]
+        sel = [ds for ds in claim_runs if _ex(ds) == ex]
         for (a, b), rr in _comparisons(sel).items():
             da = next(ds for ds in sel if _rid(ds) == a)
             db = next(ds for ds in sel if _rid(ds) == b)
