@@ -311,7 +311,7 @@ def plan_lines(plan: Plan) -> list[str]:
     est = estimate_seconds(plan)
     lines = ["plan:"]
     for r in plan.all_runs:
-        lines.append(f"  {r.id:26s} {r.scenario:24s} FTPF {r.ftpf:8s} noise "
+        lines.append(f"  {r.id:30s} {r.scenario:24s} FTPF {r.ftpf:8s} noise "
                      f"{_noise_text(r):7s} {_step_text(r)}, {r.horizon:g} s, {r.paths} path(s)"
                      f"  ~{est[r.id]:.0f} s")
     if plan.noise is not None:
