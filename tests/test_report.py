@@ -251,6 +251,20 @@ def test_stop_agreement_by_kind_and_time():
         an.stop_agreement(a, _stop_ds([0], [nan]))
 
 
+def test_a_check_run_needs_an_adaptive_run():
+    from fuzzybct.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match="check_rtol"):
+        report.RunSpec("x", "numerical", "numerical", "variant", check_rtol=1e-4)
+    with pytest.raises(ScenarioError, match="rtol"):
+        report.RunSpec("x", "numerical", "numerical", "variant", method="trapezoidal",
+                       rtol=0.0)
+    r = report.RunSpec("x", "numerical", "numerical", "variant", method="trapezoidal",
+                       rtol=1e-3, check_rtol=1e-4)
+    assert [x.id for x in r.expanded()] == ["x", "x-check"]
+    assert r.check().rtol == 1e-4 and r.check().role == "check" and not r.check().figures
+
+
 def test_reproduce_refuses_to_overwrite(repro, capsys):
     rc = cli.main(["reproduce", "--out", str(repro)])
     assert rc == 2

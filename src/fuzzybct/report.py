@@ -75,7 +75,7 @@ class RunSpec:
     scenario : str
         Built-in scenario.
     example : {"numerical", "vehicles"}
-    role : {"paper", "comparison", "printed-noise", "variant"}
+    role : {"paper", "comparison", "printed-noise", "variant", "check"}
     ftpf : {"improved", "classic"}
     noise_scale : float or None
         None: the scenario's (the printed noise, 1).
@@ -92,7 +92,7 @@ class RunSpec:
         "Stops at two tolerances").
     note : str
         Why the run is set up so; ``{dt}``, ``{horizon}``, ``{paths}``,
-        ``{noise_scale}``, ``{settling_time}`` are filled in from the result
+        ``{noise_scale}``, ``{settling_time}``, ``{rtol}`` are filled in from the result
         file when the report is written (no number typed by hand).
     figures : bool
         Draw the run's figures.
@@ -114,6 +114,17 @@ class RunSpec:
     figures: bool = True
     rtol: float | None = None
     check_rtol: float | None = None
+
+    def __post_init__(self):
+        if self.check_rtol is not None and self.rtol is None:
+            raise ScenarioError("a check run repeats an adaptive run: set rtol too",
+                                field=f"RunSpec({self.id!r}).check_rtol",
+                                value=self.check_rtol)
+        for name in ("rtol", "check_rtol"):
+            v = getattr(self, name)
+            if v is not None and not 0.0 < v < 1.0:
+                raise ScenarioError("must lie in (0, 1)", field=f"RunSpec({self.id!r}).{name}",
+                                    value=v)
 
     @property
     def adaptive(self) -> bool:
