@@ -31,8 +31,8 @@ def tiny_plan():
         # the loop of this variant stiffens past the solver at about 0.72 s (noise 0.01)
         report.RunSpec("numerical-antagonistic", "numerical-antagonistic", "numerical",
                        "variant", noise_scale=0.01, dt=2.0 ** -17, horizon=1.0, paths=1,
-                       record_every=2.0 ** -8, method="trapezoidal", rtol=1e-3,
-                       check_rtol=1e-4, figures=False, note="rtol {rtol}"),
+                       record_every=2.0 ** -8, method="trapezoidal", rtol=1e-2,
+                       check_rtol=1e-3, figures=False, note="rtol {rtol}"),
     )
     noise = report.NoisePlan(scales=(0.01, 1.0), paths=2, dt=1e-5, horizon=0.9)
     return report.Plan(runs=runs, noise=noise)
@@ -186,7 +186,7 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     ads = load_result(repro / "results" / "numerical-antagonistic.nc")
     row = next(r for r in runs_rows if r[0] == "`numerical-antagonistic`")
     assert row[runs_head.index("step")] == f"adaptive, rtol = {an.fmt(ads.attrs['rtol'])}"
-    assert row[runs_head.index("note")] == "rtol 0.001"
+    assert row[runs_head.index("note")] == "rtol 0.01"
     # the comparison FTPF is labelled as the inference it is (R2)
     assert "R2" in md and "inferred" in md
 
@@ -195,7 +195,7 @@ def test_a_check_run_compares_the_stops_and_stays_out_of_the_claims(repro):
     md = (repro / "report.md").read_text()
     a = load_result(repro / "results" / "numerical-antagonistic.nc")
     b = load_result(repro / "results" / "numerical-antagonistic-check.nc")
-    assert (a.attrs["rtol"], b.attrs["rtol"]) == (1e-3, 1e-4)
+    assert (a.attrs["rtol"], b.attrs["rtol"]) == (1e-2, 1e-3)
     assert b.attrs["reproduce_check_of"] == "numerical-antagonistic"
     assert not (repro / "figures" / "numerical-antagonistic-check").exists()
     head, _ = _claims_table(md)
