@@ -58,7 +58,7 @@ __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci
            "sup_mean_abs_z", "tracking_error_after_settling", "observed_bipartition",
            "actuator_fault_check", "fault_window_tracking", "transient_metrics",
            "compare_transient", "signal_bounds", "eta_decay", "funnel_exit_probability",
-           "stop_agreement", "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
+           "stop_agreement", "STOP_AGREEMENT", "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
            "TRANSIENT_MEASURED", "SIGNALS"]
 
 PAPER_V1 = (1, 3, 4)
@@ -786,8 +786,12 @@ def _stop_kinds(ds: xr.Dataset) -> np.ndarray:
     return kind
 
 
-def stop_agreement(a: xr.Dataset, b: xr.Dataset, *, atol: float = 5e-3,
-                   rtol: float = 0.03) -> list[dict]:
+STOP_AGREEMENT = (5e-3, 0.03)
+"""Default ``(atol, rtol)`` of :func:`stop_agreement` [s, 1]."""
+
+
+def stop_agreement(a: xr.Dataset, b: xr.Dataset, *, atol: float = STOP_AGREEMENT[0],
+                   rtol: float = STOP_AGREEMENT[1]) -> list[dict]:
     """Per path, whether two runs on the same Brownian paths stop alike.
 
     A path's stop is the loop's, not the integrator's tolerance, when runs at

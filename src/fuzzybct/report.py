@@ -55,9 +55,9 @@ ADAPTIVE_STEPS_PER_SECOND = 3.0e5
 """Steps per simulated second assumed for an adaptive run: the stiff runs of
 :func:`default_plan` at rtol 1e-4 take 2-8e5 before their stops (rtol 1e-3 about
 a fifth of that; a calm loop far fewer)."""
-STOP_AGREEMENT = (5e-3, 0.03)
-"""``(atol, rtol)``: two runs of a path agree on its stop when they stop the
-same way and ``|t_a - t_b| <= atol + rtol * max(t_a, t_b)`` [s]."""
+STOP_AGREEMENT = an.STOP_AGREEMENT
+"""``(atol, rtol)`` of :func:`fuzzybct.analysis.stop_agreement` in the report's
+section "Stops at two tolerances"."""
 FIGURE_SECONDS = 20.0
 """Assumed cost of plot_all for one run [s] (six figures, PNG 300 dpi + PDF)."""
 COMPILE_SECONDS = 30.0
