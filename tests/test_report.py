@@ -15,6 +15,7 @@ import pytest
 
 from fuzzybct import analysis as an
 from fuzzybct import cli, report
+from fuzzybct.errors import ScenarioError
 from fuzzybct.io import load_result, save_dataset
 
 Z_975 = 1.959963984540054
@@ -34,7 +35,8 @@ def tiny_plan():
                        record_every=2.0 ** -8, method="trapezoidal", rtol=1e-2,
                        check_rtol=1e-3, figures=False, note="rtol {rtol}"),
     )
-    noise = report.NoisePlan(scales=(0.01, 1.0), paths=2, dt=1e-5, horizon=0.9)
+    # the noise study as the default plan runs it (adaptive trapezoidal), at a looser rtol
+    noise = report.NoisePlan(scales=(0.01, 1.0), paths=2, horizon=1.0, rtol=1e-2)
     return report.Plan(runs=runs, noise=noise)
 
 
@@ -178,11 +180,16 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     for r in noise_rows:
         nds = load_result(repro / "noise" / f"noise_scale{r[0]}.nc")
         n = nds.sizes["path"]
-        assert r[noise_head.index("dt [s]")] == an.fmt(nds.attrs["dt"])
+        assert nds.attrs["method"] == "trapezoidal"
+        assert r[noise_head.index("method")] == "trapezoidal"
+        assert r[noise_head.index("dt [s]")] == "adaptive"
+        assert r[noise_head.index("rtol")] == an.fmt(nds.attrs["rtol"]) == "0.01"
         assert r[noise_head.index("left the funnel")] == \
             f"{int(np.isfinite(nds.funnel_exit_time.values).sum())}/{n}"
         assert r[noise_head.index("diverged")] == \
             f"{int(np.isfinite(nds.diverged_time.values).sum())}/{n}"
+        assert r[noise_head.index("step underflow")] == \
+            f"{int((nds.status.values == 3).sum())}/{n}"
     ads = load_result(repro / "results" / "numerical-antagonistic.nc")
     row = next(r for r in runs_rows if r[0] == "`numerical-antagonistic`")
     assert row[runs_head.index("step")] == f"adaptive, rtol = {an.fmt(ads.attrs['rtol'])}"
@@ -252,8 +259,6 @@ def test_stop_agreement_by_kind_and_time():
 
 
 def test_a_check_run_needs_an_adaptive_run():
-    from fuzzybct.errors import ScenarioError
-
     with pytest.raises(ScenarioError, match="check_rtol"):
         report.RunSpec("x", "numerical", "numerical", "variant", check_rtol=1e-4)
     with pytest.raises(ScenarioError, match="rtol"):
@@ -291,10 +296,24 @@ def test_default_plan_and_estimate():
         assert est[f"{rid}-check"] == pytest.approx(
             r.paths * r.horizon * report.ADAPTIVE_STEPS_PER_SECOND
             / (report.IMPLICIT_THROUGHPUT * 2))
-    assert sum(est.values()) < 15 * 60
+    # the noise study: adaptive trapezoidal too, 5 scales x 4 paths x 2 s
+    n = plan.noise
+    assert n.method == "trapezoidal" and n.adaptive and n.rtol == 1e-3
+    assert est["noise study"] == pytest.approx(
+        5 * 4 * 2.0 * report.ADAPTIVE_STEPS_PER_SECOND / (report.IMPLICIT_THROUGHPUT * 2) + 5.0)
+    # an upper bound: the plan measured 532 s before its noise study went implicit
+    assert sum(est.values()) < 20 * 60
     assert report.default_plan(12).runs[0].paths == 12
     lines = report.plan_lines(plan)
     assert any("trapezoidal rtol 0.001" in line for line in lines)
+    assert any(line.strip().startswith("noise study: numerical") and "trapezoidal rtol 0.001"
+               in line for line in lines)
+    em = report.NoisePlan(method="euler-maruyama", rtol=None, dt=1e-6)
+    assert not em.adaptive
+    assert report.estimate_seconds(report.Plan(runs=(), noise=em), cores=2)["noise study"] \
+        == pytest.approx(5 * 4 * 2.0 / 1e-6 * 4 / (report.THROUGHPUT * 2) + 5.0)
+    with pytest.raises(ScenarioError, match="NoisePlan.rtol"):
+        report.NoisePlan(rtol=2.0)
     assert lines[-1].startswith("estimated total")
 
 

@@ -147,6 +147,13 @@ class RunSpec:
 class NoisePlan:
     """The noise study of the report (:mod:`fuzzybct.studies.noise`).
 
+    By default the adaptive trapezoidal rule at rtol 1e-3 (`dt` its first
+    step): above noise 0.01 explicit EM diverges on `numerical` at a time that
+    moves with its step, while the implicit rule runs on until the loop stiffens
+    past it (step underflow, told apart from a funnel exit;
+    ``docs/results/noise_numerical.md``).  ``method="euler-maruyama"`` with
+    ``rtol=None`` runs explicit EM at the fixed `dt` instead.
+
     Attributes
     ----------
     scenario : str
@@ -154,15 +161,29 @@ class NoisePlan:
     paths : int
     dt, horizon, record_every : float
     seed : int
+    method : str
+    rtol : float or None
+        Relative tolerance of an adaptive implicit `method`; None: a fixed step.
     """
 
     scenario: str = "numerical"
     scales: tuple = (0.01, 0.03, 0.1, 0.3, 1.0)
     paths: int = 4
-    dt: float = 1e-6
+    dt: float = 2.0 ** -17
     horizon: float = 2.0
-    record_every: float = 0.01
+    record_every: float = 2.0 ** -7
     seed: int = 0
+    method: str = "trapezoidal"
+    rtol: float | None = 1e-3
+
+    def __post_init__(self):
+        if self.rtol is not None and not 0.0 < self.rtol < 1.0:
+            raise ScenarioError("must lie in (0, 1)", field="NoisePlan.rtol", value=self.rtol)
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether the study runs an adaptive implicit method (`rtol` set)."""
+        return self.rtol is not None
 
 
 @dataclass(frozen=True)
@@ -218,7 +239,9 @@ def default_plan(paths: int = 4) -> Plan:
           and ``vehicles-antagonistic`` (printed noise, 2 s, past T_s = 1.5 s):
           the adaptive trapezoidal rule at rtol 1e-3, each checked at 1e-4
           (their loops stiffen past explicit EM's reach well before the horizon);
-        - the noise study of ``numerical``: scales 0.01 .. 1, dt = 1e-6, 2 s.
+        - the noise study of ``numerical``: scales 0.01 .. 1, 2 s, the
+          adaptive trapezoidal rule at rtol 1e-3 (explicit EM diverges above
+          0.01 at a time that moves with its step).
 
     Raises
     ------
@@ -295,8 +318,13 @@ def estimate_seconds(plan: Plan, *, cores: int | None = None) -> dict[str, float
         out[r.id] = sec + (FIGURE_SECONDS if r.figures else 0.0)
     if plan.noise is not None:
         n = plan.noise
-        steps = len(n.scales) * n.paths * n.horizon / n.dt * _n_agents(n.scenario)
-        out["noise study"] = steps / (THROUGHPUT * min(cores, n.paths)) + 5.0
+        par = min(cores, n.paths)
+        if n.adaptive:
+            steps = len(n.scales) * n.paths * n.horizon * ADAPTIVE_STEPS_PER_SECOND
+            out["noise study"] = steps / (IMPLICIT_THROUGHPUT * par) + 5.0
+        else:
+            steps = len(n.scales) * n.paths * n.horizon / n.dt * _n_agents(n.scenario)
+            out["noise study"] = steps / (THROUGHPUT * par) + 5.0
     return out
 
 
@@ -328,7 +356,8 @@ def plan_lines(plan: Plan) -> list[str]:
     if plan.noise is not None:
         n = plan.noise
         lines.append(f"  noise study: {n.scenario}, scales {', '.join(f'{s:g}' for s in n.scales)}"
-                     f", dt {n.dt:g} s, {n.horizon:g} s, {n.paths} path(s) per scale"
+                     f", {n.method} " + (f"rtol {n.rtol:g}" if n.adaptive else f"dt {n.dt:g} s")
+                     + f", {n.horizon:g} s, {n.paths} path(s) per scale"
                      f"  ~{est['noise study']:.0f} s")
     total = sum(est.values())
     lines.append(f"estimated total: about {total / 60:.1f} min (an upper bound for the "
@@ -446,6 +475,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
             say(f"[{len(specs) + 1}/{n_steps}] noise study of {n.scenario}")
             res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt,
                               horizon=n.horizon, seed=n.seed, record_every=n.record_every,
+                              method=n.method, rtol=n.rtol,
                               log=lambda line: say("    " + line), executor=ex,
                               paths_per_task=paths_per_task)
             write_noise(res, out / "noise", overwrite=overwrite)
@@ -915,8 +945,11 @@ def report_markdown(out) -> str:
         L += ["The paper's guarantee is stochastic: SGUUB *in probability* and the funnel "
               "kept with probability (Theorem 1). This table measures that probability at "
               "several noise scales (1 = the printed noise), and keeps funnel exit apart "
-              "from divergence of the state: explicit EM's stability limit shrinks as the "
-              "noise grows, so a flagged row may have been ended by the integrator.", ""]
+              "from divergence of the state and from step underflow: explicit EM's "
+              "stability limit shrinks as the noise grows, so a divergence may be the "
+              "integrator's; the adaptive implicit rule follows the loop further and stops "
+              "with step underflow where the loop stiffens past it (undecided, neither a "
+              "funnel exit nor a hold).", ""]
         L += [noise_markdown(nrows, scenario=str(d0.attrs.get("scenario")),
                              reconstruction=str(d0.attrs.get("reconstruction"))).rstrip(), ""]
         L += ["What it shows: " + noise_summary(nrows, float(d0.attrs.get("sigma_inf"))), ""]
