@@ -301,7 +301,7 @@ def test_default_plan_and_estimate():
     assert n.method == "trapezoidal" and n.adaptive and n.rtol == 1e-3
     assert est["noise study"] == pytest.approx(
         5 * 4 * 2.0 * report.ADAPTIVE_STEPS_PER_SECOND / (report.IMPLICIT_THROUGHPUT * 2) + 5.0)
-    # an upper bound: the plan measured 532 s before its noise study went implicit
+    # an upper bound (the implicit noise study adds 320 s to it): the plan took 675 s
     assert sum(est.values()) < 20 * 60
     assert report.default_plan(12).runs[0].paths == 12
     lines = report.plan_lines(plan)

@@ -218,7 +218,7 @@ _NOTE_STIFF = ("the adaptive trapezoidal rule at rtol {rtol}: where the loop sti
 
 
 def default_plan(paths: int = 4) -> Plan:
-    """The default reproduction (about 10 minutes on 2 cores).
+    """The default reproduction (about 11 minutes on 2 cores: 675 s measured).
 
     Parameters
     ----------
