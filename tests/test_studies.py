@@ -223,6 +223,14 @@ def test_noise_row_keeps_the_three_failure_kinds_apart(tmp_path):
     assert by["euler-maruyama"]["diverged"] == "1" and by["euler-maruyama"]["underflow"] == "0"
     # two methods at the same scale: two result files, not one overwriting the other
     assert len({p.name for p in files["results"]}) == 2
+    # and one figure whose legend (a column per method) sits below the panels, not on them
+    fig = ns.noise_figure(ns.noise_rows([ds, make_result(div_t=[nan, 0.4, nan, nan])]))
+    left = fig.axes[0]
+    assert left.get_legend() is None and len(fig.legends) == 1
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert len(labels) == 6 and sum("trapezoidal" in t for t in labels) == 3
+    one = ns.noise_figure([r])
+    assert one.axes[0].get_legend() is not None and not one.legends
 
 
 def test_noise_study_passes_method_and_tolerances(monkeypatch):

@@ -475,14 +475,17 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     """
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.16, 3.0), layout="constrained")
-    ax, ax2 = fig.subplots(1, 2)
-    s = np.array([max(r.scale, 1e-12) for r in rows])
     rows = list(rows)
+    s = np.array([max(r.scale, 1e-12) for r in rows])
+
     def group(r):   # one curve per method and setting (rtol, or the fixed dt)
         return (r.method, f"rtol {r.rtol:g}" if math.isfinite(r.rtol) else f"dt {r.dt:.3g}")
 
     methods = sorted({group(r) for r in rows})
+    # several methods: the legend goes below the panels (a column each), not over the points
+    fig = Figure(figsize=(7.16, 3.0 + (0.18 * len(methods) if len(methods) > 1 else 0.0)),
+                 layout="constrained")
+    ax, ax2 = fig.subplots(1, 2)
     styles = ("-", "--", ":", "-.")
     for j, (meth, setting) in enumerate(methods):
         sel = [i for i, r in enumerate(rows) if group(r) == (meth, setting)]
@@ -502,7 +505,11 @@ def noise_figure(rows: Sequence[NoiseRow], *, sigma_inf: float | None = None,
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("noise scale (1 = printed)")
     ax.set_ylabel("probability over the horizon")
-    ax.legend(loc="center left", fontsize=7 if len(methods) == 1 else 5)
+    if len(methods) == 1:
+        ax.legend(loc="center left", fontsize=7)
+    else:
+        handles, labels = ax.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=6)
     flagged = [r for r in rows if r.flag]
     for r in flagged:
         ax.annotate("flag", (max(r.scale, 1e-12), max(r.p_div[0], r.p_under[0])),
