@@ -64,6 +64,12 @@ COMPILE_SECONDS = 30.0
 """Assumed cost of compiling the kernel once [s]."""
 
 
+def _check_tolerance(value: float | None, field_name: str) -> None:
+    """Refuse a relative tolerance outside (0, 1), naming the field (None: a fixed step)."""
+    if value is not None and not 0.0 < value < 1.0:
+        raise ScenarioError("must lie in (0, 1)", field=field_name, value=value)
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One simulation of the plan.
@@ -121,10 +127,7 @@ class RunSpec:
                                 field=f"RunSpec({self.id!r}).check_rtol",
                                 value=self.check_rtol)
         for name in ("rtol", "check_rtol"):
-            v = getattr(self, name)
-            if v is not None and not 0.0 < v < 1.0:
-                raise ScenarioError("must lie in (0, 1)", field=f"RunSpec({self.id!r}).{name}",
-                                    value=v)
+            _check_tolerance(getattr(self, name), f"RunSpec({self.id!r}).{name}")
 
     @property
     def adaptive(self) -> bool:
@@ -177,8 +180,7 @@ class NoisePlan:
     rtol: float | None = 1e-3
 
     def __post_init__(self):
-        if self.rtol is not None and not 0.0 < self.rtol < 1.0:
-            raise ScenarioError("must lie in (0, 1)", field="NoisePlan.rtol", value=self.rtol)
+        _check_tolerance(self.rtol, "NoisePlan.rtol")
 
     @property
     def adaptive(self) -> bool:
