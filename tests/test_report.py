@@ -198,6 +198,40 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     assert "R2" in md and "inferred" in md
 
 
+def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, tmp_path):
+    """The saved explicit tables leave 118 + 32 numerical graphs "diverged" / "too stiff";
+    the report adds what the saved implicit reruns decided, recomputed from their CSVs,
+    and a rerun table in the reproduction's folder counts too."""
+    import shutil
+
+    from fuzzybct.studies import topologies as tp
+
+    md = (repro / "report.md").read_text()
+    assert "#### `numerical`: the undecided graphs rerun by an implicit rule" in md
+    head, rows = next(t for t in _tables(md) if t[0][0] == "explicit EM")
+    saved = report._saved_results()
+    explicit = tp.read_topology_csv(saved / "topologies_numerical.csv")
+    n = {s: sum(r["status"] == s for r in explicit) for s in ("diverged", "too stiff")}
+    by = {r[0]: r for r in rows}
+    assert by["diverged"][:3] == ["diverged", str(n["diverged"]), str(n["diverged"])]
+    assert by["too stiff"][:3] == ["too stiff", str(n["too stiff"]), str(n["too stiff"])]
+    assert by["too stiff"][3] == f"step underflow {n['too stiff']}"
+    # a rerun in the reproduction's folder at a tighter tolerance decides its graph
+    work = tmp_path / "copy"
+    shutil.copytree(repro, work)
+    lines = (saved / "topologies_numerical_trapezoidal.csv").read_text().splitlines()
+    first = tp.read_topology_csv(saved / "topologies_numerical_trapezoidal.csv")[0]
+    tighter = lines[1].replace(",step underflow,", ",holds,").replace(
+        first["retry"], tp.implicit_run_text("trapezoidal", 1e-9, first["dt_min"]))
+    (work / "topologies_numerical_trapezoidal_tight.csv").write_text(
+        lines[0] + "\n" + tighter + "\n")
+    report.build_report(work)
+    md = (work / "report.md").read_text()
+    held = md.split("Graphs that hold: ")[1].split("\n")[0]
+    assert held.endswith(f"#{first['index']} of the rerun graphs.")
+    assert "`topologies_numerical_trapezoidal_tight.csv`" in md
+
+
 def test_a_check_run_compares_the_stops_and_stays_out_of_the_claims(repro):
     md = (repro / "report.md").read_text()
     a = load_result(repro / "results" / "numerical-antagonistic.nc")

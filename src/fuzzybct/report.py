@@ -816,12 +816,43 @@ def _find_topologies(out: Path, example: str) -> tuple[Path | None, str]:
     p = out / f"topologies_{example}.md"
     if p.is_file():
         return p, "computed by this reproduction (--topologies)"
-    repo = Path(__file__).resolve().parents[2] / "docs" / "results" / f"topologies_{example}.md"
+    repo = _saved_results() / f"topologies_{example}.md"
     if repo.is_file():
         return repo, ("the saved table docs/results/topologies_" + example + ".md of "
                       f"`fuzzybct study topologies {example}` (not recomputed by this run; "
                       "use --topologies)")
     return None, ""
+
+
+def _saved_results() -> Path:
+    """The saved study tables of a source checkout (``docs/results``)."""
+    return Path(__file__).resolve().parents[2] / "docs" / "results"
+
+
+_READINGS = ("topologies_too_stiff.md", "topologies_diverged.md")
+"""Documents in docs/results that read the implicit reruns of the topology studies."""
+
+
+def _rerun_section(out: Path, table: Path, example: str) -> list[str]:
+    """What implicit reruns (in `out`, else saved in docs/results) decided about the
+    graphs of the explicit topology table `table`."""
+    from fuzzybct.studies.topologies import reruns_markdown
+
+    explicit_csv = table.with_suffix(".csv")
+    if not explicit_csv.is_file():
+        return []
+    saved = _saved_results()
+    reruns = {}
+    for folder in (saved, out):                       # a rerun in `out` replaces a saved one
+        for f in sorted(folder.glob(f"topologies_{example}_*.csv")):
+            reruns[f.name] = f
+    md = reruns_markdown(explicit_csv, list(reruns.values()),
+                         readings=[f"docs/results/{r}" for r in _READINGS
+                                   if (saved / r).is_file()])
+    if not md:
+        return []
+    return [f"#### `{example}`: the undecided graphs rerun by an implicit rule", "",
+            md.strip(), ""]
 
 
 def _demote(md: str, levels: int = 2) -> str:
@@ -969,6 +1000,7 @@ def report_markdown(out) -> str:
                   "`fuzzybct reproduce --topologies`).", ""]
             continue
         L += [f"From {where}.", "", _demote(p.read_text(encoding="utf-8")).strip(), ""]
+        L += _rerun_section(out, p, ex)
     # --- figures
     L += ["## Figures", ""]
     for ds in runs:

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +66,9 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["Candidate", "TopologyResult", "enumerate_candidates", "candidates_for",
            "candidate_scenario", "simulate_candidate", "topology_study", "topology_markdown",
-           "write_topologies", "topology_stem", "EXAMPLES", "PAPER_GAUGE"]
+           "write_topologies", "topology_stem", "read_topology_csv", "rerun_decisions",
+           "implicit_run_text",
+           "reruns_markdown", "EXAMPLES", "PAPER_GAUGE"]
 
 PAPER_GAUGE = (1, -1, 1, 1)
 """Lemma 2's S for V1 = {1, 3, 4}, V2 = {2} (Section VI)."""
@@ -456,10 +459,16 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads,
     coupling = _coupling_along(sc, ds)
     return TopologyResult(candidate=cand, status=status, stop_time=stop, zmax=zmax,
                           umax=umax, dt=float("nan"),
-                          retry=f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}",
+                          retry=implicit_run_text(method, rtol, dt_min),
                           wall=time.perf_counter() - t0,
                           extra={"coupling": coupling,
                                  "steps": int(ds.attrs["accepted_steps"])})
+
+
+def implicit_run_text(method: str, rtol: float, dt_min: float) -> str:
+    """How an implicit run was made, as the ``retry`` column of its table says it
+    (and :func:`read_topology_csv` reads it back)."""
+    return f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}"
 
 
 def _coupling_along(sc, ds) -> str:
@@ -805,3 +814,209 @@ def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
                         r.umax, r.dt, r.retry, r.builtin, r.extra.get("steps", ""),
                         r.extra.get("coupling", "")])
     return {"markdown": md, "csv": cp}
+
+
+# --- the graphs explicit EM left undecided, decided by implicit reruns ----------------
+
+CSV_COLUMNS = ("index", "edges", "b", "q", "hbar", "status", "stop_time", "zmax_after_Ts",
+               "umax", "dt", "retry", "builtin")
+"""Columns every topology study's CSV has (an implicit one adds ``accepted_steps``,
+``coupling_mode``)."""
+_IMPLICIT_RUN = re.compile(r"adaptive, rtol (?P<rtol>[^,\s]+), dt_min (?P<dt_min>[^,\s]+)")
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def read_topology_csv(path) -> list[dict]:
+    """The rows of a topology study's CSV (:func:`write_topologies`).
+
+    Parameters
+    ----------
+    path : path
+        A ``topologies_<example>[_<method>...].csv``.
+
+    Returns
+    -------
+    list of dict
+        One per graph: the CSV's columns, with ``index`` an int and ``stop_time``
+        a float (NaN: never stopped), plus ``rtol`` and ``dt_min`` (floats) for a
+        run of an implicit method with adaptive steps, ``None`` for explicit EM.
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read or lacks a column of :data:`CSV_COLUMNS`.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ScenarioError(f"cannot read it ({exc.strerror})", field="topology table",
+                            value=str(path)) from None
+    missing = [c for c in CSV_COLUMNS if rows and c not in rows[0]]
+    if missing:
+        raise ScenarioError(f"is not a topology study's CSV (no column {missing[0]!r})",
+                            field="topology table", value=str(path))
+    out = []
+    for r in rows:
+        m = _IMPLICIT_RUN.search(r.get("retry") or "")
+        out.append({**r, "index": int(r["index"]), "stop_time": _float(r["stop_time"]),
+                    "rtol": float(m["rtol"]) if m else None,
+                    "dt_min": float(m["dt_min"]) if m else None, "file": path.name})
+    return out
+
+
+def _agree(a: dict, b: dict, atol: float, rtol: float) -> bool:
+    """Whether two runs of one graph stop alike (the rule of
+    :func:`fuzzybct.analysis.stop_agreement`)."""
+    if a["status"] != b["status"]:
+        return False
+    if a["status"] == "holds":
+        return True
+    ta, tb = a["stop_time"], b["stop_time"]
+    return bool(abs(ta - tb) <= atol + rtol * max(ta, tb))
+
+
+def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
+                    atol: float | None = None, rtol: float | None = None) -> list[dict]:
+    """What implicit reruns decided about the graphs of an explicit study.
+
+    Each graph's outcome is that of its rerun at the tightest tolerance (then
+    the lowest ``dt_min``).  Two reruns of one graph at different tolerances and
+    the same ``dt_min`` *agree* when they stop the same way within
+    ``atol + rtol * max(t_a, t_b)`` (or both hold): the rule of
+    :func:`fuzzybct.analysis.stop_agreement`, by which a stop is the loop's and
+    not the solver's.
+
+    Parameters
+    ----------
+    explicit : sequence of dict
+        Rows of the explicit study (:func:`read_topology_csv`).
+    reruns : sequence of dict
+        Rows of implicit runs of some of the same graphs (any number of tables;
+        rows of explicit runs among them are ignored).
+    atol, rtol : float, optional
+        Default :data:`fuzzybct.analysis.STOP_AGREEMENT`.
+
+    Returns
+    -------
+    list of dict
+        One per explicit outcome that has reruns, in the order of
+        :data:`STATUS_ORDER`: ``explicit`` (the outcome), ``graphs`` (how many
+        graphs had it), ``rerun`` (how many of them were rerun), ``outcomes``
+        (outcome of the reruns -> count), ``stops`` (the deciding runs' stop
+        times, s), ``checked`` (graphs rerun at two tolerances), ``agree``
+        (graphs with two tolerances that agree), ``coupling`` (deciding runs
+        that name a coupling mode), ``indices`` (the rerun graphs) and
+        ``holding`` (rerun graphs whose deciding run holds).
+    """
+    from fuzzybct.analysis import STOP_AGREEMENT
+
+    atol = STOP_AGREEMENT[0] if atol is None else atol
+    rtol = STOP_AGREEMENT[1] if rtol is None else rtol
+    runs: dict[int, dict[tuple, dict]] = {}
+    for r in reruns:
+        if r.get("rtol") is not None:
+            runs.setdefault(r["index"], {}).setdefault((r["rtol"], r["dt_min"]), r)
+    groups: dict[str, dict] = {}
+    for e in explicit:
+        g = groups.setdefault(e["status"], {"explicit": e["status"], "graphs": 0, "rerun": 0,
+                                            "outcomes": {}, "stops": [], "checked": 0,
+                                            "agree": 0, "coupling": 0, "indices": [],
+                                            "holding": []})
+        g["graphs"] += 1
+        mine = runs.get(e["index"])
+        if not mine:
+            continue
+        g["rerun"] += 1
+        g["indices"].append(e["index"])
+        decisive = mine[min(mine)]
+        g["outcomes"][decisive["status"]] = g["outcomes"].get(decisive["status"], 0) + 1
+        if decisive["status"] == "holds":
+            g["holding"].append(e["index"])
+        elif math.isfinite(decisive["stop_time"]):
+            g["stops"].append(decisive["stop_time"])
+        if decisive.get("coupling_mode"):
+            g["coupling"] += 1
+        pairs = [(a, b) for (ka, a) in mine.items() for (kb, b) in mine.items()
+                 if ka[1] == kb[1] and ka[0] < kb[0]]
+        if pairs:
+            g["checked"] += 1
+            g["agree"] += any(_agree(a, b, atol, rtol) for a, b in pairs)
+    order = {s: i for i, s in enumerate(STATUS_ORDER)}
+    return sorted((g for g in groups.values() if g["rerun"]),
+                  key=lambda g: order.get(g["explicit"], len(order)))
+
+
+def _stop_range(stops: Sequence[float]) -> str:
+    if not stops:
+        return "-"
+    lo, hi, med = min(stops), max(stops), float(np.median(stops))
+    return f"{lo:.3g} .. {hi:.3g} (median {med:.3g})"
+
+
+def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[str] = ()) -> str:
+    """A table of what implicit reruns decided about an explicit study's graphs.
+
+    Parameters
+    ----------
+    explicit_csv : path
+        The explicit study's CSV.
+    rerun_csvs : sequence of path
+        Tables of implicit reruns of its graphs
+        (``fuzzybct study topologies <example> --method trapezoidal --only ...``).
+    readings : sequence of str
+        Names of documents that read the groups, cited under the table.
+
+    Returns
+    -------
+    str
+        Markdown (empty when no graph was rerun): one row per explicit outcome
+        (:func:`rerun_decisions`), the graphs that hold after the reruns, and the
+        tables it was computed from.
+    """
+    explicit = read_topology_csv(explicit_csv)
+    reruns = [r for p in rerun_csvs for r in read_topology_csv(p)]
+    groups = rerun_decisions(explicit, reruns)
+    if not groups:
+        return ""
+    from fuzzybct.analysis import STOP_AGREEMENT
+
+    used = sorted({r["file"] for r in reruns if r["index"] in
+                   {i for g in groups for i in g["indices"]} and r["rtol"] is not None})
+    lines = ["The graphs that explicit EM did not see hold were simulated again by an "
+             "implicit rule with adaptive steps (noise off, one path): each graph's outcome "
+             "below is that of its run at the tightest tolerance (then the lowest dt_min); "
+             "two tolerances agree when they stop the same way within "
+             f"{STOP_AGREEMENT[0] * 1e3:g} ms + {STOP_AGREEMENT[1] * 100:g} % "
+             "(`fuzzybct.analysis.stop_agreement`).", "",
+             "| explicit EM | graphs | rerun | outcome of the rerun | stop [s] | "
+             "run at two tolerances | of those, agree | coupling mode |",
+             "|" + "---|" * 8]
+    for g in groups:
+        outcomes = ", ".join(f"{s} {n}" for s, n in sorted(
+            g["outcomes"].items(), key=lambda kv: STATUS_ORDER.index(kv[0])
+            if kv[0] in STATUS_ORDER else len(STATUS_ORDER)))
+        lines.append(f"| {g['explicit']} | {g['graphs']} | {g['rerun']} | {outcomes} | "
+                     f"{_stop_range(g['stops'])} | {g['checked']} | {g['agree']} | "
+                     f"{g['coupling']} |")
+    kept = sorted(e["index"] for e in explicit if e["status"] == "holds")
+    rerun_holds = sorted(i for g in groups for i in g["holding"])
+    not_rerun = {g["explicit"]: g["graphs"] - g["rerun"] for g in groups
+                 if g["graphs"] > g["rerun"]}
+    lines += ["", "Graphs that hold: " + (", ".join(f"#{i}" for i in kept) or "none")
+              + " by explicit EM; " + (", ".join(f"#{i}" for i in rerun_holds) or "none")
+              + " of the rerun graphs."]
+    if not_rerun:
+        lines += ["Not rerun: " + ", ".join(f"{n} {s}" for s, n in not_rerun.items()) + "."]
+    lines += ["", "Computed from " + ", ".join(f"`{u}`" for u in used) + "."]
+    if readings:
+        lines += ["How they were run, and what each group shows: "
+                  + ", ".join(f"`{r}`" for r in readings) + "."]
+    return "\n".join(lines) + "\n"
