@@ -228,7 +228,7 @@ def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, tmp_pa
     report.build_report(work)
     md = (work / "report.md").read_text()
     held = md.split("Graphs that hold: ")[1].split("\n")[0]
-    assert held.endswith(f"#{first['index']} of the rerun graphs.")
+    assert f"#{first['index']} of the rerun graphs (over the horizons" in held
     assert "`topologies_numerical_trapezoidal_tight.csv`" in md
 
 

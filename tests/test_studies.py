@@ -215,7 +215,8 @@ def test_rerun_decisions_take_the_tightest_run_and_test_two_tolerances(tmp_path)
     md = tp.reruns_markdown(explicit, [loose, tight, floor], readings=["doc.md"])
     assert "| diverged | 3 | 2 | step underflow 2 | 0.7 .. 0.72 (median 0.71) | 2 | 1 | 0 |" in md
     assert "| too stiff | 2 | 1 | holds 1 | - | 1 | 1 | 0 |" in md
-    assert "Graphs that hold: #1 by explicit EM; #5 of the rerun graphs." in md
+    assert ("Graphs that hold: #1 by explicit EM; #5 of the rerun graphs (over the "
+            "horizons of their tables).") in md
     assert "Not rerun: 1 diverged, 1 too stiff." in md and "`doc.md`" in md
     assert tp.reruns_markdown(explicit, [explicit]) == ""     # explicit rows are no reruns
     (tmp_path / "bad.csv").write_text("index,status\n1,holds\n")

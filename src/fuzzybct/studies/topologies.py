@@ -1012,7 +1012,8 @@ def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[st
                  if g["graphs"] > g["rerun"]}
     lines += ["", "Graphs that hold: " + (", ".join(f"#{i}" for i in kept) or "none")
               + " by explicit EM; " + (", ".join(f"#{i}" for i in rerun_holds) or "none")
-              + " of the rerun graphs."]
+              + " of the rerun graphs" + (" (over the horizons of their tables)"
+                                          if rerun_holds else "") + "."]
     if not_rerun:
         lines += ["Not rerun: " + ", ".join(f"{n} {s}" for s, n in not_rerun.items()) + "."]
     lines += ["", "Computed from " + ", ".join(f"`{u}`" for u in used) + "."]
