@@ -183,41 +183,45 @@ def _table(tmp_path, name, rows, method="euler-maruyama", rtol=1e-3, dt_min=1e-1
 
 def test_rerun_decisions_take_the_tightest_run_and_test_two_tolerances(tmp_path):
     """Graphs explicit EM left diverged / too stiff, rerun implicitly: the outcome is the
-    tightest tolerance's, two tolerances agree by 5 ms + 3 %, a lower dt_min is not a
-    second tolerance, a graph not rerun is counted apart."""
+    tightest tolerance's, confirmed when the two tightest agree by 5 ms + 3 % (a looser
+    pair that agrees does not count), a lower dt_min is not a second tolerance, a graph
+    not rerun is counted apart."""
     nan = float("nan")
     explicit = _table(tmp_path, "ex", [(1, "holds", nan, ""), (2, "diverged", 0.5, ""),
                                        (3, "diverged", 0.6, ""), (4, "diverged", 0.4, ""),
                                        (5, "too stiff", 0.01, ""), (6, "too stiff", 0.0, "")])
     loose = _table(tmp_path, "a", [(2, "step underflow", 0.70, "3+40j 1/s on agents 1, 2"),
-                                   (3, "step underflow", 0.60, ""), (5, "holds", nan, "")],
+                                   (3, "step underflow", 0.60, ""), (5, "holds", nan, ""),
+                                   (4, "step underflow", 0.30, "")],
                    method="trapezoidal", rtol=1e-3)
     tight = _table(tmp_path, "b", [(2, "step underflow", 0.72, ""),    # 20 ms: agrees
                                    (3, "step underflow", 0.70, ""),    # 100 ms: does not
-                                   (5, "holds", nan, "")],
+                                   (5, "holds", nan, ""), (4, "step underflow", 0.30, "")],
                    method="trapezoidal", rtol=1e-4)
+    tighter = _table(tmp_path, "d", [(4, "step underflow", 0.50, "")], method="trapezoidal",
+                     rtol=1e-5)                  # moves #4's stop: 1e-3 and 1e-4 do not count
     floor = _table(tmp_path, "c", [(5, "step underflow", 0.2, "")], method="trapezoidal",
                    rtol=1e-3, dt_min=1e-14)
     ex = tp.read_topology_csv(explicit)
     assert [r["index"] for r in ex] == [1, 2, 3, 4, 5, 6] and ex[0]["rtol"] is None
-    runs = [r for p in (loose, tight, floor) for r in tp.read_topology_csv(p)]
-    assert runs[0]["rtol"] == 1e-3 and runs[3]["rtol"] == 1e-4 and runs[-1]["dt_min"] == 1e-14
+    runs = [r for p in (loose, tight, tighter, floor) for r in tp.read_topology_csv(p)]
+    assert runs[0]["rtol"] == 1e-3 and runs[4]["rtol"] == 1e-4 and runs[-1]["dt_min"] == 1e-14
     groups = {g["explicit"]: g for g in tp.rerun_decisions(ex, runs)}
     assert list(groups) == ["diverged", "too stiff"]
     d = groups["diverged"]
-    assert (d["graphs"], d["rerun"], d["indices"]) == (3, 2, [2, 3])
-    assert d["outcomes"] == {"step underflow": 2} and d["stops"] == [0.72, 0.70]
-    assert (d["checked"], d["agree"]) == (2, 1)
+    assert (d["graphs"], d["rerun"], d["indices"]) == (3, 3, [2, 3, 4])
+    assert d["outcomes"] == {"step underflow": 3} and d["stops"] == [0.72, 0.70, 0.50]
+    assert (d["checked"], d["agree"]) == (3, 1)
     assert d["coupling"] == 0                         # the deciding (tight) run names none
     s = groups["too stiff"]
     assert (s["graphs"], s["rerun"], s["outcomes"]) == (2, 1, {"holds": 1})
     assert (s["checked"], s["agree"], s["holding"]) == (1, 1, [5])
-    md = tp.reruns_markdown(explicit, [loose, tight, floor], readings=["doc.md"])
-    assert "| diverged | 3 | 2 | step underflow 2 | 0.7 .. 0.72 (median 0.71) | 2 | 1 | 0 |" in md
+    md = tp.reruns_markdown(explicit, [loose, tight, tighter, floor], readings=["doc.md"])
+    assert "| diverged | 3 | 3 | step underflow 3 | 0.5 .. 0.72 (median 0.7) | 3 | 1 | 0 |" in md
     assert "| too stiff | 2 | 1 | holds 1 | - | 1 | 1 | 0 |" in md
     assert ("Graphs that hold: #1 by explicit EM; #5 of the rerun graphs (over the "
             "horizons of their tables).") in md
-    assert "Not rerun: 1 diverged, 1 too stiff." in md and "`doc.md`" in md
+    assert "Not rerun: 1 too stiff." in md and "`doc.md`" in md
     assert tp.reruns_markdown(explicit, [explicit]) == ""     # explicit rows are no reruns
     (tmp_path / "bad.csv").write_text("index,status\n1,holds\n")
     with pytest.raises(ScenarioError, match="topology table"):

@@ -888,11 +888,12 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
     """What implicit reruns decided about the graphs of an explicit study.
 
     Each graph's outcome is that of its rerun at the tightest tolerance (then
-    the lowest ``dt_min``).  Two reruns of one graph at different tolerances and
-    the same ``dt_min`` *agree* when they stop the same way within
-    ``atol + rtol * max(t_a, t_b)`` (or both hold): the rule of
+    the lowest ``dt_min``).  It is confirmed when the runs at the two tightest
+    tolerances of that ``dt_min`` *agree*: they stop the same way within
+    ``atol + rtol * max(t_a, t_b)`` (or both hold), the rule of
     :func:`fuzzybct.analysis.stop_agreement`, by which a stop is the loop's and
-    not the solver's.
+    not the solver's.  (A looser pair that agrees does not confirm a stop that a
+    tighter run moves.)
 
     Parameters
     ----------
@@ -912,7 +913,7 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
         graphs had it), ``rerun`` (how many of them were rerun), ``outcomes``
         (outcome of the reruns -> count), ``stops`` (the deciding runs' stop
         times, s), ``checked`` (graphs rerun at two tolerances), ``agree``
-        (graphs with two tolerances that agree), ``coupling`` (deciding runs
+        (graphs whose two tightest tolerances agree), ``coupling`` (deciding runs
         that name a coupling mode), ``indices`` (the rerun graphs) and
         ``holding`` (rerun graphs whose deciding run holds).
     """
@@ -944,11 +945,10 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
             g["stops"].append(decisive["stop_time"])
         if decisive.get("coupling_mode"):
             g["coupling"] += 1
-        pairs = [(a, b) for (ka, a) in mine.items() for (kb, b) in mine.items()
-                 if ka[1] == kb[1] and ka[0] < kb[0]]
-        if pairs:
+        floor = [mine[k] for k in sorted(mine) if k[1] == min(mine)[1]]
+        if len(floor) >= 2:                           # the two tightest tolerances decide
             g["checked"] += 1
-            g["agree"] += any(_agree(a, b, atol, rtol) for a, b in pairs)
+            g["agree"] += _agree(floor[0], floor[1], atol, rtol)
     order = {s: i for i, s in enumerate(STATUS_ORDER)}
     return sorted((g for g in groups.values() if g["rerun"]),
                   key=lambda g: order.get(g["explicit"], len(order)))
@@ -992,12 +992,12 @@ def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[st
                    {i for g in groups for i in g["indices"]} and r["rtol"] is not None})
     lines = ["The graphs that explicit EM did not see hold were simulated again by an "
              "implicit rule with adaptive steps (noise off, one path): each graph's outcome "
-             "below is that of its run at the tightest tolerance (then the lowest dt_min); "
-             "two tolerances agree when they stop the same way within "
+             "below is that of its run at the tightest tolerance (then the lowest dt_min), "
+             "confirmed when the runs at its two tightest tolerances stop the same way within "
              f"{STOP_AGREEMENT[0] * 1e3:g} ms + {STOP_AGREEMENT[1] * 100:g} % "
              "(`fuzzybct.analysis.stop_agreement`).", "",
              "| explicit EM | graphs | rerun | outcome of the rerun | stop [s] | "
-             "run at two tolerances | of those, agree | coupling mode |",
+             "run at two tolerances | of those, confirmed | coupling mode |",
              "|" + "---|" * 8]
     for g in groups:
         outcomes = ", ".join(f"{s} {n}" for s, n in sorted(
