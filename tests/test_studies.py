@@ -165,13 +165,15 @@ def test_topology_markdown_counts(tmp_path):
         tp.write_topologies(res, meta, tmp_path)                     # exists, no overwrite
 
 
-def _table(tmp_path, name, rows, method="euler-maruyama", rtol=1e-3, dt_min=1e-10):
+def _table(tmp_path, name, rows, method="euler-maruyama", rtol=1e-3, dt_min=1e-10,
+           horizon=None):
     """A topology table of (index, status, stop) rows written by write_topologies."""
     cands = {c.index: c for c in tp.candidates_for("numerical")}
     implicit = method != "euler-maruyama"
     res = [tp.TopologyResult(cands[i], status, stop, float("nan"), 1.0,
                              float("nan") if implicit else 1e-5,
-                             retry=tp.implicit_run_text(method, rtol, dt_min) if implicit
+                             retry=tp.implicit_run_text(method, rtol, dt_min, horizon)
+                             if implicit
                              else "", extra={"coupling": mode, "steps": 5} if implicit else {})
            for i, status, stop, mode in rows]
     meta = {"example": "numerical", "count": 152, "simulated": len(res), "dt": 1e-5,
@@ -222,6 +224,15 @@ def test_rerun_decisions_take_the_tightest_run_and_test_two_tolerances(tmp_path)
     assert ("Graphs that hold: #1 by explicit EM; #5 of the rerun graphs (over the "
             "horizons of their tables).") in md
     assert "Not rerun: 1 too stiff." in md and "`doc.md`" in md
+    # the same settings over a longer horizon take the same steps and go further: #5 stops
+    longer = _table(tmp_path, "e", [(5, "step underflow", 2.5, "")], method="trapezoidal",
+                    rtol=1e-4, horizon=20.0)
+    r = tp.read_topology_csv(longer)[0]
+    assert r["horizon"] == 20.0 and r["rtol"] == 1e-4 and runs[0]["horizon"] is None
+    groups = {g["explicit"]: g for g in tp.rerun_decisions(ex, runs + [r])}
+    s = groups["too stiff"]
+    assert (s["outcomes"], s["stops"], s["holding"]) == ({"step underflow": 1}, [2.5], [])
+    assert (s["checked"], s["agree"]) == (1, 0)   # 1e-4 over 20 s against 1e-3's hold
     assert tp.reruns_markdown(explicit, [explicit]) == ""     # explicit rows are no reruns
     (tmp_path / "bad.csv").write_text("index,status\n1,holds\n")
     with pytest.raises(ScenarioError, match="topology table"):

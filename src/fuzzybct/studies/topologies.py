@@ -459,16 +459,19 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads,
     coupling = _coupling_along(sc, ds)
     return TopologyResult(candidate=cand, status=status, stop_time=stop, zmax=zmax,
                           umax=umax, dt=float("nan"),
-                          retry=implicit_run_text(method, rtol, dt_min),
+                          retry=implicit_run_text(method, rtol, dt_min, horizon),
                           wall=time.perf_counter() - t0,
                           extra={"coupling": coupling,
                                  "steps": int(ds.attrs["accepted_steps"])})
 
 
-def implicit_run_text(method: str, rtol: float, dt_min: float) -> str:
+def implicit_run_text(method: str, rtol: float, dt_min: float,
+                      horizon: float | None = None) -> str:
     """How an implicit run was made, as the ``retry`` column of its table says it
-    (and :func:`read_topology_csv` reads it back)."""
-    return f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}"
+    (and :func:`read_topology_csv` reads it back); tables written before the horizon
+    was recorded lack the ``, over ... s``."""
+    return (f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}"
+            + ("" if horizon is None else f", over {horizon:g} s"))
 
 
 def _coupling_along(sc, ds) -> str:
@@ -822,7 +825,8 @@ CSV_COLUMNS = ("index", "edges", "b", "q", "hbar", "status", "stop_time", "zmax_
                "umax", "dt", "retry", "builtin")
 """Columns every topology study's CSV has (an implicit one adds ``accepted_steps``,
 ``coupling_mode``)."""
-_IMPLICIT_RUN = re.compile(r"adaptive, rtol (?P<rtol>[^,\s]+), dt_min (?P<dt_min>[^,\s]+)")
+_IMPLICIT_RUN = re.compile(r"adaptive, rtol (?P<rtol>[^,\s]+), dt_min (?P<dt_min>[^,\s]+)"
+                           r"(?:, over (?P<horizon>[^,\s]+) s)?")
 
 
 def _float(text: str) -> float:
@@ -844,8 +848,9 @@ def read_topology_csv(path) -> list[dict]:
     -------
     list of dict
         One per graph: the CSV's columns, with ``index`` an int and ``stop_time``
-        a float (NaN: never stopped), plus ``rtol`` and ``dt_min`` (floats) for a
-        run of an implicit method with adaptive steps, ``None`` for explicit EM.
+        a float (NaN: never stopped), plus ``rtol``, ``dt_min`` and ``horizon``
+        (floats) for a run of an implicit method with adaptive steps, ``None`` for
+        explicit EM (``horizon`` also ``None`` in tables that do not record it).
 
     Raises
     ------
@@ -868,7 +873,9 @@ def read_topology_csv(path) -> list[dict]:
         m = _IMPLICIT_RUN.search(r.get("retry") or "")
         out.append({**r, "index": int(r["index"]), "stop_time": _float(r["stop_time"]),
                     "rtol": float(m["rtol"]) if m else None,
-                    "dt_min": float(m["dt_min"]) if m else None, "file": path.name})
+                    "dt_min": float(m["dt_min"]) if m else None,
+                    "horizon": float(m["horizon"]) if m and m["horizon"] else None,
+                    "file": path.name})
     return out
 
 
@@ -888,7 +895,8 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
     """What implicit reruns decided about the graphs of an explicit study.
 
     Each graph's outcome is that of its rerun at the tightest tolerance (then
-    the lowest ``dt_min``).  It is confirmed when the runs at the two tightest
+    the lowest ``dt_min``; of two runs with the same settings, the one over the
+    longer horizon, which takes the same steps and goes further).  It is confirmed when the runs at the two tightest
     tolerances of that ``dt_min`` *agree*: they stop the same way within
     ``atol + rtol * max(t_a, t_b)`` (or both hold), the rule of
     :func:`fuzzybct.analysis.stop_agreement`, by which a stop is the loop's and
@@ -924,7 +932,11 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
     runs: dict[int, dict[tuple, dict]] = {}
     for r in reruns:
         if r.get("rtol") is not None:
-            runs.setdefault(r["index"], {}).setdefault((r["rtol"], r["dt_min"]), r)
+            mine = runs.setdefault(r["index"], {})
+            key = (r["rtol"], r["dt_min"])
+            # the same settings over a longer horizon take the same steps and go further
+            if key not in mine or (r.get("horizon") or 0.0) > (mine[key].get("horizon") or 0.0):
+                mine[key] = r
     groups: dict[str, dict] = {}
     for e in explicit:
         g = groups.setdefault(e["status"], {"explicit": e["status"], "graphs": 0, "rerun": 0,
