@@ -35,6 +35,14 @@ fastest growing mode of the network that the followers' own blocks do not have, 
 2 or more of 8 samples before the run stopped (:func:`fuzzybct.diagnosis.coupling_modes`),
 the mechanism by which the coupled built-in scenarios fail.
 
+The graphs one study leaves undecided are run again by another, e.g. the graphs
+explicit EM left ``too stiff`` or ``diverged`` by the trapezoidal rule at several
+tolerances (``--only "too stiff@topologies_numerical.csv"``).
+:func:`rerun_decisions` reads what such reruns decided: each graph by its run at the
+tightest tolerance, confirmed when its two tightest tolerances stop alike
+(:func:`fuzzybct.analysis.stop_agreement`'s rule); :func:`reruns_markdown` is the table
+that ``fuzzybct reproduce`` adds under each explicit study.
+
 A run that diverges at ``dt`` is retried at ``dt / 10``, by default over the
 whole horizon: at dt = 1e-5 nearly every coupled numerical graph diverges
 between 0.4 and 0.8 s (explicit EM's stability limit shrinks as sigma(t) does),
@@ -66,9 +74,8 @@ from fuzzybct.errors import ScenarioError
 
 __all__ = ["Candidate", "TopologyResult", "enumerate_candidates", "candidates_for",
            "candidate_scenario", "simulate_candidate", "topology_study", "topology_markdown",
-           "write_topologies", "topology_stem", "read_topology_csv", "rerun_decisions",
-           "implicit_run_text",
-           "reruns_markdown", "EXAMPLES", "PAPER_GAUGE"]
+           "write_topologies", "topology_stem", "implicit_run_text", "read_topology_csv",
+           "rerun_decisions", "reruns_markdown", "EXAMPLES", "PAPER_GAUGE"]
 
 PAPER_GAUGE = (1, -1, 1, 1)
 """Lemma 2's S for V1 = {1, 3, 4}, V2 = {2} (Section VI)."""
@@ -896,8 +903,9 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
 
     Each graph's outcome is that of its rerun at the tightest tolerance (then
     the lowest ``dt_min``; of two runs with the same settings, the one over the
-    longer horizon, which takes the same steps and goes further).  It is confirmed when the runs at the two tightest
-    tolerances of that ``dt_min`` *agree*: they stop the same way within
+    longer horizon, which takes the same steps and goes further).  It is
+    confirmed when the runs at the two tightest tolerances of that ``dt_min``
+    *agree*: they stop the same way within
     ``atol + rtol * max(t_a, t_b)`` (or both hold), the rule of
     :func:`fuzzybct.analysis.stop_agreement`, by which a stop is the loop's and
     not the solver's.  (A looser pair that agrees does not confirm a stop that a
