@@ -474,9 +474,26 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads,
 
 def implicit_run_text(method: str, rtol: float, dt_min: float,
                       horizon: float | None = None) -> str:
-    """How an implicit run was made, as the ``retry`` column of its table says it
-    (and :func:`read_topology_csv` reads it back); tables written before the horizon
-    was recorded lack the ``, over ... s``."""
+    """How an implicit run was made, as the ``retry`` column of its table says it.
+
+    Parameters
+    ----------
+    method : str
+        The implicit method (``"trapezoidal"``, ``"backward-euler"``).
+    rtol : float
+        Its relative tolerance.
+    dt_min : float
+        Its smallest step [s].
+    horizon : float, optional
+        The simulated time [s]; tables written before it was recorded lack the
+        ``, over ... s``.
+
+    Returns
+    -------
+    str
+        e.g. ``"trapezoidal, adaptive, rtol 0.001, dt_min 1e-10, over 2 s"``, which
+        :func:`read_topology_csv` reads back.
+    """
     return (f"{method}, adaptive, rtol {rtol:g}, dt_min {dt_min:g}"
             + ("" if horizon is None else f", over {horizon:g} s"))
 
