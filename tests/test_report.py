@@ -286,6 +286,11 @@ def test_stop_agreement_by_kind_and_time():
     assert rows[0]["kind_a"] == "ran to the horizon" and math.isnan(rows[0]["time_a"])
     # the threshold is the stated one
     assert an.stop_agreement(a, b, atol=0.0, rtol=0.02)[1]["agree"] is False
+    # the scalar rule behind it: 5 ms + 3 % of the later stop, kinds equal
+    assert an.stops_agree("step underflow", 0.700, "step underflow", 0.7266)
+    assert not an.stops_agree("step underflow", 0.700, "step underflow", 0.7275)
+    assert not an.stops_agree("left the funnel", 0.3, "step underflow", 0.3)
+    assert an.stops_agree("ran to the horizon", nan, "ran to the horizon", nan)
     with pytest.raises(ValueError, match="seed"):
         an.stop_agreement(a, _stop_ds([0] * 5, [nan] * 5, seed=1))
     with pytest.raises(ValueError, match="paths"):

@@ -58,7 +58,7 @@ __all__ = ["Estimate", "Cell", "CLAIMS", "PAPER_V1", "PAPER_V2", "fmt", "mean_ci
            "sup_mean_abs_z", "tracking_error_after_settling", "observed_bipartition",
            "actuator_fault_check", "fault_window_tracking", "transient_metrics",
            "compare_transient", "signal_bounds", "eta_decay", "funnel_exit_probability",
-           "stop_agreement", "STOP_AGREEMENT", "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
+           "stop_agreement", "stops_agree", "STOP_AGREEMENT", "claim_cells", "overall_verdict", "verdict_keyword", "TRANSIENT_NAMES",
            "TRANSIENT_MEASURED", "SIGNALS"]
 
 PAPER_V1 = (1, 3, 4)
@@ -790,6 +790,32 @@ STOP_AGREEMENT = (5e-3, 0.03)
 """Default ``(atol, rtol)`` of :func:`stop_agreement` [s, 1]."""
 
 
+def stops_agree(kind_a: str, time_a: float, kind_b: str, time_b: float, *,
+                atol: float = STOP_AGREEMENT[0], rtol: float = STOP_AGREEMENT[1]) -> bool:
+    """Whether two stops of one path (or graph) agree: the rule of :func:`stop_agreement`.
+
+    Parameters
+    ----------
+    kind_a, kind_b : str
+        How each run ended (``"ran to the horizon"`` or a stop's kind).
+    time_a, time_b : float
+        When [s] (ignored for a run that ran to the horizon).
+    atol, rtol : float
+        Two stops agree when their kinds are the same and
+        ``|t_a - t_b| <= atol + rtol * max(t_a, t_b)``.
+
+    Returns
+    -------
+    bool
+        True also when both ran to the horizon.
+    """
+    if kind_a != kind_b:
+        return False
+    if kind_a == "ran to the horizon":
+        return True
+    return bool(abs(time_a - time_b) <= atol + rtol * max(time_a, time_b))
+
+
 def stop_agreement(a: xr.Dataset, b: xr.Dataset, *, atol: float = STOP_AGREEMENT[0],
                    rtol: float = STOP_AGREEMENT[1]) -> list[dict]:
     """Per path, whether two runs on the same Brownian paths stop alike.
@@ -836,10 +862,10 @@ def stop_agreement(a: xr.Dataset, b: xr.Dataset, *, atol: float = STOP_AGREEMENT
     out = []
     for p in range(na):
         d = abs(float(ta[p]) - float(tb[p]))
+        agree = stops_agree(str(ka[p]), float(ta[p]), str(kb[p]), float(tb[p]),
+                            atol=atol, rtol=rtol)
         if ka[p] == kb[p] == "ran to the horizon":
-            agree, d = True, float("nan")
-        else:
-            agree = bool(ka[p] == kb[p] and d <= atol + rtol * max(ta[p], tb[p]))
+            d = float("nan")
         out.append({"path": int(a["path"].values[p]) if "path" in a.coords else p,
                     "kind_a": str(ka[p]), "kind_b": str(kb[p]), "time_a": float(ta[p]),
                     "time_b": float(tb[p]), "difference": d, "agree": agree})

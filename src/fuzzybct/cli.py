@@ -780,20 +780,15 @@ def study_topologies(
 
 def _graph_numbers(spec: str) -> list[int]:
     """``--only`` of `study topologies`: ``3,5,9-12`` or ``STATUS@CSV``."""
-    import csv as _csv
+    from fuzzybct.studies.topologies import read_topology_csv
 
     if "@" in spec:
         status, path = spec.split("@", 1)
         try:
-            with open(path, newline="", encoding="utf-8") as fh:
-                rows = list(_csv.DictReader(fh))
-        except OSError as exc:
-            raise ScenarioError(f"cannot read it ({exc.strerror})", field="--only",
-                                value=path) from None
-        if rows and ("status" not in rows[0] or "index" not in rows[0]):
-            raise ScenarioError("is not a topology study's CSV (no index, status columns)",
-                                field="--only", value=path)
-        nums = [int(r["index"]) for r in rows if r["status"] == status]
+            rows = read_topology_csv(path)
+        except ScenarioError as exc:
+            raise ScenarioError(exc.rule, field="--only", value=path) from None
+        nums = [r["index"] for r in rows if r["status"] == status]
         if not nums:
             raise ScenarioError(f"no graph has the status {status!r} there", field="--only",
                                 value=spec)

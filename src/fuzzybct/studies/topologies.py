@@ -904,14 +904,14 @@ def read_topology_csv(path) -> list[dict]:
 
 
 def _agree(a: dict, b: dict, atol: float, rtol: float) -> bool:
-    """Whether two runs of one graph stop alike (the rule of
-    :func:`fuzzybct.analysis.stop_agreement`)."""
-    if a["status"] != b["status"]:
-        return False
-    if a["status"] == "holds":
-        return True
-    ta, tb = a["stop_time"], b["stop_time"]
-    return bool(abs(ta - tb) <= atol + rtol * max(ta, tb))
+    """Whether two runs of one graph stop alike (:func:`fuzzybct.analysis.stops_agree`;
+    a graph that holds ran to the horizon)."""
+    from fuzzybct.analysis import stops_agree
+
+    def kind(r):
+        return "ran to the horizon" if r["status"] == "holds" else r["status"]
+
+    return stops_agree(kind(a), a["stop_time"], kind(b), b["stop_time"], atol=atol, rtol=rtol)
 
 
 def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
