@@ -179,3 +179,13 @@ def test_the_cli_knows_the_noise_sources_of_simulate():
     from fuzzybct import cli
 
     assert cli._NOISE_SOURCES == simmod.NOISE_SOURCES
+
+
+@pytest.mark.parametrize("as_path", [False, True])
+def test_a_long_path_keeps_its_file_name(as_path):
+    """A path is shortened in the middle, so the message still names the file."""
+    long = "/tmp/" + "x" * 120 + "/existing.nc"
+    msg = str(ScenarioError("file exists", field="--out", value=Path(long) if as_path else long))
+    assert "existing.nc" in msg and "..." in msg
+    assert msg.startswith("--out = ") and msg.endswith(": file exists")
+    assert len(msg) < len(long)

@@ -8,6 +8,8 @@ field, the offending value and the rule it breaks.
 
 from __future__ import annotations
 
+import os
+
 __all__ = ["ScenarioError"]
 
 
@@ -75,5 +77,17 @@ class ScenarioError(ValueError):
 
 
 def _short(value: object, limit: int = 80) -> str:
+    """``repr(value)``, at most about `limit` characters, cut in the middle.
+
+    The end is kept whole where it is a path's last part (a file name), so a
+    message about ``/a/long/folder/existing.nc`` still names ``existing.nc``.
+    """
     text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    if len(text) <= limit:
+        return text
+    tail = max(limit // 3, 12)
+    if isinstance(value, (str, os.PathLike)):
+        name = os.path.basename(os.fspath(value))
+        tail = min(max(tail, len(name) + 2), 4 * limit)  # the name, its quote
+    head = max(limit - 3 - tail, 12)
+    return text[:head] + "..." + text[-tail:]
