@@ -17,7 +17,8 @@ import pytest
 
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.controller import block_layout
-from fuzzybct.simulation import closed_loop_rhs, _pack
+from fuzzybct._kernel.layout import pack_arrays as _pack
+from fuzzybct.simulation import closed_loop_rhs
 
 # Relative agreement required.  Both sides evaluate the same formulas in a
 # different order (the kernel factorises the Gaussian products, takes cbrt
@@ -98,6 +99,13 @@ def oracle_network(sc, s, t):
         for j in range(1, n):           # paper's step j + 1
             cj = xi * q if j == 1 else 1.0                 # R6
             kap = 27 / 256 * cj ** 4
+            c_eta = cj
+            if j == n - 1 == 1:
+                # n = 2, the last step is step 2 (R6 revised): the printed compensator and
+                # eq. (31) couple eta_1 with 1 (the r6 reading: xi q); kappa_2 of eq. (26)
+                # is (27/256)(xi q)^4 (the printed reading: 27/256)
+                c_eta = xi * q if cp.last_step == "r6" else 1.0
+                kap = 27 / 256 * (xi * q) ** 4 if cp.last_step_kappa == "xi-q" else 27 / 256
             zeta[j] = x[j] - astar[j - 1]                  # eq. (16)
             zbar[j] = zeta[j] - eta[j]
             Nj1 = np.linalg.norm(phi(x[:j + 1], c1)) ** (4 / 3)
@@ -121,8 +129,9 @@ def oracle_network(sc, s, t):
                 ubar = ((k[j] + 1) * zeta[j] + 3 * e[0] ** (4 / 3) / 4 * zbar[j] * Th * Nj1
                         + 3 * e[1] ** (4 / 3) / 4 * zbar[j] + 3 * e[2] ** 2 / 4 * zbar[j] * Th * Nj2
                         + 3 * e[3] ** 2 / 4 * zbar[j] + kap * zbar[j] - astar_dot[j - 1]
-                        + cj * eta[j - 1] + vth * math.tanh(zbar[j] ** 3 / cp.eps_tanh))
-                eta_dot[j] = -(k[j] + 1) * eta[j] - cj * eta[j - 1] - cp.lam[j] * np.sign(eta[j])
+                        + c_eta * eta[j - 1] + vth * math.tanh(zbar[j] ** 3 / cp.eps_tanh))
+                eta_dot[j] = (-(k[j] + 1) * eta[j] - c_eta * eta[j - 1]
+                              - cp.lam[j] * np.sign(eta[j]))
         zn = zbar[n - 1]
         # eq. (33)
         abar = -zn ** 3 * ph ** 2 * ubar ** 2 / math.sqrt(zn ** 6 * ph ** 2 * ubar ** 2
@@ -224,6 +233,90 @@ def test_kernel_matches_oracle(name):
                                    atol=RTOL * max(1.0, np.abs(om).max()))
         n_checked += 1
     assert n_checked == 60
+
+
+def _reading(sc, last_step, kappa):
+    d = tomllib.loads(sc.to_toml())
+    d["controller"]["last_step"] = last_step
+    d["controller"]["last_step_kappa"] = kappa
+    return parse_scenario(d)
+
+
+@pytest.mark.parametrize("last_step, kappa", [("printed", "xi-q"), ("r6", "xi-q"),
+                                              ("printed", "printed"), ("r6", "printed")])
+@pytest.mark.parametrize("name", ["numerical-antagonistic", "mixed"])
+def test_kernel_matches_oracle_under_every_reading_of_the_last_step(name, last_step, kappa):
+    """Each reading of the n = 2 last step (R6 revised) is the same in kernel and oracle.
+
+    ``mixed`` has agents of order 2 and 3, so the order-3 agents check that the options
+    leave ``n >= 3`` alone."""
+    sc = _reading(SCENARIOS[name](), last_step, kappa)
+    assert all(c.last_step == last_step and c.last_step_kappa == kappa
+               for c in sc.controller)
+    rng = np.random.default_rng(2024)
+    for _ in range(15):
+        s, t, out = _random_state(sc, rng)
+        drift, u, _ = oracle_network(sc, s, t)
+        scale = max(1.0, np.abs(drift).max())
+        np.testing.assert_allclose(out["drift"], drift, rtol=RTOL, atol=RTOL * scale)
+        np.testing.assert_allclose(out["u"], u, rtol=RTOL, atol=RTOL * max(1.0, np.abs(u).max()))
+
+
+def test_the_readings_of_the_last_step_differ():
+    """The options act: the four readings give four different drifts at one state, and
+    only in the order-2 agents' eta_2 (eta coupling) or in every input (kappa, ubar)."""
+    sc = load_scenario("numerical-antagonistic")
+    s, t, _ = _random_state(sc, np.random.default_rng(7))
+    out = {(a, b): closed_loop_rhs(_reading(sc, a, b), s, t)["drift"]
+           for a in ("printed", "r6") for b in ("xi-q", "printed")}
+    keys = list(out)
+    for i in range(len(keys)):
+        for j in range(i + 1, len(keys)):
+            assert not np.allclose(out[keys[i]], out[keys[j]], rtol=1e-9, atol=0), (keys[i],
+                                                                                     keys[j])
+    # the eta coupling alone: same kappa, r6 against printed, differ in eta_2' of every agent
+    pk = _pack(sc)
+    lay = block_layout(2)
+    d = out[("r6", "xi-q")] - out[("printed", "xi-q")]
+    for i in range(sc.n_agents):
+        blk = d[pk.block_off[i]:pk.block_off[i + 1]]
+        assert blk[lay["eta"]][1] != 0.0
+        assert np.all(blk[lay["x"]][:1] == 0.0)  # x_1' = x_2 + f_1 does not see it
+
+
+def test_the_reading_of_the_last_step_round_trips_through_files_and_results(tmp_path):
+    """``controller.last_step`` is read from a scenario file, written back by ``to_toml``,
+    and named in a result (its attributes and its stored scenario), also after netCDF."""
+    import xarray as xr
+
+    from fuzzybct.config import load_scenario as load
+    from fuzzybct.simulation import simulate
+
+    sc = load("vehicles")
+    assert sc.controller[0].last_step == "printed"           # the default (R6 revised)
+    assert sc.controller[0].last_step_kappa == "xi-q"
+    text = sc.to_toml().replace("[controller]", '[controller]\nlast_step = "r6"', 1)
+    f = tmp_path / "r6.toml"
+    f.write_text(text)
+    sc6 = load(f)
+    assert {c.last_step for c in sc6.controller} == {"r6"}
+    assert load_scenario_text(sc6.to_toml()).controller[0].last_step == "r6"
+    ds = simulate(sc6, paths=1, horizon=2e-4, dt=1e-5, record_every=1e-4, progress=False)
+    ds.to_netcdf(tmp_path / "r6.nc")
+    back = xr.open_dataset(tmp_path / "r6.nc")
+    assert back.attrs["last_step"] == "r6" and back.attrs["last_step_kappa"] == "xi-q"
+    assert load_scenario_text(back.attrs["scenario_toml"]).controller[0].last_step == "r6"
+    back.close()
+    bad = text.replace('last_step = "r6"', 'last_step = "r7"')
+    f.write_text(bad)
+    from fuzzybct.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match="last_step"):
+        load(f)
+
+
+def load_scenario_text(text):
+    return parse_scenario(tomllib.loads(text))
 
 
 def test_oracle_detects_a_wrong_gain():

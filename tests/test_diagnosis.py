@@ -16,6 +16,17 @@ from fuzzybct.diagnosis import (diagnose, drift_jacobian, em_growth_rate,
 from fuzzybct.simulation import closed_loop_rhs, initial_state
 
 
+def _reading(name, last_step="r6"):
+    """A built-in scenario under another reading of the n = 2 last step (R6 revised)."""
+    import tomllib
+
+    from fuzzybct.config import parse_scenario
+
+    d = tomllib.loads(load_scenario(name).to_toml())
+    d["controller"]["last_step"] = last_step
+    return parse_scenario(d)
+
+
 @pytest.mark.parametrize("lam", [-1e4, -737 + 2.2e4j, -3.5 + 907j, -0.1 - 5j])
 def test_stability_limit_is_where_euler_stops_contracting(lam):
     h = explicit_stability_limit([lam, -1.0])
@@ -135,7 +146,7 @@ def test_the_coupled_vehicles_oscillate_at_the_coupling_mode():
     `vehicles` (the same agents, no coupling) stays at 1e-3 of sigma."""
     from fuzzybct.simulation import simulate
 
-    sc = load_scenario("vehicles-cooperative").replace(horizon=1.0)
+    sc = _reading("vehicles-cooperative", "r6").replace(horizon=1.0)
     d = diagnose(sc, after_settling=True)
     assert d.late_time == pytest.approx(1.0)
     assert "trapezoidal" in d.late_note
@@ -143,11 +154,12 @@ def test_the_coupled_vehicles_oscillate_at_the_coupling_mode():
     cm = d.coupling_run[0]
     assert cm.agents == (3, 4)
     assert 1.0 < cm.eigenvalue.real < 20.0 and cm.own_rate < 0.0
-    assert any("agents 3, 4" in r and "coupling" in r for r in d.recommendations)
+    assert any("agents 3, 4" in r and "coupling" in r and "the r6 reading" in r
+               and "last_step = 'printed'" in r for r in d.recommendations)
     # at t = 0 agent 3 grows on its own: a growing mode, but not the coupling's
     assert d.agents[2].growing0 > 0 and d.coupling0 == ()
 
-    ds = simulate("vehicles-cooperative", paths=1, dt=2**-17, horizon=1.25, noise_scale=0.0,
+    ds = simulate(sc, paths=1, dt=2**-17, horizon=1.25, noise_scale=0.0,
                   method="trapezoidal", rtol=1e-3, record_every=2**-10, progress=False)
     t = ds.time.values
     r = np.abs(ds.z.values[0, :, 2]) / ds.sigma.values
@@ -163,7 +175,10 @@ def test_the_coupled_vehicles_oscillate_at_the_coupling_mode():
     assert np.nanmax(rb[w]) < 0.02 < r[peaks[0]]
 
 
-def test_only_fast_and_persistent_coupling_modes_are_recommended_on():
+def test_every_fast_coupling_mode_is_recommended_on():
+    """From COUPLING_RATE_WARN up a coupling mode gets its own recommendation, also when
+    one sample of the run shows it (a user's 5-follower network with +2.44 1/s at one
+    sample was reported fine, then failed on every path)."""
     from fuzzybct.diagnosis import COUPLING_RATE_WARN, CouplingMode, _persistent_coupling
 
     def cm(t, rate, agents):
@@ -171,19 +186,55 @@ def test_only_fast_and_persistent_coupling_modes_are_recommended_on():
                             weights=(1.0, 1.0), own_rate=-0.2)
 
     fast = COUPLING_RATE_WARN * 5
-    assert _persistent_coupling((), (cm(0.4, fast, (1, 2)),)) == []          # seen once
+    got = _persistent_coupling((), (cm(0.4, fast, (1, 2)),))                # seen once
+    assert [c.agents for c, _ in got] == [(1, 2)] and "1 of the run's 8" in got[0][1]
     assert _persistent_coupling((), (cm(0.4, 0.7, (3, 4)), cm(0.8, 0.7, (3, 4)))) == []
+    assert _persistent_coupling((), (cm(0.4, COUPLING_RATE_WARN, (3, 4)),))  # the threshold
     run = (cm(0.8, 4.0, (3, 4)), cm(0.6, 3.0, (3, 4)), cm(0.6, fast, (1, 2)))
     got = _persistent_coupling((), tuple(sorted(run, key=lambda c: -c.eigenvalue.real)))
-    assert [(c.agents, c.eigenvalue.real) for c, _ in got] == [((3, 4), 4.0)]
-    assert "2 of the run's 8 samples" in got[0][1]
+    assert [(c.agents, c.eigenvalue.real) for c, _ in got] == [((1, 2), fast), ((3, 4), 4.0)]
+    assert "2 of the run's 8 samples" in got[1][1]
     assert _persistent_coupling((cm(0.0, fast, (1, 2)),), ())[0][0].time == 0.0
 
 
-def test_check_names_the_coupling_mode_of_numerical_antagonistic():
-    """It loses the funnel at about 0.65 s with the printed gains; its antagonistic pair
-    1-2 carries a growing mode of the network along the short run."""
-    res = CliRunner().invoke(app, ["check", "numerical-antagonistic"])
+def test_the_reduced_model_predicts_the_r6_resonance_of_the_vehicles_pair():
+    """Issue 38's reduced model of the compensator pair 3-4 of `vehicles-cooperative` at
+    sigma_inf (an independent review computed max |1 - P| = 6.9 at ~xi q = 94 rad/s under
+    the r6 reading against q / a = 3, and 1.0-1.1 near sqrt(xi q) ~ 10 rad/s with the
+    printed coupling): a resonance under r6, none under the printed reading."""
+    from fuzzybct.diagnosis import compensator_pair_resonance
+
+    r6 = compensator_pair_resonance(_reading("vehicles-cooperative", "r6"), 2, 3)
+    assert r6.agents == (3, 4) and r6.thresholds == (3.0, 3.0)
+    assert r6.gains[0] == pytest.approx(6.9, abs=0.06)
+    assert r6.peak_frequency == pytest.approx(math.pi / 0.1 * 3, rel=0.05)   # ~ xi q
+    assert r6.resonates and r6.coupling[0] == pytest.approx(math.pi / 0.1 * 3)
+    pr = compensator_pair_resonance(load_scenario("vehicles-cooperative"), 2, 3)
+    assert pr.last_step == "printed" and pr.coupling == (1.0, 1.0)
+    assert 1.0 <= pr.gains[0] <= 1.1 and 8.0 < pr.peak_frequency < 12.0
+    assert not pr.resonates
+    # numerical-antagonistic, pair 1-2 (q = 2, a = -1): 4.7 against 2 under r6
+    n6 = compensator_pair_resonance(_reading("numerical-antagonistic", "r6"), 0, 1)
+    assert n6.gains[0] == pytest.approx(4.7, abs=0.06) and n6.resonates
+    assert not compensator_pair_resonance(load_scenario("numerical-antagonistic"), 0,
+                                          1).resonates
+    with pytest.raises(Exception, match="read each other"):
+        compensator_pair_resonance(load_scenario("vehicles"), 2, 3)
+
+
+def test_check_names_the_r6_resonance_and_not_under_the_printed_reading():
+    d6 = diagnose(_reading("vehicles-cooperative", "r6"), after_settling=False)
+    assert any("resonates" in r and "r6 reading" in r for r in d6.recommendations)
+    d = diagnose("vehicles-cooperative", after_settling=False)
+    assert d.pairs and not any("resonates" in r for r in d.recommendations)
+
+
+def test_check_names_the_coupling_mode_of_numerical_antagonistic_under_r6(tmp_path):
+    """Under the r6 reading it loses the funnel at about 0.65-0.72 s with the printed gains;
+    its antagonistic pair 1-2 carries a growing mode of the network along the short run."""
+    f = tmp_path / "na_r6.toml"
+    f.write_text(_reading("numerical-antagonistic", "r6").to_toml())
+    res = CliRunner().invoke(app, ["check", str(f)])
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
     assert "coupling mode (short run" in text

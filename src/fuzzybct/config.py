@@ -40,7 +40,7 @@ from fuzzybct.agents import AgentModel, _import_njit, builtin_model
 from fuzzybct.errors import ScenarioError
 from fuzzybct.faults import FaultSchedule
 from fuzzybct.fuzzy import CENTERS_DIFFUSION, CENTERS_DRIFT, GaussianBasis
-from fuzzybct.graph import SignedDigraph
+from fuzzybct.graph import SignedDigraph, consensus_error
 from fuzzybct.integrators import method_id
 from fuzzybct.performance import PerformanceFunction, performance_from_config
 
@@ -205,6 +205,15 @@ class ControllerCfg(_Base):
                                       range="at least one")
     width: Num = _f(1.0, d="width of every Gaussian membership function (eq. (8))",
                     range="> 0")
+    last_step: Literal["printed", "r6"] = _f(
+        "printed", d="agents of order 2, the eta coupling of the last step: 'printed' "
+                     "uses -eta_1 in eta_2' and +eta_1 in ubar (eq. (31), R6 revised); "
+                     "'r6' the earlier ruling xi q eta_1 (comparison only: its compensator "
+                     "pair resonates at ~xi q, docs/errata.md)", units="choice")
+    last_step_kappa: Literal["xi-q", "printed"] = _f(
+        "xi-q", d="agents of order 2, kappa of the last step: 'xi-q' = (27/256)(xi q)^4, "
+                  "which dominates step 1's cross term (eq. (26), R6); 'printed' = 27/256 "
+                  "(eq. (31) as printed)", units="choice")
 
 
 class PeriodicCfg(_Base):
@@ -496,6 +505,13 @@ class ControllerParams:
         ``varepsilon_in5`` of eq. (33).
     theta_hat0, vartheta_hat0, phi_hat0 : float
         Initial estimates (R15).
+    last_step : {"printed", "r6"}
+        For ``n = 2``: the eta coupling ``c`` of the last step, ``eta_2' = ... - c eta_1``
+        and ``ubar = ... + c eta_1`` (eq. (31)); ``"printed"``: ``c = 1`` (R6 revised),
+        ``"r6"``: ``c = xi q`` (the earlier ruling).
+    last_step_kappa : {"xi-q", "printed"}
+        For ``n = 2``: ``kappa_2 = (27/256) (xi q)^4`` (eq. (26), R6) or ``27/256``
+        (eq. (31) as printed).
     """
 
     k: np.ndarray
@@ -513,6 +529,8 @@ class ControllerParams:
     theta_hat0: float = 1.0
     vartheta_hat0: float = 1.0
     phi_hat0: float = 1.0
+    last_step: str = "printed"
+    last_step_kappa: str = "xi-q"
 
 
 @dataclass(frozen=True)
@@ -1031,24 +1049,6 @@ def initial_consensus_error(sc: Scenario) -> np.ndarray:
     return consensus_error(sc.graph, y0, float(yr0))
 
 
-def consensus_error(graph: SignedDigraph, y, y_r):
-    """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3).
-
-    Parameters
-    ----------
-    graph : SignedDigraph
-    y : array_like, shape (..., N)
-    y_r : float or array_like, shape (...)
-
-    Returns
-    -------
-    ndarray, shape (..., N)
-    """
-    y = np.asarray(y, dtype=float)
-    A = graph.adjacency
-    return graph.q * y - y @ A.T - np.multiply.outer(np.asarray(y_r, float), graph.leader)
-
-
 def _performance(p: PerformanceCfg, name: str) -> PerformanceFunction:
     kw = {k: float(v) for k, v in p.model_dump(exclude_none=True).items()
           if k not in ("kind", "allow_rate_below_one")}
@@ -1227,6 +1227,7 @@ def _controller(c: ControllerCfg, agents: list[AgentModel]) -> list[ControllerPa
                                     value=v)
         out.append(ControllerParams(
             k=k[i], eps=np.tile(e, (orders[i], 1)), lam=lam[i], tau=tau[i],
+            last_step=c.last_step, last_step_kappa=c.last_step_kappa,
             **{name: scal[name][i] for name in scal}))
     return out
 

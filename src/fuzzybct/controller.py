@@ -14,7 +14,11 @@ One follower's controller is a chain of ``n_i`` backstepping steps (R6-R10):
 * command filters ``tau alphastar' + alphastar = alpha`` (R10).
 
 The coupling factor into step ``j`` is ``c_2 = xi q`` and ``c_j = 1`` for
-``j >= 3``, with ``kappa_j = (27/256) c_j^4`` (R6).
+``j >= 3``, with ``kappa_j = (27/256) c_j^4`` (R6).  When step 2 is the last one
+(``n = 2``) its eta coupling is the printed ``1`` of eq. (31) and of the step-``n``
+compensator, and ``kappa_2`` stays ``(27/256) (xi q)^4`` (R6 revised); the options
+``controller.last_step = "r6"`` (eta coupling ``xi q``) and
+``controller.last_step_kappa = "printed"`` (``kappa = 27/256``) keep the other readings.
 
 Everything here is numba-compiled scalar code: the functions below are the
 building blocks of :func:`_make_agent_rhs`, which assembles one follower's
@@ -44,7 +48,6 @@ from fuzzybct.fuzzy import basis_norm_sq_from_sums
 
 __all__ = [
     "block_layout",
-    "consensus_error",
     "error_transformation",
     "virtual_control_first",
     "virtual_control_middle",
@@ -82,8 +85,9 @@ def block_layout(order: int) -> dict[str, slice]:
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def consensus_error(q_i, y_i, sum_ay, b_i, y_r):
-    """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3).
+def _agent_consensus_error(q_i, y_i, sum_ay, b_i, y_r):
+    """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3) of one agent, in the
+    lane loop (the vectorised form is :func:`fuzzybct.graph.consensus_error`).
 
     Parameters
     ----------
@@ -214,8 +218,8 @@ def virtual_control_middle(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3, w4,
-                         theta_hat, vartheta_hat, eps_tanh, n1, n2):
+def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, c_kappa, k, w1, w2, w3,
+                         w4, theta_hat, vartheta_hat, eps_tanh, n1, n2):
     """Eq. (31): the intermediate control ``ubar_i`` (with ``kappa_n``, ``c_n``, R8).
 
     Parameters
@@ -225,7 +229,9 @@ def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3,
     astar_dot_prev, eta_prev : float
         ``alphastar'_{n-1}`` and ``eta_{n-1}``.
     c : float
-        ``c_n`` (R6).
+        The eta coupling ``c_n`` of ``+ c_n eta_{n-1}`` (eq. (31) prints 1; R6 revised).
+    c_kappa : float
+        ``kappa_n = (27/256) c_kappa^4`` (eq. (26): ``xi q`` when step 2 is the last, R6).
     k : float
         ``k_in``.
     w1, w2, w3, w4 : float
@@ -246,7 +252,7 @@ def intermediate_control(zeta, zbar, astar_dot_prev, eta_prev, c, k, w1, w2, w3,
     delta_n : float
         ``Delta`` share of the last step divided by ``delta_i``.
     """
-    kappa = KAPPA * c * c * c * c
+    kappa = KAPPA * c_kappa * c_kappa * c_kappa * c_kappa
     zb3 = zbar * zbar * zbar
     th = math.tanh(zb3 / eps_tanh)
     ubar = ((k + 1.0) * zeta + w1 * zbar * theta_hat * n1 + w2 * zbar
@@ -492,7 +498,7 @@ def _make_agent_rhs(dynamics_dispatch):
             s1n += ym
             s1n2 += s[om + 1]
         x1 = s[o]
-        z = consensus_error(q, x1, sum_ay, b, y_r)
+        z = _agent_consensus_error(q, x1, sum_ay, b, y_r)
         mu = z / sigma
         status = 0
         if not (abs(mu) < 1.0):
@@ -538,7 +544,7 @@ def _make_agent_rhs(dynamics_dispatch):
             etaj = s[o + 2 * n - 1 + j]
             zbar = zeta - etaj
             eta_prev = s[o + 2 * n - 2 + j]
-            c = xi_q if j == 1 else 1.0            # R6
+            c = xi_q if j == 1 else 1.0            # R6: c_2 = xi q, c_j = 1 (j >= 3)
             sj = so + j
             if j < n - 1:
                 alpha, dj = virtual_control_middle(
@@ -550,11 +556,15 @@ def _make_agent_rhs(dynamics_dispatch):
                 astar_dot = command_filter(alpha, astar_j, tau_all[sj])
                 drift[n + j] = astar_dot
             else:
+                # n = 2 (j = 1): eq. (31)'s + eta_1 unless the r6 reading; kappa_2 by
+                # eq. (26) unless the printed one (R6 revised)
+                c_eta = c if (j > 1 or adapt[i, 8] != 0.0) else 1.0
+                c_kap = c if (j > 1 or adapt[i, 9] != 0.0) else 1.0
                 ubar, tanh_term, dj = intermediate_control(
-                    zeta, zbar, astar_dot, eta_prev, c, k_all[sj], eps_all[sj, 0],
+                    zeta, zbar, astar_dot, eta_prev, c_eta, c_kap, k_all[sj], eps_all[sj, 0],
                     eps_all[sj, 1], eps_all[sj, 2], eps_all[sj, 3], theta_hat,
                     vartheta_hat, adapt[i, 6], nj1, nj2)
-                drift[2 * n - 1 + j] = compensator_last(etaj, eta_prev, c, k_all[sj],
+                drift[2 * n - 1 + j] = compensator_last(etaj, eta_prev, c_eta, k_all[sj],
                                                         lam_all[sj])
                 zbar_n = zbar
             dsum += dj

@@ -36,8 +36,8 @@ import numpy as np
 from fuzzybct.config import Scenario, initial_consensus_error, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "coupling_modes",
-           "coupling_modes_along", "diagnose",
+__all__ = ["AgentDiagnosis", "CouplingMode", "Diagnosis", "PairResonance", "coupling_modes",
+           "coupling_modes_along", "compensator_pair_resonance", "diagnose",
            "drift_jacobian", "em_growth_rate", "explicit_stability_limit", "stiffness_along"]
 
 _FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differences
@@ -45,8 +45,9 @@ _FD_REL = 6.055454452393343e-06  # eps ** (1 / 3): the step of central differenc
 _RUN_SAMPLES = 8  # records of the short run at which coupling modes are looked for
 
 COUPLING_RATE_WARN = 2.0
-"""Growth rate [1/s] (e-folding 0.5 s) from which a coupling mode gets a recommendation
-(in the short run: when the same followers carry one at 2 or more of its samples).
+"""Growth rate [1/s] (e-folding 0.5 s) from which a coupling mode gets a recommendation of
+its own, at ``t = 0`` or at any sample of the short run (slower coupling modes get one line
+together: the network is not reported as fine while it has any).
 
 Calibrated on the built-in scenarios, noise off (``docs/results/coupled_vehicles_noise_off.md``):
 the loops that fail had coupling modes of 3.7 .. 5.1 1/s at 3 or more samples
@@ -276,6 +277,154 @@ def _coupling_modes(smooth: Scenario, s, t, margin, min_weight, J=None) -> list:
 
 
 @dataclass(frozen=True)
+class PairResonance:
+    """The reduced model of two order-2 followers that read each other (see
+    :func:`compensator_pair_resonance`).
+
+    Attributes
+    ----------
+    agents : tuple of int
+        The two 1-based followers ``(i, m)``.
+    last_step : str
+        The reading of the last step it was computed for (``controller.last_step``).
+    coupling : tuple of float
+        The eta coupling ``c`` of each agent's last step: ``xi q`` (``"r6"``) or 1.
+    peak_gain : float
+        ``max_w |(a_im / q_i)(1 - P_i(j w)) (a_mi / q_m)(1 - P_m(j w))|``: above 1 the
+        pair is predicted to oscillate and grow.
+    peak_frequency : float
+        The ``w`` of that peak [rad/s].
+    gains : tuple of float
+        Per agent, ``max_w |1 - P(j w)|`` against which ``q / |a|`` is the threshold of a
+        pair of equal agents.
+    thresholds : tuple of float
+        ``q_i / |a_im|`` and ``q_m / |a_mi|``.
+    """
+
+    agents: tuple
+    last_step: str
+    coupling: tuple
+    peak_gain: float
+    peak_frequency: float
+    gains: tuple
+    thresholds: tuple
+
+    @property
+    def resonates(self) -> bool:
+        """True when the reduced model predicts a growing oscillation (peak gain > 1)."""
+        return self.peak_gain > 1.0
+
+    def describe(self) -> str:
+        """One line: the prediction and its reason."""
+        i, m = self.agents
+        if self.resonates:
+            return (f"agents {i} and {m}: the compensator pair resonates at "
+                    f"~{self.peak_frequency:.3g} rad/s (~xi q: the r6 reading of the last "
+                    f"step, controller.last_step = 'r6'); the reduced model's loop gain is "
+                    f"{self.peak_gain:.3g} > 1 (max |1 - P| = {self.gains[0]:.3g} against "
+                    f"q/|a| = {self.thresholds[0]:.3g}): expect a growing oscillation of "
+                    f"this pair as the funnel closes; the printed reading "
+                    f"(last_step = 'printed') removes it"
+                    if self.last_step == "r6" else
+                    f"agents {i} and {m}: the reduced model of their compensator pair has "
+                    f"loop gain {self.peak_gain:.3g} > 1 at ~{self.peak_frequency:.3g} rad/s "
+                    f"(max |1 - P| = {self.gains[0]:.3g} against q/|a| = "
+                    f"{self.thresholds[0]:.3g}): expect a growing oscillation of this pair")
+        return (f"agents {i} and {m}: the reduced model of their compensator pair has loop "
+                f"gain {self.peak_gain:.3g} < 1 (peak at ~{self.peak_frequency:.3g} rad/s)")
+
+
+def _one_minus_p(w, k1, k2, tau, xi_q, c):
+    """``1 - P(j w)`` of the reduced model of :func:`compensator_pair_resonance`."""
+    s = 1j * w
+    d = (s + k1 + 1.0) * (s + k2 + 1.0)
+    return 1.0 - (s * tau / (1.0 + s * tau)) * d / (d + c * xi_q)
+
+
+def compensator_pair_resonance(scenario, i: int, m: int, *,
+                               sigma: float | None = None) -> PairResonance:
+    """Reduced model of the step-1/step-2 compensator pair of two followers that read
+    each other (R6 revised, ``docs/errata.md``).
+
+    After ``T_s`` the step-1 loop of an order-2 follower is quasi-static; the command
+    filter gives ``alphastar - alpha = -(s tau / (1 + s tau)) alpha`` and the
+    compensators (eq. (17) and the last step's) are
+    ``[eta_1; eta_2]' = [[-(k_1+1), xi q], [-c, -(k_2+1)]] [eta_1; eta_2]
+    + [xi q (alphastar - alpha); 0]``, with ``c`` the eta coupling of the last step
+    (1 as printed, ``xi q`` under the ``"r6"`` reading).  Eliminating them gives
+    ``x_2 = alpha (1 - P(s))`` with
+    ``P = (s tau / (1 + s tau)) (s+k_1+1)(s+k_2+1) / ((s+k_1+1)(s+k_2+1) + c xi q)``.
+    Each follower's output follows its neighbour's through ``a / q`` (eq. (11)), so the
+    pair is predicted to oscillate and grow when the loop gain
+    ``max_w |(a_im/q_i)(1 - P_i)(a_mi/q_m)(1 - P_m)|`` exceeds 1 (a small-gain test of a
+    frozen-time reduction: evidence, not proof).  Under ``"r6"`` ``c = xi q`` makes a
+    resonator at ``w ~ xi q`` with quality ``xi q / (2 (k + 1))``, growing like
+    ``1 / sigma``; with ``c = 1`` the resonance sits near ``sqrt(xi q)`` and is damped.
+
+    Parameters
+    ----------
+    scenario : str, Path or Scenario
+    i, m : int
+        0-based followers with ``a_im != 0`` and ``a_mi != 0``, both of order 2.
+    sigma : float, optional
+        The funnel width at which ``xi = pi / (2 sigma)`` (``z = 0``) is taken; default
+        ``sigma_inf``.
+
+    Returns
+    -------
+    PairResonance
+
+    Raises
+    ------
+    ScenarioError
+        When the two followers do not read each other or are not of order 2.
+    """
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    A = np.asarray(sc.graph.adjacency, dtype=float)
+    if not (A[i, m] != 0 and A[m, i] != 0):
+        raise ScenarioError("the reduced model needs two followers that read each other "
+                            "(a_im != 0 and a_mi != 0)", field="graph.adjacency",
+                            value=[int(i) + 1, int(m) + 1])
+    for a in (i, m):
+        if sc.agents[a].order != 2:
+            raise ScenarioError("the reduced model is the one of order-2 followers",
+                                field="agents.order", value=sc.agents[a].order)
+    sig = float(sc.performance.sigma_inf) if sigma is None else float(sigma)
+    xi = math.pi / (2.0 * sig)
+    q = np.asarray(sc.graph.q, dtype=float)
+    w = np.logspace(-1.0, 5.0, 60001)
+    parts, cs, gains, ths = [], [], [], []
+    for a, b in ((i, m), (m, i)):
+        cp = sc.controller[a]
+        xq = xi * q[a]
+        c = xq if cp.last_step == "r6" else 1.0
+        g = _one_minus_p(w, float(cp.k[0]), float(cp.k[1]), float(cp.tau[0]), xq, c)
+        parts.append(g * A[a, b] / q[a])
+        cs.append(float(c))
+        gains.append(float(np.abs(g).max()))
+        ths.append(float(q[a] / abs(A[a, b])))
+    loop = np.abs(parts[0] * parts[1])
+    k = int(np.argmax(loop))
+    reading = sc.controller[i].last_step
+    return PairResonance(agents=(int(i) + 1, int(m) + 1), last_step=reading,
+                         coupling=tuple(cs), peak_gain=float(loop[k]),
+                         peak_frequency=float(w[k]), gains=tuple(gains),
+                         thresholds=tuple(ths))
+
+
+def pair_resonances(sc: Scenario) -> list:
+    """:func:`compensator_pair_resonance` of every reciprocal pair of order-2 followers."""
+    A = np.asarray(sc.graph.adjacency, dtype=float)
+    out = []
+    for i in range(sc.n_agents):
+        for m in range(i + 1, sc.n_agents):
+            if (A[i, m] != 0 and A[m, i] != 0 and sc.agents[i].order == 2
+                    and sc.agents[m].order == 2):
+                out.append(compensator_pair_resonance(sc, i, m))
+    return out
+
+
+@dataclass(frozen=True)
 class AgentDiagnosis:
     """The diagnosis of one follower.
 
@@ -346,6 +495,9 @@ class Diagnosis:
         large for a dense Jacobian).  A run that fails is sampled before it fails.
     recommendations : tuple of str
         One line each: what to do and why.
+    pairs : tuple of PairResonance
+        The reduced model of every reciprocal pair of order-2 followers
+        (:func:`compensator_pair_resonance`, at ``sigma_inf``).
     """
 
     scenario: str
@@ -359,6 +511,7 @@ class Diagnosis:
     coupling0: tuple = field(default_factory=tuple)
     coupling_run: tuple = field(default_factory=tuple)
     recommendations: tuple = field(default_factory=tuple)
+    pairs: tuple = field(default_factory=tuple)
 
 
 def _state_at(ds, sc: Scenario, k: int, path: int = 0) -> np.ndarray:
@@ -492,15 +645,36 @@ def diagnose(scenario, *, after_settling: bool = True, max_steps: int = 2_000_00
                         if late_eigs[i] is not None else None),
             manifold_gap=float(gap)))
     recs = _recommend(sc, agents, net_lim, net_fast, METHODS)
+    pairs = tuple(pair_resonances(sc))
+    for pr in pairs:
+        if pr.resonates:
+            recs.append(pr.describe())
+    slow = [cm for cm in coupling0 + coupling_run if cm.eigenvalue.real < COUPLING_RATE_WARN]
+    if slow and not any(cm.eigenvalue.real >= COUPLING_RATE_WARN
+                        for cm in coupling0 + coupling_run):
+        top = max(slow, key=lambda cm: cm.eigenvalue.real)
+        recs.append(f"the network has coupling modes up to {top.eigenvalue.real:.3g} 1/s "
+                    f"(agents {', '.join(str(a) for a in top.agents)} at t = {top.time:.4g} s), "
+                    f"slower than the {COUPLING_RATE_WARN:g} 1/s from which they are flagged: "
+                    f"confirm with a run over the horizon")
     for cm, seen in _persistent_coupling(coupling0, coupling_run):
-        recs.append(f"{cm.describe()}{seen}; expect an oscillation of agents "
+        why = [pr for pr in pairs if pr.resonates and set(pr.agents) <= set(cm.agents)]
+        mech = (f" (the reduced model names the mechanism: agents {why[0].agents[0]} and "
+                f"{why[0].agents[1]}'s compensator pair resonates at "
+                f"~{why[0].peak_frequency:.3g} rad/s"
+                + (", the r6 reading" if why[0].last_step == "r6" else "") + ")"
+                if why else "")
+        recs.append(f"{cm.describe()}{seen}{mech}; expect an oscillation of agents "
                     f"{', '.join(str(a) for a in cm.agents)} that grows at about that rate "
-                    f"whatever the integrator: weaken those edges or retune those agents "
-                    f"('fuzzybct tune'), and confirm with a run")
+                    f"whatever the integrator: "
+                    + ("use controller.last_step = 'printed', or " if any(
+                        sc.controller[a - 1].last_step == "r6" for a in cm.agents) else "")
+                    + "weaken those edges or retune those agents ('fuzzybct tune'), and "
+                      "confirm with a run")
     return Diagnosis(scenario=sc.name, dt=float(sc.dt), method=sc.method, agents=tuple(agents),
                      network_fastest0=net_fast, network_limit0=net_lim, late_time=late_time,
                      late_note=late_note, coupling0=coupling0, coupling_run=coupling_run,
-                     recommendations=tuple(recs))
+                     recommendations=tuple(recs), pairs=pairs)
 
 
 def coupling_modes_along(scenario, ds, *, samples: int = _RUN_SAMPLES) -> list:
@@ -637,8 +811,7 @@ def stiffness_along(scenario, ds, *, path: int = 0, start: float | None = None,
 def _persistent_coupling(at0, run):
     """The coupling modes worth a recommendation: the fastest at ``t = 0`` if it grows
     at :data:`COUPLING_RATE_WARN` or more, and per set of carrying followers the fastest
-    of the run if that set carries such a mode at 2 or more of the run's samples (a
-    mode seen once is often a passing state of the adaptive parameters)."""
+    of the run that does, with the number of the run's samples that show one."""
     out = []
     if at0 and at0[0].eigenvalue.real >= COUPLING_RATE_WARN:
         out.append((at0[0], ""))
@@ -648,9 +821,8 @@ def _persistent_coupling(at0, run):
             groups.setdefault(cm.agents, []).append(cm)
     for agents, modes in groups.items():
         times = {m.time for m in modes}
-        if len(times) >= 2:
-            out.append((modes[0], f" (such a mode at {len(times)} of the run's "
-                                  f"{_RUN_SAMPLES} samples)"))
+        out.append((modes[0], f" (such a mode at {len(times)} of the run's "
+                              f"{_RUN_SAMPLES} samples)"))
     return out
 
 

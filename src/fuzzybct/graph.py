@@ -46,6 +46,7 @@ from fuzzybct.errors import ScenarioError
 __all__ = [
     "LEADER",
     "SignedDigraph",
+    "consensus_error",
     "ring_with_cuts",
     "random_balanced",
 ]
@@ -1095,3 +1096,25 @@ def random_balanced(n: int, avg_degree: float = 3.0, seed: Any = None,
     weights = S[recv] * S[send] * rng.uniform(lo, hi, size=recv.size)
     A = sp.csr_array((weights, (recv, send)), shape=(n, n))
     return SignedDigraph(A, b)
+
+
+def consensus_error(graph: SignedDigraph, y, y_r) -> np.ndarray:
+    """Eq. (11): ``z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r`` (R3) of every follower.
+
+    The compiled kernel evaluates the same expression per agent inside its lane loop
+    (:mod:`fuzzybct.controller`); this is the one vectorised form, for whole networks
+    and whole trajectories.
+
+    Parameters
+    ----------
+    graph : SignedDigraph
+    y : array_like, shape (..., N)
+    y_r : float or array_like, shape (...)
+
+    Returns
+    -------
+    ndarray, shape (..., N)
+    """
+    y = np.asarray(y, dtype=float)
+    A = graph.adjacency
+    return graph.q * y - y @ A.T - np.multiply.outer(np.asarray(y_r, float), graph.leader)

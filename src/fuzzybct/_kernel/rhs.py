@@ -437,26 +437,32 @@ def _block_eval(m, i, t, s, f, g, out, status, tmp, xb, fb, gb):
                 dsum[l] += dj
         else:
             vthr = s[o + 3 * n]
+            r6 = m.adapt[i, 8] != 0.0
+            kap_xq = m.adapt[i, 9] != 0.0
             for l in range(L):
                 nj1 = cn1[l]
                 zeta = xj[l] - astar_prev[l]
                 etaj = etar[l]
                 zbar = zeta - etaj
                 c = xiq_r[l] if first else 1.0
+                # n = 2: eq. (31)'s + eta_1 unless the r6 reading, kappa_2 of eq. (26)
+                # unless the printed one (R6 revised)
+                c_eta = c if (r6 or not first) else 1.0
+                c_kap = c if (kap_xq or not first) else 1.0
                 # eq. (31) (intermediate_control with the vectorisable tanh)
-                kappa = KAPPA * c * c * c * c
+                kappa = KAPPA * c_kap * c_kap * c_kap * c_kap
                 zb3 = zbar * zbar * zbar
                 th = ftanh(zb3 / eps_tanh)
                 nj2 = cn2[l]
                 ubar = ((kj + 1.0) * zeta + w1 * zbar * thr[l] * nj1 + w2 * zbar
                         + w3 * zbar * thr[l] * nj2 + w4 * zbar
-                        + kappa * zbar - adot[l] + c * etapr[l] + vthr[l] * th)
+                        + kappa * zbar - adot[l] + c_eta * etapr[l] + vthr[l] * th)
                 z4 = zb3 * zbar
                 dsum[l] += w1 * z4 * nj1 + w3 * z4 * nj2
                 ubar_r[l] = ubar
                 tanh_r[l] = th
                 zbn_r[l] = zbar
-                f_eta[l] = compensator_last(etaj, etapr[l], c, kj, lamj)
+                f_eta[l] = compensator_last(etaj, etapr[l], c_eta, kj, lamj)
     # ---- eq. (33): fault-tolerant law; eq. (10): actuator outputs
     phr = s[o + 3 * n + 1]
     abar = tmp[_ABAR]
