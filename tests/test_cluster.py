@@ -510,3 +510,126 @@ def test_the_convergence_study_on_the_layer_equals_the_study_in_this_process():
         for k in ("summary", "total_wall_time_s"):
             t.attrs.pop(k, None)
     xr.testing.assert_identical(a, b)
+
+
+# --------------------------------------------------------------------------
+# scheduler addresses: checked at once, a refused port fails fast
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("given, expect", [
+    ("tcp://127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+    ("127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+    ("tls://sched.example.org:8786", "tls://sched.example.org:8786"),
+    ("tcp://[::1]:8786", "tcp://[::1]:8786"),
+    (" TCP://host:1 ", "tcp://host:1"),
+])
+def test_a_scheduler_address_is_parsed(given, expect):
+    assert _cluster.parse_scheduler(given) == expect
+
+
+@pytest.mark.parametrize("given, rule", [
+    ("garbage", "is not a scheduler address"),
+    ("http://127.0.0.1:8787", "is a web address"),
+    ("tcp://127.0.0.1", "is not a scheduler address"),
+    ("tcp://127.0.0.1:abc", "no valid port"),
+    ("tcp://127.0.0.1:0", "no valid port"),
+    ("ftp://host:21", "has the scheme 'ftp'"),
+    ("tcp://host:8786/path", "is not a scheduler address"),
+])
+def test_a_malformed_scheduler_address_is_refused_with_the_expected_form(given, rule):
+    with pytest.raises(ScenarioError) as info:
+        _cluster.Executor(1, given)   # at construction: before anything starts
+    msg = str(info.value)
+    assert msg.startswith(f"--scheduler = {given!r}: ") and rule in msg
+    assert "tcp://HOST:PORT" in msg
+
+
+def test_a_malformed_scheduler_variable_is_named_and_refused_with_status_2(
+        tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("FUZZYBCT_SCHEDULER", "garbage")
+    monkeypatch.setattr(simmod, "simulate", _no_simulate)
+    path = _write_sweep(tmp_path, *WIDE)
+    capsys.readouterr()
+    rc = main(["sweep", str(path), "--out", str(tmp_path / "out.nc")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.strip().splitlines() == [
+        "error: $FUZZYBCT_SCHEDULER = 'garbage': is not a scheduler address; expected "
+        "tcp://HOST:PORT (or tls://HOST:PORT), e.g. tcp://127.0.0.1:8786"]
+    assert not list(tmp_path.glob("out*"))
+    # the API reads the variable too, and names it
+    with pytest.raises(ScenarioError, match=r"^\$FUZZYBCT_SCHEDULER = 'garbage'"):
+        _cluster.Executor(1)
+
+
+def _no_simulate(*args, **kw):
+    raise AssertionError("simulated although the scheduler address was refused")
+
+
+def test_a_refused_port_fails_within_seconds_without_a_traceback(tmp_path, capfd):
+    path = _write_sweep(tmp_path, *WIDE)
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "fuzzybct.cli", "sweep", str(path), "--out",
+         str(tmp_path / "out.nc"), "--scheduler", "tcp://127.0.0.1:1"],
+        capture_output=True, text=True, env=_env(), timeout=120)
+    wall = time.perf_counter() - t0
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and "__del__" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1:] == [
+        "error: --scheduler = 'tcp://127.0.0.1:1': cannot connect to the Dask scheduler: "
+        "connection refused (nothing listens on that port; start one with `python -m dask "
+        "scheduler`)"]
+    assert wall < 15, f"{wall:.1f} s"   # the interpreter's start and imports included
+
+
+def test_a_server_that_never_answers_times_out_without_a_traceback(capfd):
+    import socket
+
+    with socket.socket() as srv:   # takes the connection, never speaks Dask
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(4)
+        address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+        t0 = time.perf_counter()
+        with pytest.raises(ScenarioError, match=r"no answer within 1 s: is it the address "
+                                                r"of a Dask scheduler\?"):
+            with _cluster.Executor(1, address, connect_timeout=1):
+                pass
+        assert time.perf_counter() - t0 < 6
+    import gc
+
+    gc.collect()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "__del__" not in err
+
+
+def _always_fails(sc, **kw):
+    raise RuntimeError("boom: not simulated in this test")
+
+
+def test_the_default_sweep_runs_in_this_process_without_distributed(tmp_path, monkeypatch,
+                                                                   capsys):
+    """A plain install has no ``distributed``: the default (no --workers) runs the points
+    in this process and says so in one line, instead of refusing."""
+    import sys
+
+    from fuzzybct import _cluster
+
+    monkeypatch.setitem(sys.modules, "distributed", None)   # import distributed fails
+    assert not _cluster.has_distributed()
+    lines = []
+    assert _cluster.Executor(None, log=lines.append).workers == 1
+    assert len(lines) == 1 and "'distributed' is not installed" in lines[0]
+    path = _write_sweep(tmp_path, {"controller.k": [3, 8], "performance.sigma_inf": [0.7, 0.9]},
+                        WIDE[1])
+    monkeypatch.setattr(simmod, "simulate", _always_fails)
+    capsys.readouterr()
+    rc = main(["sweep", str(path), "--out", str(tmp_path / "r.nc")])
+    out, err = capsys.readouterr()
+    assert rc == 1, err   # every point failed (by the patched simulate), none refused
+    assert "4 point(s), 4 failed" in out
+    assert sum("running in this process: the package 'distributed' is not installed" in line
+               for line in err.splitlines()) == 1
+    # an explicit --workers 2 still needs it, and says so
+    rc = main(["sweep", str(path), "--out", str(tmp_path / "r2.nc"), "--workers", "2"])
+    assert rc == 2 and "needs the package 'distributed'" in capsys.readouterr().err

@@ -47,7 +47,8 @@ import xarray as xr
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["Executor", "blocks", "merge_paths", "run_block", "warm_up", "checksum",
-           "SCHEDULER_ENV", "DEFAULT_PATHS_PER_TASK", "resolve_scheduler"]
+           "SCHEDULER_ENV", "DEFAULT_PATHS_PER_TASK", "DEFAULT_WORKERS", "resolve_scheduler",
+           "parse_scheduler", "default_workers", "has_distributed"]
 
 SCHEDULER_ENV = "FUZZYBCT_SCHEDULER"
 """Environment variable naming the scheduler address (as ``--scheduler``)."""
@@ -340,24 +341,153 @@ def run_block(task: dict) -> dict:
 # ---------------------------------------------------------------------------
 
 
-def resolve_scheduler(scheduler: str | None) -> str | None:
+_SCHEDULER_FORM = "tcp://HOST:PORT (or tls://HOST:PORT), e.g. tcp://127.0.0.1:8786"
+
+
+def parse_scheduler(address: str, *, field: str = "--scheduler") -> str:
+    """Check a Dask scheduler address and return it in the form ``tcp://HOST:PORT``.
+
+    Parameters
+    ----------
+    address : str
+        ``tcp://HOST:PORT``, ``tls://HOST:PORT`` or ``HOST:PORT`` (tcp); an IPv6
+        host in brackets (``tcp://[::1]:8786``).
+    field : str
+        The option or variable the address came from (named in the error).
+
+    Returns
+    -------
+    str
+        The address with its scheme.
+
+    Raises
+    ------
+    ScenarioError
+        Naming `field`, the address and the expected form, for anything else (a
+        missing or non-numeric port, another scheme such as the dashboard's
+        ``http://``).
+    """
+    text = str(address).strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text
+    scheme = scheme.lower()
+    if scheme in ("http", "https"):
+        raise ScenarioError(f"is a web address (the dashboard's?); the scheduler's is "
+                            f"{_SCHEDULER_FORM}", field=field, value=address)
+    if scheme not in ("tcp", "tls"):
+        raise ScenarioError(f"has the scheme {scheme!r}; expected {_SCHEDULER_FORM}",
+                            field=field, value=address)
+    if rest.startswith("["):
+        host, close, port = rest[1:].partition("]")
+        ok = bool(close) and port.startswith(":")
+        port = port[1:]
+    else:
+        host, ok, port = rest.rpartition(":")
+        ok = bool(ok) and ":" not in host
+    if not ok or not host or "/" in host or "/" in port:
+        raise ScenarioError(f"is not a scheduler address; expected {_SCHEDULER_FORM}",
+                            field=field, value=address)
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ScenarioError(f"has no valid port (an integer in 1..65535); expected "
+                            f"{_SCHEDULER_FORM}", field=field, value=address)
+    host = f"[{host}]" if ":" in host else host
+    return f"{scheme}://{host}:{int(port)}"
+
+
+def resolve_scheduler(scheduler: str | None, *, field: str | None = None) -> str | None:
     """The scheduler address to use: `scheduler`, else ``$FUZZYBCT_SCHEDULER``, else None.
 
     Parameters
     ----------
     scheduler : str or None
+    field : str, optional
+        Where `scheduler` came from, for the error (default ``--scheduler``, or
+        ``$FUZZYBCT_SCHEDULER`` when it is read from the environment).
 
     Returns
     -------
     str or None
+        The address checked by :func:`parse_scheduler`, or None (no scheduler).
+
+    Raises
+    ------
+    ScenarioError
+        For an address that is not of the form ``tcp://HOST:PORT``.
     """
     if scheduler is None:
         scheduler = os.environ.get(SCHEDULER_ENV) or None
+        field = field or f"${SCHEDULER_ENV}"
     if scheduler is not None:
         scheduler = str(scheduler).strip()
         if not scheduler:
             return None
+        scheduler = parse_scheduler(scheduler, field=field or "--scheduler")
     return scheduler
+
+
+DEFAULT_WORKERS = 2
+"""Worker processes of a sweep's local cluster when none is given (and ``distributed``
+is installed)."""
+
+
+def has_distributed() -> bool:
+    """Whether the optional package ``distributed`` can be imported."""
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def default_workers(log: Callable[[str], None] | None = None) -> int:
+    """The worker count when none is given: :data:`DEFAULT_WORKERS` (at most the CPUs)
+    with ``distributed``, else 1 (this process), said in one line to `log`.
+
+    Parameters
+    ----------
+    log : callable, optional
+        Called with the line saying that the work runs in this process.
+
+    Returns
+    -------
+    int
+    """
+    n = max(1, min(DEFAULT_WORKERS, os.cpu_count() or 1))
+    if n > 1 and not has_distributed():
+        if log is not None:
+            log("running in this process: the package 'distributed' is not installed "
+                "(pip install 'fuzzybct[dask]' for a local cluster of "
+                f"{DEFAULT_WORKERS} workers)")
+        return 1
+    return n
+
+
+def _probe(address: str, timeout: float) -> None:
+    """Open (and close) a TCP connection to `address`: a refused port or an unknown host
+    fails here at once, not after the client's whole connect timeout."""
+    import socket
+
+    rest = address.split("://", 1)[1]
+    host, _, port = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except socket.gaierror as exc:
+        raise ScenarioError(f"cannot connect to the Dask scheduler: unknown host {host!r} "
+                            f"({exc.strerror or exc})", field="--scheduler",
+                            value=address) from None
+    except ConnectionRefusedError:
+        raise ScenarioError("cannot connect to the Dask scheduler: connection refused "
+                            "(nothing listens on that port; start one with `python -m dask "
+                            "scheduler`)", field="--scheduler", value=address) from None
+    except (TimeoutError, socket.timeout):
+        raise ScenarioError(f"cannot connect to the Dask scheduler: no answer within "
+                            f"{timeout:g} s", field="--scheduler", value=address) from None
+    except OSError as exc:
+        raise ScenarioError(f"cannot connect to the Dask scheduler ({exc.strerror or exc})",
+                            field="--scheduler", value=address) from None
 
 
 class Executor:
@@ -367,33 +497,41 @@ class Executor:
 
     Parameters
     ----------
-    workers : int
-        Worker processes of the embedded LocalCluster (1: run in this process).
-        Ignored when a scheduler is given.
+    workers : int or None
+        Worker processes of the embedded LocalCluster (1: run in this process;
+        None: :func:`default_workers`, which runs in this process when
+        ``distributed`` is not installed).  Ignored when a scheduler is given.
     scheduler : str, optional
-        Address of an existing Dask scheduler (default ``$FUZZYBCT_SCHEDULER``).
+        Address of an existing Dask scheduler, ``tcp://HOST:PORT`` (default
+        ``$FUZZYBCT_SCHEDULER``); checked here, before anything starts.
     log : callable, optional
         Called with lines about the cluster (dashboard address, workers).
     retries : int
         Times a task that raised is tried again (worker deaths are retried by the
         scheduler on its own).
+    connect_timeout : float
+        Seconds to wait for the scheduler's answer [s]; a refused port or an
+        unknown host fails at once.
 
     Raises
     ------
     ScenarioError
-        ``field="--workers"`` for a bad worker count, ``field="--scheduler"`` when
-        the scheduler cannot be reached or ``distributed`` is not installed.
+        ``field="--workers"`` for a bad worker count, ``field="--scheduler"`` for a
+        malformed address, when the scheduler cannot be reached or when
+        ``distributed`` is not installed.
     """
 
-    def __init__(self, workers: int = 1, scheduler: str | None = None, *,
+    def __init__(self, workers: int | None = 1, scheduler: str | None = None, *,
                  log: Callable[[str], None] | None = None, retries: int = 1,
-                 connect_timeout: float = 30.0):
+                 connect_timeout: float = 10.0):
         ncpu = os.cpu_count() or 1
+        self.scheduler = resolve_scheduler(scheduler)
+        if workers is None:
+            workers = 1 if self.scheduler is not None else default_workers(log)
         if isinstance(workers, bool) or int(workers) != workers or not 1 <= workers <= ncpu:
             raise ScenarioError(f"must be an integer in 1..{ncpu} (the number of CPUs)",
                                 field="--workers", value=workers)
         self.workers = int(workers)
-        self.scheduler = resolve_scheduler(scheduler)
         self.log = log or (lambda line: None)
         self.retries = int(retries)
         self.connect_timeout = float(connect_timeout)
@@ -421,12 +559,8 @@ class Executor:
         dash = _dashboard_available()
         try:
             if self.scheduler is not None:
-                try:
-                    self.client = Client(self.scheduler, timeout=self.connect_timeout,
-                                         set_as_default=False)
-                except (OSError, TimeoutError) as exc:
-                    raise ScenarioError(f"cannot connect to the Dask scheduler ({exc})",
-                                        field="--scheduler", value=self.scheduler) from None
+                _probe(self.scheduler, min(self.connect_timeout, 5.0))
+                self.client = _connect(Client, self.scheduler, self.connect_timeout)
                 n = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
                 self.log(f"dask: scheduler {self.scheduler}, {n} worker(s) now")
             else:
@@ -535,6 +669,43 @@ class Executor:
             return ""
         return "kernel compilation per worker: " + ", ".join(
             f"{s:.1f} s ({w})" for w, s in sorted(self.compile_s.items()))
+
+
+def _connect(Client, address: str, timeout: float):
+    """``Client(address)``; a failure is one ScenarioError, and the half-made client's
+    ``__del__`` (which times out closing a connection it never had) prints nothing."""
+    import gc
+    import sys
+
+    box: dict = {}
+
+    def make():   # in a thread: a server that takes the connection and never answers
+        try:      # keeps Client() waiting past its own timeout
+            box["client"] = Client(address, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as exc:
+            box["error"] = " ".join(str(exc).split()) or type(exc).__name__
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            box["raise"] = exc
+
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda info: None
+    try:
+        th = threading.Thread(target=make, name="fuzzybct-connect", daemon=True)
+        th.start()
+        th.join(timeout + 1.0)
+        if th.is_alive():
+            box["error"] = (f"no answer within {timeout:g} s: is it the address of a Dask "
+                            "scheduler?")
+        gc.collect()  # a failed client goes now (its traceback with it), silenced
+    finally:
+        sys.unraisablehook = hook
+    if "raise" in box:
+        raise box["raise"]
+    if "client" in box and "error" not in box:
+        return box["client"]
+    text = box.get("error", "no client")
+    raise ScenarioError(f"cannot connect to the Dask scheduler ({text})",
+                        field="--scheduler", value=address)
 
 
 def _dashboard_available() -> bool:

@@ -68,6 +68,21 @@ def _warn(lines) -> None:
                           soft_wrap=True)
 
 
+def _scheduler(value: Optional[str]) -> Optional[str]:
+    """The --scheduler option (or $FUZZYBCT_SCHEDULER) checked before any work starts:
+    ``tcp://HOST:PORT`` or None; an error names the variable when the value came from it."""
+    from fuzzybct._cluster import SCHEDULER_ENV, resolve_scheduler
+
+    field = "--scheduler"
+    from importlib import import_module
+
+    ctx = import_module(_click().__name__ + ".globals").get_current_context(silent=True)
+    source = ctx.get_parameter_source("scheduler") if ctx is not None else None
+    if source is not None and source.name == "ENVIRONMENT":
+        field = f"${SCHEDULER_ENV}"
+    return resolve_scheduler(value, field=field)
+
+
 def _fmt_set(idx) -> str:
     return "{" + ", ".join(str(i + 1) for i in idx) + "}"
 
@@ -591,6 +606,7 @@ def study_convergence(
                                               parse_float_list, write_convergence)
 
     try:
+        scheduler = _scheduler(scheduler)
         grid = parse_float_list(dts, "--dts")
         names = [m.strip() for m in methods.split(",") if m.strip()]
         if out.exists() and not out.is_dir():
@@ -655,6 +671,7 @@ def reproduce(
         console.print(line, markup=False, highlight=False, soft_wrap=True)
 
     try:
+        scheduler = _scheduler(scheduler)
         _reproduce(out, paths=paths, topologies=topologies, overwrite=overwrite, log=log,
                    progress=None, workers=workers, scheduler=scheduler,
                    paths_per_task=paths_per_task)
@@ -696,6 +713,7 @@ def study_noise(
                                         write_noise)
 
     try:
+        scheduler = _scheduler(scheduler)
         grid = parse_scales(scales)
         if out.exists() and not out.is_dir():
             raise ScenarioError("is a file, expected a folder", field="--out", value=str(out))
@@ -730,8 +748,10 @@ def study_topologies(
                                                        "numerical, 2 vehicles)."),
     retry_horizon: Optional[float] = typer.Option(None, help="Horizon of the retries [s] "
                                                              "(default: the horizon)."),
-    workers: int = typer.Option(2, help="Worker processes of a local Dask cluster (one "
-                                        "kernel thread each; 1: run in this process)."),
+    workers: Optional[int] = typer.Option(
+        None, help="Worker processes of a local Dask cluster (one kernel thread each; 1: "
+                   "run in this process) [default: 2, or 1 without the package "
+                   "'distributed']."),
     scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
                                             help=_SCHEDULER_HELP),
     limit: Optional[int] = typer.Option(None, help="Simulate only the first N graphs."),
@@ -753,6 +773,12 @@ def study_topologies(
     from fuzzybct.studies.topologies import topology_stem, topology_study, write_topologies
 
     try:
+        scheduler = _scheduler(scheduler)
+        if workers is None:
+            from fuzzybct._cluster import default_workers
+
+            workers = 1 if scheduler is not None else default_workers(
+                lambda line: console.print(line, markup=False, highlight=False))
         if out.exists() and not out.is_dir():
             raise ScenarioError("is a file, expected a folder", field="--out", value=str(out))
         for suffix in (".md", ".csv"):
@@ -896,8 +922,10 @@ def tune(
 def sweep(
     sweep_file: str = typer.Argument(..., help="Sweep file (TOML) or built-in sweep name."),
     out: Path = typer.Option(Path("sweep.nc"), help="netCDF output file."),
-    workers: int = typer.Option(2, help="Worker processes of the local Dask cluster "
-                                        "(1: run in this process)."),
+    workers: Optional[int] = typer.Option(
+        None, help="Worker processes of the local Dask cluster (1: run in this process) "
+                   "[default: 2, or 1 without the package 'distributed', said in one "
+                   "line]."),
     scheduler: Optional[str] = typer.Option(None, envvar="FUZZYBCT_SCHEDULER",
                                             help=_SCHEDULER_HELP),
     paths_per_task: int = typer.Option(16, help=_PPT_HELP),
@@ -919,6 +947,7 @@ def sweep(
 
     stats: dict = {}
     try:
+        scheduler = _scheduler(scheduler)
         # a second sweep writing the same result (and points folder) is refused at once
         with output_lock(out, field="--out"):
             ds = run_sweep(sweep_file, out, workers=workers, overwrite=overwrite,

@@ -678,7 +678,7 @@ def _run_block(task: dict) -> dict:
     return run_block(task)
 
 
-def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
+def run_sweep(sweep, out, *, workers: int | None = None, overwrite: bool = False,
               progress: bool | None = None, scheduler: str | None = None,
               paths_per_task: int | None = None, log=None,
               stats: dict | None = None) -> xr.Dataset:
@@ -692,17 +692,19 @@ def run_sweep(sweep, out, *, workers: int = 2, overwrite: bool = False,
         The netCDF file to write.  Per-point files go to
         :func:`points_folder` ``(out)``, created if missing; the blocks of a point
         still running to its ``blocks/<digest>/`` sub-folder.
-    workers : int
+    workers : int, optional
         Worker processes of an embedded Dask ``LocalCluster`` (numba threads =
         cores // workers each); 1 runs the blocks one after the other in this
-        process.  Ignored when a scheduler is given.
+        process; default 2, or 1 (said in one line to `log`) when the package
+        ``distributed`` is not installed.  Ignored when a scheduler is given.
     overwrite : bool
         Replace an existing `out` (finished points and blocks are reused either way).
     progress : bool, optional
         Report points as they finish on stderr (a rich progress bar on a
         terminal, one line per point otherwise); default: yes.
     scheduler : str, optional
-        Address of an existing Dask scheduler (``tcp://host:8786``); default
+        Address of an existing Dask scheduler (``tcp://HOST:PORT``, checked before
+        anything runs); default
         ``$FUZZYBCT_SCHEDULER``, else the embedded cluster.
     paths_per_task : int, optional
         Paths of one task (a block of a point); default
