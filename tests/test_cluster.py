@@ -633,3 +633,20 @@ def test_the_default_sweep_runs_in_this_process_without_distributed(tmp_path, mo
     # an explicit --workers 2 still needs it, and says so
     rc = main(["sweep", str(path), "--out", str(tmp_path / "r2.nc"), "--workers", "2"])
     assert rc == 2 and "needs the package 'distributed'" in capsys.readouterr().err
+
+
+def test_the_warm_up_run_keeps_its_own_warnings_to_itself(monkeypatch, recwarn):
+    """The two-step compile run ends long before any fault window: its "never acts"
+    warnings are not the task's (sweeps printed them, with a source line)."""
+    import warnings
+
+    from fuzzybct._preflight import PreflightWarning
+
+    def fake(sc, **kw):
+        warnings.warn("faults.windows[0] starts after the horizon = 2e-05 s: it never acts",
+                      PreflightWarning)
+
+    monkeypatch.setattr(simmod, "simulate", fake)
+    monkeypatch.setattr(_cluster, "_COMPILED", {})
+    assert _cluster.warm_up(load_scenario("vehicles")) >= 0
+    assert not [w for w in recwarn if issubclass(w.category, PreflightWarning)]

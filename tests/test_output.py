@@ -134,10 +134,59 @@ def test_a_legend_with_many_agents_fits_the_figure():
 
 
 def test_the_attributes_say_what_was_recorded(written):
-    # (uses the kernel compiled by the fixture) record_every beyond the horizon records
-    # t = 0 only, and the attribute says 1 s (it used to say 1e-05)
+    # (uses the kernel compiled by the fixture) a record_every beyond the horizon is
+    # refused (it used to record t = 0 only); a horizon shorter than the scenario's
+    # record_every, given alone, records t = 0 and the end, and the attribute says so
+    from fuzzybct.errors import ScenarioError
     from fuzzybct.simulation import simulate
 
-    ds = simulate("numerical", horizon=0.01, dt=1e-5, record_every=1.0, progress=False)
-    assert ds.time.values.tolist() == [0.0] and ds.attrs["record_every"] == 1.0
-    assert ds.attrs["horizon"] == 0.01 and ds.attrs["dt"] == 1e-5
+    with pytest.raises(ScenarioError, match="simulation.record_every = 1.0: is longer"):
+        simulate("numerical", horizon=0.01, dt=1e-5, record_every=1.0, progress=False)
+    ds = simulate("numerical", horizon=2e-4, dt=1e-5, progress=False)
+    assert ds.time.values.tolist() == [0.0, 2e-4] and ds.attrs["record_every"] == 2e-4
+    assert ds.attrs["horizon"] == 2e-4 and ds.attrs["dt"] == 1e-5
+
+
+def test_output_folder_makes_the_folder_and_checks_every_file_first(tmp_path):
+    from fuzzybct.errors import ScenarioError
+    from fuzzybct.io import output_folder
+
+    out = tmp_path / "a" / "b"
+    assert output_folder(out, ["x.md", "y.csv"]) == [out / "x.md", out / "y.csv"]
+    assert out.is_dir() and not any(out.iterdir())
+    (out / "y.csv").write_text("kept")
+    with pytest.raises(ScenarioError, match="y.csv.*file exists"):
+        output_folder(out, ["x.md", "y.csv"])
+    assert (out / "y.csv").read_text() == "kept"
+    assert output_folder(out, ["y.csv"], overwrite=True) == [out / "y.csv"]
+    (tmp_path / "f").write_text("")
+    with pytest.raises(ScenarioError, match="cannot create the folder"):
+        output_folder(tmp_path / "f" / "sub", field="--out")
+
+
+def _stopped(n_underflow=0, n_exited=0, n_diverged=0, n=2) -> dict:
+    return {"n": n, "n_exited": n_exited, "n_diverged": n_diverged,
+            "n_underflow": n_underflow, "n_stopped": n_exited + n_diverged + n_underflow}
+
+
+def test_the_advice_after_every_path_stopped_fits_the_method_that_was_used():
+    import xarray as xr
+
+    from fuzzybct.cli import _all_stopped_hint
+
+    trap = xr.Dataset(attrs={"dt": 1e-5, "method": "trapezoidal", "adaptive": 1,
+                             "rtol": 1e-4, "dt_min": 1e-10, "noise_scale": 0.0})
+    text = _all_stopped_hint(trap, _stopped(n_underflow=2))
+    assert "method = trapezoidal, adaptive, rtol = 0.0001, dt_min = 1e-10 s" in text
+    assert "--rtol (e.g. 1e-05)" in text and "--dt-min (e.g. 1e-12)" in text
+    for advice in ("smaller --dt", "--method euler-maruyama", "--noise-scale 0"):
+        assert advice not in text   # advice for another method, or for noise there is not
+    fixed = xr.Dataset(attrs={"dt": 1e-4, "method": "backward-euler", "adaptive": 0,
+                              "rtol": 1e-4, "dt_min": 1e-10})
+    text = _all_stopped_hint(fixed, _stopped(n_diverged=2))
+    assert "fixed steps of dt = 0.0001 s" in text and "smaller --dt (e.g. 1e-05)" in text
+    assert "--fixed-step" in text and "--method" not in text.split("Try:")[1].split("`")[0]
+    em = xr.Dataset(attrs={"dt": 1e-5, "method": "euler-maruyama", "noise_scale": 1.0})
+    text = _all_stopped_hint(em, _stopped(n_exited=2))
+    assert "smaller --dt (e.g. 1e-06)" in text and "--method trapezoidal" in text
+    assert "--noise-scale 0" in text

@@ -343,3 +343,22 @@ def test_an_adaptive_implicit_run_is_not_counted_in_steps_of_dt():
     # the fewest steps of an adaptive run: N x horizon / dt_max
     with pytest.raises(ScenarioError, match=r"dt_max = 4 x 0.5 s / 1e-12 s = 2e12 agent-steps"):
         pf.preflight(sc.replace(dt_min=1e-13, dt_max=1e-12), paths=1, seed=0)
+
+
+def test_a_leader_faster_than_the_step_resolves_is_warned():
+    from fuzzybct._preflight import LEADER_RAD_PER_STEP, check_scenario
+    from fuzzybct.config import load_scenario, parse_scenario
+
+    sc = load_scenario("numerical")
+    assert not [w for w in check_scenario(sc) if "leader_signal" in w]
+    raw = sc.raw
+    raw["leader_signal"]["frequency"] = 1e6   # 10 rad a step at dt = 1e-5 s
+    fast = parse_scenario(raw, source="fast.toml")
+    notes = [w for w in check_scenario(fast) if "leader_signal.frequency" in w]
+    assert len(notes) == 1
+    assert notes[0].startswith("fast.toml: leader_signal.frequency = 1e06 rad/s advances "
+                               "10 rad in one step (dt = 1e-05 s")
+    assert "lower dt to 1e-07 s or less" in notes[0]
+    # just resolved: no warning
+    raw["leader_signal"]["frequency"] = 0.9 * LEADER_RAD_PER_STEP / 1e-5
+    assert not [w for w in check_scenario(parse_scenario(raw)) if "leader_signal" in w]

@@ -141,7 +141,34 @@ def test_the_refusal_reaches_simulate_overrides():
 def test_valid_grids_pass():
     assert check_time_grid(20.0, 1e-5, 1e-3) == 2_000_000
     assert check_time_grid(0.99, 3e-5, 3e-3) == 33_000
-    assert check_time_grid(0.01, 1e-5, 1.0) == 1000  # beyond the horizon: t = 0 only
+    assert check_time_grid(0.01, 1e-5, 0.01) == 1000  # once per horizon: t = 0 and the end
+
+
+def test_a_record_interval_longer_than_the_horizon_is_refused():
+    # it used to store t = 0 only, without a word
+    with pytest.raises(ScenarioError, match=r"simulation.record_every = 1.0: is longer than "
+                                            r"the horizon = 0.01 s: only t = 0 would be "
+                                            r"stored"):
+        check_time_grid(0.01, 1e-5, 1.0)
+    with pytest.raises(ScenarioError, match=r"simulation.record_every = 0.5: is longer"):
+        load_scenario("numerical").replace(record_every=0.5, horizon=0.01)
+    # a shorter horizon alone lowers the scenario's own interval to it
+    sc = load_scenario("numerical").replace(horizon=1e-4)
+    assert sc.record_every == 1e-4 and sc.horizon == 1e-4
+    assert load_scenario("numerical").replace(horizon=0.5).record_every == 1e-3
+
+
+@pytest.mark.parametrize("key, value", [("rtol", 5), ("rtol", 1.0), ("rtol", 0),
+                                        ("rtol", 1e300), ("atol", 1.0),
+                                        ("atol", -1e-6), ("atol", 0)])
+def test_tolerances_outside_zero_one_are_refused_with_the_reason(key, value):
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("numerical").replace(method="trapezoidal", **{key: value})
+    msg = str(info.value)
+    assert f"simulation.{key} = {value!r}: must be a finite number > 0 and < 1" in msg
+    assert ("relative" if key == "rtol" else "absolute") + " tolerance" in msg
+    # the schema says the same range
+    assert f"0 < {key} < 1" in schema_text()
 
 
 def test_recorded_times_are_the_decimal_grid():

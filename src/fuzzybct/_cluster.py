@@ -38,6 +38,7 @@ import logging
 import os
 import threading
 import time
+import warnings
 from contextlib import contextmanager
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
@@ -224,9 +225,11 @@ def warm_up(sc) -> float:
             return 0.0
         t0 = time.perf_counter()
         try:
-            simmod.simulate(sc, paths=1, seed=0, horizon=2 * float(sc.dt),
-                            record_every=float(sc.dt), noise_scale=0.0, threads=1,
-                            progress=False)
+            with warnings.catch_warnings():   # a two-step run: its warnings (fault
+                warnings.simplefilter("ignore")  # windows after it) are not the task's
+                simmod.simulate(sc, paths=1, seed=0, horizon=2 * float(sc.dt),
+                                record_every=float(sc.dt), noise_scale=0.0, threads=1,
+                                progress=False)
         except Exception:  # noqa: BLE001 - the task's own simulate reports the problem
             pass
         _COMPILED[key] = time.perf_counter() - t0

@@ -37,7 +37,8 @@ What is checked, in this order (the cheap arithmetic first):
      are the kernel's to report (status ``nonfinite_dynamics``).
 
 6. Warnings (the run goes on): fault windows that start at or after the horizon
-   never act.
+   never act; a sine leader faster than the step resolves (``frequency x step``
+   above :data:`LEADER_RAD_PER_STEP` rad, fewer than about 63 steps a period).
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ import numpy as np
 
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["DEFAULT_MAX_STEPS", "SEED_MAX", "LEADER_GRID_MAX", "PreflightWarning", "Plan",
+__all__ = ["DEFAULT_MAX_STEPS", "SEED_MAX", "LEADER_GRID_MAX", "LEADER_RAD_PER_STEP",
+           "PreflightWarning", "Plan",
            "preflight", "check_scenario", "memory_estimate", "available_memory",
            "check_seed", "step_count"]
 
@@ -66,6 +68,13 @@ SEED_MAX = 2 ** 63 - 1
 
 LEADER_GRID_MAX = 100_000
 """Most points of the record grid on which a user's leader function is pre-checked."""
+
+LEADER_RAD_PER_STEP = 0.1
+"""Largest phase advance of a sine leader in one step [rad] before a warning: at more,
+a period has fewer than 2 pi / 0.1 = 63 steps, so the step no longer resolves
+``y_r`` (and ``ydot_r`` is sampled too coarsely for the controller).  The step is
+``dt``, or ``dt_max`` for an adaptive implicit run (none: no warning; its error
+control resolves the signal)."""
 
 _PER_PATH_OVERHEAD = 2048
 """Bytes per path outside the arrays (its numpy Generator and SeedSequence, measured
@@ -346,7 +355,8 @@ def check_scenario(sc) -> list[str]:
     Returns
     -------
     list of str
-        Warnings, one line each (fault windows that never act).
+        Warnings, one line each (fault windows that never act, a leader faster
+        than the step resolves).
 
     Raises
     ------
@@ -357,7 +367,28 @@ def check_scenario(sc) -> list[str]:
     _check_hbar(sc)
     _check_leader(sc)
     _check_dynamics(sc)
-    return _fault_warnings(sc)
+    return _fault_warnings(sc) + _leader_warnings(sc)
+
+
+def _leader_warnings(sc) -> list[str]:
+    """A sine leader whose phase moves more than LEADER_RAD_PER_STEP in one step."""
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
+    ls = sc.leader
+    if ls.kind != "sine" or ls.amplitude == 0 or ls.frequency == 0:
+        return []
+    adaptive = sc.method in IMPLICIT_METHODS and getattr(sc, "adaptive", False)
+    step = (sc.dt_max if adaptive else sc.dt)
+    if step is None:
+        return []
+    w = abs(float(ls.frequency))
+    if w * float(step) <= LEADER_RAD_PER_STEP:
+        return []
+    what = "dt_max" if adaptive else "dt"
+    return [f"{sc.source}: leader_signal.frequency = {_g(w)} rad/s advances {_g(w * step)} "
+            f"rad in one step ({what} = {_g(step)} s; fewer than {2 * math.pi / (w * step):.3g}"
+            f" steps a period, more than the {LEADER_RAD_PER_STEP:g} rad that resolve it): "
+            f"lower {what} to {_g(LEADER_RAD_PER_STEP / w)} s or less, or the frequency"]
 
 
 def _check_hbar(sc) -> None:

@@ -542,17 +542,50 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
 
 
 def _all_stopped_hint(ds, st) -> str:
-    """The warning printed when no path ran to the horizon: likely causes, what to try."""
-    dt, method = float(ds.attrs["dt"]), str(ds.attrs["method"])
+    """The warning printed when no path ran to the horizon: likely causes and what to try,
+    for the method that was used (an adaptive implicit run is not told to lower --dt)."""
     from fuzzybct.analysis import stopped_text
+    from fuzzybct.integrators import IMPLICIT_METHODS
+
+    dt, method = float(ds.attrs["dt"]), str(ds.attrs["method"])
     what = stopped_text(st)
-    other = "trapezoidal" if method != "trapezoidal" else "euler-maruyama"
-    return (f"warning: no path ran to the horizon ({what}). Likely causes: a time step too "
-            f"large for this stiff loop (dt = {dt:g} s, method = {method}), gains or "
-            "filter constants that make the loop unstable, or noise that pushes z out of "
-            f"the funnel. Try: a smaller --dt (e.g. {dt / 10:g}), --method {other}, "
-            "`fuzzybct study convergence` to tell a numerical divergence from a real one, "
-            "or --noise-scale 0 to see the deterministic loop (docs/errata.md, items 10-12).")
+    noise = float(ds.attrs.get("noise_scale", 1.0))
+    tail = ("" if noise == 0 else " or --noise-scale 0 to see the deterministic loop") + \
+        " (docs/errata.md, items 10-12)."
+    if method in IMPLICIT_METHODS and ds.attrs.get("adaptive"):
+        rtol, dt_min = float(ds.attrs["rtol"]), float(ds.attrs["dt_min"])
+        used = f"method = {method}, adaptive, rtol = {rtol:g}, dt_min = {dt_min:g} s"
+        if st.get("n_underflow"):
+            cause = (f"the adaptive step had to fall below dt_min = {dt_min:g} s: a loop "
+                     "faster or stiffer than the step control follows, or a state that "
+                     "runs away (a divergence the error control slows down)")
+            fix = (f"rerun at a tighter --rtol (e.g. {rtol / 10:g}): a stop at the same "
+                   "time is the loop's, one that moves is the solver's; a lower --dt-min "
+                   f"(e.g. {dt_min / 100:g}) lets the step go on")
+        else:
+            cause = ("gains or filter constants that make the loop unstable, or noise that "
+                     "pushes z out of the funnel (the error control resolved the steps)")
+            fix = (f"rerun at a tighter --rtol (e.g. {rtol / 10:g}) to tell the solver's "
+                   "stop from the loop's")
+    elif method in IMPLICIT_METHODS:
+        used = f"method = {method}, fixed steps of dt = {dt:g} s"
+        cause = ("a fixed step too coarse for this loop, gains or filter constants that make "
+                 "the loop unstable, or noise that pushes z out of the funnel")
+        fix = (f"a smaller --dt (e.g. {dt / 10:g}), or adaptive steps (leave out "
+               "--fixed-step)")
+    else:
+        used = f"method = {method}, dt = {dt:g} s" + (
+            f", {ds.attrs['stages']} stages" if "stages" in ds.attrs else "")
+        cause = ("a time step too large for this stiff loop, gains or filter constants "
+                 "that make the loop unstable, or noise that pushes z out of the funnel")
+        fix = f"a smaller --dt (e.g. {dt / 10:g})"
+        if "stages" in ds.attrs:
+            fix += f", more --stages (now {ds.attrs['stages']})"
+        fix += (", --method trapezoidal (implicit, adaptive steps), `fuzzybct study "
+                "convergence` to tell a numerical divergence from a real one")
+    return (f"warning: no path ran to the horizon ({what}; {used}). Likely causes: {cause}. "
+            f"Try: {fix}, `fuzzybct check` on the scenario with the same --method for its "
+            f"stiffness diagnosis{tail}")
 
 
 @app.command()

@@ -255,6 +255,43 @@ class FaultsCfg(_Base):
     windows: list[WindowCfg] = _f([], d="explicit fault windows (eq. (10))", units="tables")
 
 
+RTOL_RANGE = "0 < rtol < 1"
+"""A relative tolerance of 1 or more accepts any step (the error may be as large as
+the state): refused (:func:`check_tolerance`)."""
+ATOL_RANGE = "0 < atol < 1"
+"""An absolute tolerance of 1 or more (in the states' units, which are O(1) on the
+paper's examples) accepts steps whose error is as large as the funnel: refused."""
+
+
+def check_tolerance(value: float | None, field_name: str, name: str = "rtol") -> None:
+    """Refuse a tolerance of the adaptive steps outside (0, 1), naming the field.
+
+    Parameters
+    ----------
+    value : float or None
+        The tolerance (None: not given, nothing to check).
+    field_name : str
+        The field or option to name in the error (``simulation.rtol``, ``--rtol``).
+    name : {"rtol", "atol"}
+        Which tolerance (for the reason in the message).
+
+    Raises
+    ------
+    ScenarioError
+        For a value that is not a finite number in (0, 1).
+    """
+    if value is None:
+        return
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, bool) and math.isfinite(value) and 0.0 < value < 1.0
+    if not ok:
+        what = ("a relative tolerance: 1 or more accepts any step" if name == "rtol" else
+                "an absolute tolerance in the states' units: 1 or more accepts an error as "
+                "large as the funnel")
+        raise ScenarioError(f"must be a finite number > 0 and < 1 ({what}; 1e-3 .. 1e-6 "
+                            "is usual)", field=field_name, value=value)
+
+
 class SimulationCfg(_Base):
     """``[simulation]``: defaults for :func:`fuzzybct.simulate`."""
 
@@ -266,8 +303,10 @@ class SimulationCfg(_Base):
     noise_scale: Num = _f(1.0, d="multiplies every diffusion term (1: the scenario's noise, "
                                  "0: deterministic)", range=">= 0")
     record_every: Num = _f(1e-3, d="sampling interval of the stored time series (running "
-                                   "statistics use every step)", units=_S,
-                           range="a whole multiple of dt")
+                                   "statistics use every step); a shorter horizon given "
+                                   "alone (--horizon, simulate(horizon=)) lowers it to the "
+                                   "horizon", units=_S,
+                           range="a whole multiple of dt, <= horizon")
     method: str = _f("euler-maruyama", d="integration scheme: one of fuzzybct.METHODS",
                      units="choice")
     adaptive: bool = _f(True, d="implicit methods: adaptive steps (PI controller on the "
@@ -276,10 +315,10 @@ class SimulationCfg(_Base):
     rtol: Num = _f(1e-4, d="implicit methods, adaptive: relative tolerance of the local "
                            "error estimate (1e-3 was 7 % off on vehicles, 1e-4 within "
                            "0.26 %: docs/results/stiff_convergence.md); fixed or adaptive, "
-                           "Newton stops at 0.01 of it", range="> 0")
+                           "Newton stops at 0.01 of it", range=RTOL_RANGE)
     atol: Num = _f(1e-6, d="implicit methods, adaptive: absolute tolerance of the local "
-                           "error estimate; fixed or adaptive, Newton stops at 0.01 of it",
-                   range="> 0")
+                           "error estimate, in the states' units; fixed or adaptive, Newton "
+                           "stops at 0.01 of it", range=ATOL_RANGE)
     dt_min: Num = _f(1e-10, d="implicit methods: smallest step; a path whose step must fall "
                               "below it stops (status step_underflow, or funnel_exit at a "
                               "located crossing)", units=_S, range="> 0, < dt_max")
@@ -628,6 +667,9 @@ class Scenario:
         Parameters
         ----------
         dt, horizon, noise_scale, record_every : float, optional
+            A `horizon` given without `record_every` that is shorter than the
+            scenario's ``record_every`` lowers it to the horizon (an explicit
+            ``record_every`` above the horizon is refused).
         method : str, optional
         rtol, atol, dt_min, dt_max : float, optional
         adaptive : bool, optional
@@ -650,6 +692,13 @@ class Scenario:
                          ("dt_max", dt_max), ("adaptive", adaptive), ("stages", stages)):
             if val is not None:
                 sim[key] = val
+        if horizon is not None and record_every is None:
+            # a shorter horizon given alone: record at most once per horizon (t = 0 and
+            # the end) rather than refuse the scenario's own record_every
+            rec = float(sim.get("record_every", SimulationCfg.model_fields["record_every"]
+                                .default))
+            if rec > float(horizon):
+                sim["record_every"] = horizon
         if ftpf is not None:
             if ftpf not in ("improved", "classic"):
                 raise ScenarioError("must be 'improved' (the paper's FTPF) or 'classic' "
@@ -851,7 +900,9 @@ def _parse(data: dict, source: str) -> Scenario:
         method_id(sim.method)
     except ScenarioError as err:
         raise ScenarioError(err.rule, field="simulation.method", value=sim.method) from None
-    for key in ("rtol", "atol", "dt_min"):
+    for key in ("rtol", "atol"):
+        check_tolerance(getattr(sim, key), f"simulation.{key}", key)
+    for key in ("dt_min",):
         val = getattr(sim, key)
         if not (math.isfinite(val) and val > 0):
             raise ScenarioError("must be a finite number > 0", field=f"simulation.{key}",
@@ -977,8 +1028,9 @@ def check_time_grid(horizon: float, dt: float, record_every: float) -> int:
       with the nearest valid horizons and step sizes;
     * ``m dt`` must equal ``record_every`` within a relative 1e-9 (a whole
       multiple of dt, at least dt), else refused with the nearest valid
-      values.  A ``record_every`` beyond the horizon records ``t = 0`` only
-      (and ``attrs["record_every"]`` says so).
+      values;
+    * ``record_every`` must not exceed ``horizon`` (else only ``t = 0`` would be
+      stored).
 
     Parameters
     ----------
@@ -987,7 +1039,7 @@ def check_time_grid(horizon: float, dt: float, record_every: float) -> int:
     dt : float
         Time step [s], ``0 < dt <= horizon``.
     record_every : float
-        Sampling interval [s], > 0.
+        Sampling interval [s], > 0, at most `horizon`.
 
     Returns
     -------
@@ -1012,6 +1064,11 @@ def check_time_grid(horizon: float, dt: float, record_every: float) -> int:
             f"must be a whole multiple of dt = {_g(dt)} (record_every / dt = "
             f"{record_every / dt:.10g}); nearest valid: {_nearest(record_every, dt)}",
             field="simulation.record_every", value=record_every)
+    if record_every > horizon * (1 + GRID_RTOL):
+        raise ScenarioError(
+            f"is longer than the horizon = {_g(horizon)} s: only t = 0 would be stored; "
+            f"give a record_every <= {_g(horizon)} (the running statistics use every step "
+            "either way)", field="simulation.record_every", value=record_every)
     return n
 
 

@@ -45,8 +45,8 @@ results, not failures: they show in ``funnel_exit_probability`` and
 
 ``[run]`` keys: ``paths`` (1), ``seed`` (0; every grid point uses the same
 seed, i.e. common random numbers across the grid), ``horizon``, ``dt``,
-``record_every`` (0.01 s: the summaries are running statistics over every
-step, so a coarse sampling only saves memory), ``noise_scale``, ``method``
+``record_every`` (0.01 s, or the shortest horizon if shorter: the summaries are
+running statistics over every step, so a coarse sampling only saves memory), ``noise_scale``, ``method``
 (these five replace the base's ``[simulation]`` values; a key given here may
 not also be a grid key), ``on_funnel_exit`` ("stop"), ``ftpf`` ("improved")
 and ``brownian_substeps`` (1), as in :func:`fuzzybct.simulation.simulate`.
@@ -94,7 +94,25 @@ _RUN_TO_SIMULATION = ("horizon", "dt", "record_every", "noise_scale", "method")
 MAX_POINTS = 10_000
 """Most grid points one sweep may have (each is validated before anything runs)."""
 DEFAULT_RECORD_EVERY = 0.01
-"""Sampling interval [s] of a sweep's simulations unless ``[run]`` or the grid sets one."""
+"""Sampling interval [s] of a sweep's simulations unless ``[run]`` or the grid sets one
+(at most the shortest horizon of the sweep: a longer one is refused)."""
+
+
+def _default_record_every(run, sim: dict, keys, values) -> float:
+    """:data:`DEFAULT_RECORD_EVERY`, or the sweep's shortest horizon when that is shorter
+    (``[run]``'s horizon, else the grid's values of ``simulation.horizon``, else the
+    base scenario's)."""
+    if run.horizon is not None:
+        horizons = [run.horizon]
+    elif "simulation.horizon" in keys:
+        horizons = list(values[list(keys).index("simulation.horizon")])
+    else:
+        horizons = [sim.get("horizon", DEFAULT_RECORD_EVERY)]
+    try:
+        shortest = min(float(h) for h in horizons)
+    except (TypeError, ValueError):
+        return DEFAULT_RECORD_EVERY    # a bad horizon is refused by its own check
+    return shortest if 0 < shortest < DEFAULT_RECORD_EVERY else DEFAULT_RECORD_EVERY
 
 
 # ---------------------------------------------------------------------------
@@ -365,7 +383,7 @@ def _parse(data, source, base_dir, text) -> Sweep:
                             value=cfg.scenario) from None
     sim = base.setdefault("simulation", {})
     if run.record_every is None and "simulation.record_every" not in keys:
-        sim["record_every"] = DEFAULT_RECORD_EVERY
+        sim["record_every"] = _default_record_every(run, sim, keys, values)
     for name in _RUN_TO_SIMULATION:
         if getattr(run, name) is not None:
             sim[name] = getattr(run, name)
