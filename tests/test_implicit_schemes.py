@@ -7,15 +7,59 @@ a closed form and whose solution (geometric Brownian motion) is known.
 
 import math
 
+import numba as nb
 import numpy as np
 import pytest
 
 from fuzzybct._kernel.brownian import grid_increments, new_walker, walker_init
 from fuzzybct._kernel.rng import path_keys
-from fuzzybct._kernel.schemes.theta import (NEWTON_MAXIT_FIRST, newton_tolerances,
+from fuzzybct._kernel.schemes.backward_euler import be_step
+from fuzzybct._kernel.schemes.euler_maruyama import em_step
+from fuzzybct._kernel.schemes.theta import (NEWTON_MAXIT_FIRST, newton_tolerances, theta_core,
                                            theta_workspace_rows)
-from fuzzybct._kernel.testproblem import (be_step, em_step, linear_model, rhs_network,
-                                          run_fixed, tr_step, tr_step_jfac)
+from fuzzybct._kernel.schemes.trapezoidal import tr_step
+from fuzzybct._kernel.testproblem import linear_model, rhs_network
+
+
+@nb.njit(cache=True, error_model="numpy")
+def tr_step_jfac(jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
+    """Trapezoidal with the Newton matrix built from ``jfac`` times the Jacobian."""
+    theta_core(0.5, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def run_fixed(step, m, x0, nsteps, dt, dW, count):
+    """Fixed steps ``k dt`` of `step` from ``x0 (ns, L)`` with increments ``dW (nsteps, R, L)``.
+
+    Returns the final state ``(ns, L)`` and the lanes' ``info`` (first non-zero one).
+    """
+    ns, L = x0.shape
+    lmax = 1
+    for i in range(m.N):
+        lmax = max(lmax, m.boff[i + 1] - m.boff[i])
+    ws = np.zeros((theta_workspace_rows(ns, m.rmax, lmax, m.N), L))
+    s = x0.copy()
+    s_new = np.zeros((ns, L))
+    f = np.zeros((ns, L))
+    g = np.zeros((ns, m.rmax, L))
+    out = np.zeros((m.n_out, L))
+    st = np.zeros(L, np.int64)
+    t = np.zeros(L)
+    h = np.full(L, dt)
+    err = np.zeros(L)
+    info = np.zeros(L, np.int64)
+    first = np.zeros(L, np.int64)
+    act = np.ones(L, np.uint8)
+    for k in range(nsteps):
+        for l in range(L):
+            t[l] = k * dt
+        rhs_network(m, t, s, f, g, out, st)
+        step(m, t, h, s, f, g, dW[k], act, ws, s_new, err, info, count)
+        for l in range(L):
+            if info[l] != 0 and first[l] == 0:
+                first[l] = info[l]
+        s[:, :] = s_new
+    return s, first
 
 
 def _coupled(L=5, seed=0, stiff=1e4):

@@ -13,6 +13,7 @@ import pytest
 import fuzzybct.simulation as simmod
 from fuzzybct import simulate
 from fuzzybct._kernel import status as kstatus
+from fuzzybct._kernel.layout import pack_arrays
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
 
@@ -60,7 +61,7 @@ def test_recorded_states_are_the_grid_values(adaptive_run):
     """Steps land on the record times: the first sample is the initial state exactly."""
     ds = adaptive_run
     x0 = simmod.initial_state(load_scenario("vehicles"))
-    pk = simmod._pack(load_scenario("vehicles"))
+    pk = pack_arrays(load_scenario("vehicles"))
     for i in range(4):
         np.testing.assert_array_equal(ds.x.values[:, 0, i, :2],
                                       np.broadcast_to(x0[pk.block_off[i]:pk.block_off[i] + 2],

@@ -16,7 +16,8 @@ import fuzzybct.simulation as simmod
 from fuzzybct.config import load_scenario, parse_scenario
 from fuzzybct.integrators import brownian_increments
 from fuzzybct.controller import block_layout
-from fuzzybct.simulation import initial_state, on_manifold, _pack, simulate
+from fuzzybct._kernel.layout import pack_arrays
+from fuzzybct.simulation import initial_state, on_manifold, simulate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_controller import _mixed_scenario, oracle_network  # noqa: E402
@@ -30,7 +31,7 @@ def _oracle_filters(sc, s):
     difference ``alphastar_1 - alpha_1`` alone decides ``sgn(eta_1)`` in eq. (17) after
     the first step (DESIGN.md section 4), so a start computed by the package's ``alpha``
     (one ulp off the oracle's) would couple the two sides through a sign."""
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     s = s.copy()
     for j in range(max(a.order for a in sc.agents) - 1):
         for _ in range(5):
@@ -49,7 +50,7 @@ def _oracle_filters(sc, s):
 def _oracle_em(sc, paths, seed, n_steps, dt):
     """Euler-Maruyama in NumPy on the oracle drift, the kernel's diffusion rows, and the
     same increments as simulate(), from the oracle's own filter start (R10)."""
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     s0 = _oracle_filters(sc, initial_state(sc))
     gens = simmod._generators(seed, 0, paths)
     dW = brownian_increments(gens, n_steps, pk.n_noise, dt)
@@ -85,7 +86,7 @@ def test_lane_kernel_follows_the_numpy_oracle_em(name):
     ds = simulate(sc, paths=2, seed=3, dt=dt, horizon=n * dt, record_every=dt, progress=False,
                   noise="pcg64")  # the oracle draws each path's NumPy PCG64 increments
     ref = _oracle_em(sc, 2, 3, n, dt)
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     for i, a in enumerate(sc.agents):
         got = ds.x.values[:, :, i, :a.order]
         want = ref[:, :, pk.block_off[i]:pk.block_off[i] + a.order]
@@ -166,7 +167,7 @@ def test_initial_filters_through_the_time_loop_equal_the_standalone_function():
     from fuzzybct.simulation import _kernel_model
 
     for sc in (load_scenario("numerical"), _mixed_scenario()):
-        pk = _pack(sc)
+        pk = pack_arrays(sc)
         _, m = _kernel_model(sc, noise_scale=1.0, mu_clip=1.0)
         s0 = np.ascontiguousarray(np.repeat(pk.s0.reshape(-1, 1), 3, 1), dtype=float)
         s0[0] += np.array([0.0, 0.1, -0.2])  # three lanes, three starts
@@ -311,7 +312,7 @@ def test_in_kernel_tree_increments_are_the_trees_grid_increments():
     from fuzzybct._kernel.rng import path_keys
 
     keys = path_keys(9, 0, 3)
-    R = _pack(_INC_SC).n_noise
+    R = pack_arrays(_INC_SC).n_noise
 
     def tree_increments(k0, nsteps):
         w = new_walker(R, 3)
@@ -327,7 +328,7 @@ def test_in_kernel_philox_increments_are_sqrt_dt_times_the_grid_normals():
     from fuzzybct._kernel.rng import grid_normals, path_keys
 
     keys = path_keys(9, 0, 3)
-    R = _pack(_INC_SC).n_noise
+    R = pack_arrays(_INC_SC).n_noise
 
     def philox_increments(k0, nsteps):
         out = np.zeros((3, nsteps, R))

@@ -8,11 +8,12 @@ from test_controller import _mixed_scenario
 from fuzzybct._kernel import rhs
 from fuzzybct._kernel.newton import lu_factor, lu_solve
 from fuzzybct.config import load_scenario
-from fuzzybct.simulation import _kernel_model, _pack
+from fuzzybct._kernel.layout import pack_arrays
+from fuzzybct.simulation import _kernel_model
 
 
 def _states(sc, L, seed):
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     rng = np.random.default_rng(seed)
     s = np.repeat(pk.s0.reshape(-1, 1), L, 1).astype(float)
     s = s + 0.05 * rng.standard_normal(s.shape) * (1.0 + np.abs(s))

@@ -8,12 +8,11 @@ equation); :func:`mat_metadata` carries the same into the ``.mat`` file.
 
 from __future__ import annotations
 
-import tomllib
-
 import numpy as np
 import xarray as xr
 
 from fuzzybct._kernel import status as _status
+from fuzzybct._outcome import model_units, nan_note, path_status
 
 __all__ = ["annotate", "mat_metadata", "VARIABLES"]
 
@@ -78,19 +77,6 @@ VARIABLES: dict[str, tuple[str, str, str]] = {
 }
 
 
-def _units(ds: xr.Dataset) -> tuple[str, str]:
-    """(output unit, input unit) of the scenario's models."""
-    try:
-        models = tomllib.loads(ds.attrs.get("scenario_toml", "")).get("agents", {}).get(
-            "model", "numerical")
-    except tomllib.TOMLDecodeError:
-        return "1", "1"
-    models = models if isinstance(models, list) else [models]
-    if models and all(m == "vehicle" for m in models):
-        return "m", "N"
-    return "1", "1"
-
-
 def annotate(ds: xr.Dataset) -> xr.Dataset:
     """Put ``units``, ``long_name`` and ``description`` on every variable, in place.
 
@@ -107,9 +93,7 @@ def annotate(ds: xr.Dataset) -> xr.Dataset:
     xarray.Dataset
         `ds` itself.
     """
-    from fuzzybct.stats import _nan_note, path_status
-
-    out_u, in_u = _units(ds)
+    out_u, in_u = model_units(ds)
     for name in list(ds.variables):
         if name not in VARIABLES:
             continue
@@ -126,7 +110,7 @@ def annotate(ds: xr.Dataset) -> xr.Dataset:
     st = path_status(ds)
     for name in ("max_abs_z_after_settling", "iae_transient"):
         if name in ds and np.isnan(ds[name].values).all():
-            note = _nan_note(ds, st) or "NaN: no path reached the time span of this statistic"
+            note = nan_note(ds, st) or "NaN: no path reached the time span of this statistic"
             ds[name].attrs["note"] = note
     return ds
 

@@ -1125,7 +1125,7 @@ def warmup():
     """Compile the kernel for the built-in models ahead (cached on disk for later runs)."""
     import time
 
-    from fuzzybct._kernel.compile import warmup as _warmup
+    from fuzzybct.simulation import warmup as _warmup
 
     t0 = time.perf_counter()
     _warmup()

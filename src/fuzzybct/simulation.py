@@ -25,17 +25,16 @@ progress bar and Ctrl-C) and returns the same dataset, with the step counts.
 from __future__ import annotations
 
 import time as _time
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 import xarray as xr
 
 from fuzzybct import __version__, _preflight
+from fuzzybct._kernel.layout import PackedArrays, pack_arrays
 from fuzzybct._metadata import annotate
-from fuzzybct.agents import BUILTIN_MODELS
 from fuzzybct.config import Scenario, load_scenario, record_times
-from fuzzybct.controller import block_layout, young_weights
+from fuzzybct.controller import block_layout
 from fuzzybct.errors import ScenarioError
 from fuzzybct.integrators import IMPLICIT_METHODS, brownian_increments, method_id
 
@@ -45,138 +44,6 @@ DIVERGENCE_LIMIT = 1e12
 """A path whose state exceeds this magnitude (or is not finite) is stopped as diverged."""
 
 STATUS_OK, STATUS_EXIT, STATUS_SATURATED = 0, 1, 2
-
-
-# ---------------------------------------------------------------------------
-# Packing a scenario into flat arrays for the kernel
-# ---------------------------------------------------------------------------
-
-
-@dataclass
-class _Packed:
-    """A scenario as flat arrays (the kernel's view).
-
-    Attributes
-    ----------
-    C : tuple
-        Constants passed to the per-agent right-hand side.
-    block_off : ndarray
-        Offset of each agent's state block in a path's state vector.
-    act_off, noise_off : ndarray
-        Offsets into the actuator and noise vectors.
-    n_state, n_act, n_noise : int
-        Total sizes.
-    s0 : ndarray
-        Initial state vector of a path.
-    """
-
-    C: tuple
-    block_off: np.ndarray
-    act_off: np.ndarray
-    noise_off: np.ndarray
-    n_state: int
-    n_act: int
-    n_noise: int
-    s0: np.ndarray
-    orders: np.ndarray
-    breakpoints: np.ndarray
-    rho: np.ndarray
-    nu: np.ndarray
-    perf_kind: int
-    perf_params: np.ndarray
-    leader_kind: int
-    leader_params: np.ndarray
-
-
-def _pack(sc: Scenario) -> _Packed:
-    """Flatten a :class:`~fuzzybct.config.Scenario` for the kernel.
-
-    Parameters
-    ----------
-    sc : Scenario
-
-    Returns
-    -------
-    _Packed
-    """
-    N = sc.n_agents
-    orders = np.array([a.order for a in sc.agents], dtype=np.int64)
-    block_len = 3 * orders + 2
-    boff = np.concatenate([[0], np.cumsum(block_len)]).astype(np.int64)
-    nact = np.array([a.n_actuators for a in sc.agents], dtype=np.int64)
-    aoff = np.concatenate([[0], np.cumsum(nact)]).astype(np.int64)
-    nnoise = np.array([a.noise_dim for a in sc.agents], dtype=np.int64)
-    noff = np.concatenate([[0], np.cumsum(nnoise)]).astype(np.int64)
-    dyn = [BUILTIN_MODELS[k].dynamics for k in sorted(BUILTIN_MODELS)]
-    model = np.empty(N, dtype=np.int64)
-    for i, a in enumerate(sc.agents):
-        if a.dynamics not in dyn:
-            dyn.append(a.dynamics)
-        model[i] = dyn.index(a.dynamics)
-    plens = np.array([len(a.params) for a in sc.agents], dtype=np.int64)
-    poff = np.concatenate([[0], np.cumsum(plens)]).astype(np.int64)
-    pflat = np.array([v for a in sc.agents for v in a.params] or [0.0], dtype=float)
-    indptr, indices, weights = sc.graph.csr()
-    soff = np.concatenate([[0], np.cumsum(orders)]).astype(np.int64)
-    ctl = sc.controller
-    k_all = np.concatenate([c.k for c in ctl]).astype(float)
-    eps_all = np.ascontiguousarray(young_weights(np.concatenate([c.eps for c in ctl])))
-    lam_all = np.concatenate([c.lam for c in ctl]).astype(float)
-    # tau has n-1 entries per agent; pad to n so that the step offsets are shared
-    tau_all = np.concatenate([np.append(c.tau, np.nan) for c in ctl]).astype(float)
-    adapt = np.array([[c.delta, c.delta_bar, c.Gamma, c.Gamma_bar, c.Psi, c.Psi_bar,
-                       c.eps_tanh, c.eps_u] for c in ctl], dtype=float)
-    sgn_l = np.concatenate([a.input_signs for a in sc.agents]).astype(float)
-    l_all = np.concatenate([np.asarray(a.input_gains, float) for a in sc.agents])
-    deg = np.diff(np.asarray(indptr))
-    dmax = int(max(1 + 2 * (deg.max() if deg.size else 0), orders.max())) + 1
-    fz = _pack_fuzzy(sc, dmax)
-    C = (orders, boff, aoff, noff, poff, model, np.asarray(indptr, np.int64),
-         np.asarray(indices, np.int64), np.asarray(weights, float),
-         np.asarray(sc.graph.q, float), np.asarray(sc.graph.leader, float),
-         k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat) + fz
-    # initial state: x(0); alphastar(0) = alpha(0) (R10) is set by the kernel's init
-    s0 = np.zeros(int(boff[-1]))
-    for i, a in enumerate(sc.agents):
-        lay = block_layout(a.order)
-        blk = s0[boff[i]:boff[i + 1]]
-        blk[lay["x"]] = a.x0
-        blk[lay["theta_hat"]] = ctl[i].theta_hat0
-        blk[lay["vartheta_hat"]] = ctl[i].vartheta_hat0
-        blk[lay["phi_hat"]] = ctl[i].phi_hat0
-    bp, rho, nu = sc.faults.piecewise()
-    M = int(aoff[-1])
-    rho_f = np.zeros((len(bp) - 1, M))
-    nu_f = np.zeros((len(bp) - 1, M))
-    for i in range(N):
-        for h in range(nact[i]):
-            rho_f[:, aoff[i] + h] = rho[:, i, h]
-            nu_f[:, aoff[i] + h] = nu[:, i, h]
-    return _Packed(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
-                  n_act=M, n_noise=int(noff[-1]), s0=s0, orders=orders,
-                  breakpoints=np.asarray(bp, float), rho=rho_f, nu=nu_f,
-                  perf_kind=int(sc.performance.kind_id),
-                  perf_params=np.asarray(sc.performance.params, float),
-                  leader_kind=sc.leader.kind_id, leader_params=sc.leader.params)
-
-
-def _pack_fuzzy(sc: Scenario, dmax: int) -> tuple:
-    """Constants of the two fuzzy bases; half-grid tables when the centres allow them."""
-    c1 = np.asarray(sc.drift_basis.centers, dtype=float)
-    c2 = np.asarray(sc.diffusion_basis.centers, dtype=float)
-    if sc.drift_basis.width != sc.diffusion_basis.width:
-        raise ScenarioError("both fuzzy bases must share one Gaussian width",
-                            field="controller.width")
-    inv2w2 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
-    h1, h2 = 2.0 * c1, 2.0 * c2
-    hmax = float(max(np.abs(h1).max(), np.abs(h2).max()))
-    halfgrid = bool(np.all(h1 == np.round(h1)) and np.all(h2 == np.round(h2)) and hmax <= 4
-                    and inv2w2 * dmax * (hmax / 2) ** 2 < 600)
-    d = np.arange(dmax)[:, None]
-    k1 = np.exp(-inv2w2 * d * c1[None, :] ** 2) if halfgrid else np.zeros((1, c1.size))
-    k2 = np.exp(-inv2w2 * d * c2[None, :] ** 2) if halfgrid else np.zeros((1, c2.size))
-    return (c1, c2, inv2w2, halfgrid, np.round(h1).astype(np.int64),
-            np.round(h2).astype(np.int64), k1, k2, hmax)
 
 
 def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0):
@@ -198,7 +65,7 @@ def closed_loop_rhs(scenario: Scenario, state, t: float, *, mu_clip: float = 1.0
         status code 4/5), ``drift`` (n_state,), ``diffusion`` (n_state, n_noise),
         ``u`` and ``omega`` (n_act,), ``z`` and ``e_star`` (N,).
     """
-    pk = _pack(scenario)
+    pk = pack_arrays(scenario)
     mod, m = _kernel_model(scenario, noise_scale=1.0, mu_clip=mu_clip)
     s = np.ascontiguousarray(state, dtype=float).reshape(-1, 1).copy()
     f = np.zeros((m.ns, 1))
@@ -231,11 +98,11 @@ def _kernel_model(sc: Scenario, *, noise_scale: float, mu_clip: float):
 
 def initial_state(scenario: Scenario) -> np.ndarray:
     """A path's initial state vector, with ``alphastar(0) = alpha(0)`` (R10)."""
-    pk = _pack(scenario)
+    pk = pack_arrays(scenario)
     return _initial_state(pk, scenario)
 
 
-def _initial_state(pk: _Packed, sc: Scenario, standalone: bool = False) -> np.ndarray:
+def _initial_state(pk: PackedArrays, sc: Scenario, standalone: bool = False) -> np.ndarray:
     """R10 on the scenario's start, through the explicit kernel (`standalone`: a small
     compiled function of its own, for the implicit loop; the same bits)."""
     from types import SimpleNamespace
@@ -484,7 +351,7 @@ def _simulate_lanes(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit,
     from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT
 
     scheme = registry.get_scheme(sc.method)
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     mod, m = _kernel_model(sc, noise_scale=float(sc.noise_scale), mu_clip=mu_clip)
     dt = sc.dt
     n_steps = int(round(sc.horizon / dt))
@@ -648,7 +515,7 @@ def _simulate_implicit(sc, *, paths, seed, first_path, mu_clip, on_funnel_exit, 
     from fuzzybct._kernel.rng import path_keys
     from fuzzybct._kernel.status import DIVERGED, FUNNEL_EXIT, STEP_UNDERFLOW
 
-    pk = _pack(sc)
+    pk = pack_arrays(sc)
     mod, m = _kernel_model(sc, noise_scale=float(sc.noise_scale), mu_clip=mu_clip)
     m = m._replace(rtol=float(sc.rtol), atol=float(sc.atol))
     la = _adaptive_module(mod)
@@ -890,10 +757,23 @@ def on_manifold(scenario: Scenario, passes: int | None = None) -> Scenario:
     sc = scenario
     for _ in range(passes or 2 * nmax):
         s = initial_state(sc)
-        pk = _pack(sc)
+        pk = pack_arrays(sc)
         for i, a in enumerate(sc.agents):
             for j in range(1, a.order):
                 x0[i][j] = float(s[pk.block_off[i] + a.order + j - 1])
         data["agents"]["x0"] = x0
         sc = parse_scenario(data, source=scenario.source)
     return sc
+
+
+def warmup() -> None:
+    """Compile (or load) the built-in kernel: the time loops (explicit EM, the explicit
+    ``"sk-rock"``, each a kernel of its own, and the implicit loop), the initial filters
+    and the one-point evaluation, with the spinner of
+    :class:`fuzzybct._kernel.compile.compile_notice` (``fuzzybct warmup``)."""
+    sc = load_scenario("vehicles")
+    simulate(sc, paths=1, horizon=sc.dt, progress=False)
+    simulate(sc, paths=1, horizon=sc.dt, method="sk-rock", progress=False)
+    simulate(sc, paths=1, horizon=sc.dt, record_every=sc.dt, method="trapezoidal",
+             progress=False)
+    closed_loop_rhs(sc, initial_state(sc), 0.0)

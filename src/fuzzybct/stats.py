@@ -35,7 +35,7 @@ import numpy as np
 import xarray as xr
 from scipy import stats as _sps
 
-from fuzzybct._kernel import status as _status
+from fuzzybct._outcome import model_units, nan_note, path_status
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["CONFIDENCE", "RULE", "Estimate", "mean_ci", "wilson_interval", "path_status",
@@ -159,47 +159,6 @@ def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE
     return k / n, max(0.0, float(ci.low)), min(1.0, float(ci.high))
 
 
-def path_status(ds: xr.Dataset) -> dict:
-    """Which paths ran to the horizon, left the funnel, diverged or hit the step floor.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        A result of :func:`fuzzybct.simulate`.  Uses the per-path ``status``
-        codes (:mod:`fuzzybct._kernel.status`) when present, else derives
-        them from ``funnel_exit_time``, ``diverged_time`` and
-        ``step_underflow_time`` (NaN = never).
-
-    Returns
-    -------
-    dict
-        ``n`` (paths), boolean arrays ``exited`` (left the funnel, status 1),
-        ``diverged`` (the integrator's failures: diverged, non-finite leader or
-        dynamics, statuses 2, 4, 5), ``underflow`` (the adaptive step fell below
-        ``dt_min``, status 3: neither a funnel exit nor a divergence, and never
-        a path that held), ``stopped`` (any of the three) and ``alive``
-        (status ok), and the counts ``n_exited``, ``n_diverged``,
-        ``n_underflow``, ``n_stopped``.
-    """
-    n = int(ds.sizes["path"]) if "path" in ds.sizes else 1
-    if "status" in ds and ds["status"].dims == ("path",):
-        code = np.asarray(ds["status"].values).astype(np.int64)
-        ex = code == _status.FUNNEL_EXIT
-        uf = code == _status.STEP_UNDERFLOW
-        dv = (code != _status.OK) & ~ex & ~uf
-    else:
-        def _hit(name):
-            return (np.isfinite(np.asarray(ds[name].values, float)) if name in ds
-                    else np.zeros(n, bool))
-        ex = _hit("funnel_exit_time")
-        uf = _hit("step_underflow_time") & ~ex
-        dv = _hit("diverged_time") & ~ex & ~uf
-    st = ex | dv | uf
-    return {"n": n, "exited": ex, "diverged": dv, "underflow": uf, "stopped": st,
-            "alive": ~st, "n_exited": int(ex.sum()), "n_diverged": int(dv.sum()),
-            "n_underflow": int(uf.sum()), "n_stopped": int(st.sum())}
-
-
 def stop_times(ds: xr.Dataset) -> np.ndarray:
     """Per path, the time its run stopped (NaN for a path that ran to the horizon).
 
@@ -225,21 +184,6 @@ def stop_times(ds: xr.Dataset) -> np.ndarray:
                 t = np.fmin(t, np.asarray(ds[name].values, float))
     t[st["alive"]] = np.nan
     return t
-
-
-def _nan_note(ds: xr.Dataset, st: dict) -> str:
-    """Why a precision statistic after T_s is NaN, or ``""``."""
-    ts = ds.attrs.get("settling_time")
-    hz = ds.attrs.get("horizon")
-    if ts is not None and hz is not None and float(hz) < float(ts):
-        return (f"NaN: the horizon {float(hz):g} s ends before the settling time "
-                f"T_s = {float(ts):g} s; run with a horizon > T_s")
-    if st["n"] and not (~st["stopped"]).any():
-        under = (f", {st['n_underflow']} hit the step floor" if st.get("n_underflow")
-                 else "")
-        return (f"NaN: no path ran to the horizon ({st['n_exited']} of {st['n']} left the "
-                f"funnel, {st['n_diverged']} diverged{under})")
-    return ""
 
 
 def summarize(ds: xr.Dataset) -> xr.Dataset:
@@ -289,10 +233,8 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
     pe, pe_lo, pe_hi = wilson_interval(st["n_exited"], P)
     pd, pd_lo, pd_hi = wilson_interval(st["n_diverged"], P)
     pu, pu_lo, pu_hi = wilson_interval(st["n_underflow"], P)
-    from fuzzybct._metadata import _units
-
-    note = _nan_note(ds, st)
-    out_u, in_u = _units(ds)   # the models' output and input units ("1", or m and N)
+    note = nan_note(ds, st)
+    out_u, in_u = model_units(ds)   # the models' output and input units ("1", or m and N)
     zattrs = {"units": out_u}
     if note and np.isnan(mean).all():
         zattrs["note"] = note

@@ -264,17 +264,3 @@ class compile_notice:
         except (OSError, ValueError):  # the estimate is cosmetic: never fail a run
             pass
 
-
-def warmup() -> None:
-    """Compile (or load) the built-in kernel: the time loops (explicit EM, the explicit
-    ``"sk-rock"``, each a kernel of its own, and the implicit loop), the initial filters
-    and the one-point evaluation, with the spinner of :class:`compile_notice`."""
-    from fuzzybct.config import load_scenario
-    from fuzzybct.simulation import closed_loop_rhs, initial_state, simulate
-
-    sc = load_scenario("vehicles")
-    simulate(sc, paths=1, horizon=sc.dt, progress=False)
-    simulate(sc, paths=1, horizon=sc.dt, method="sk-rock", progress=False)
-    simulate(sc, paths=1, horizon=sc.dt, record_every=sc.dt, method="trapezoidal",
-             progress=False)
-    closed_loop_rhs(sc, initial_state(sc), 0.0)

@@ -10,10 +10,15 @@ the compiled kernel is cached on disk once and reused for every scenario.
 from __future__ import annotations
 
 from collections import namedtuple
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["KernelModel", "pack", "linear_problem", "PROBLEM_CLOSED_LOOP", "PROBLEM_LINEAR"]
+from fuzzybct.agents import BUILTIN_MODELS
+from fuzzybct.controller import block_layout, young_weights
+from fuzzybct.errors import ScenarioError
+
+__all__ = ["KernelModel", "PackedArrays", "pack_arrays", "pack", "linear_problem", "PROBLEM_CLOSED_LOOP", "PROBLEM_LINEAR"]
 
 PROBLEM_CLOSED_LOOP = 0
 PROBLEM_LINEAR = 1
@@ -93,6 +98,134 @@ def halfgrid_polys(h1, h2, k1tab, k2tab):
 _EMPTY3 = np.zeros((1, 1, 1))
 
 
+@dataclass
+class PackedArrays:
+    """A scenario as flat arrays (the kernel's view).
+
+    Attributes
+    ----------
+    C : tuple
+        Constants passed to the per-agent right-hand side.
+    block_off : ndarray
+        Offset of each agent's state block in a path's state vector.
+    act_off, noise_off : ndarray
+        Offsets into the actuator and noise vectors.
+    n_state, n_act, n_noise : int
+        Total sizes.
+    s0 : ndarray
+        Initial state vector of a path.
+    """
+
+    C: tuple
+    block_off: np.ndarray
+    act_off: np.ndarray
+    noise_off: np.ndarray
+    n_state: int
+    n_act: int
+    n_noise: int
+    s0: np.ndarray
+    orders: np.ndarray
+    breakpoints: np.ndarray
+    rho: np.ndarray
+    nu: np.ndarray
+    perf_kind: int
+    perf_params: np.ndarray
+    leader_kind: int
+    leader_params: np.ndarray
+
+
+def pack_arrays(sc) -> PackedArrays:
+    """Flatten a :class:`~fuzzybct.config.Scenario` for the kernel.
+
+    Parameters
+    ----------
+    sc : fuzzybct.config.Scenario
+
+    Returns
+    -------
+    PackedArrays
+    """
+    N = sc.n_agents
+    orders = np.array([a.order for a in sc.agents], dtype=np.int64)
+    block_len = 3 * orders + 2
+    boff = np.concatenate([[0], np.cumsum(block_len)]).astype(np.int64)
+    nact = np.array([a.n_actuators for a in sc.agents], dtype=np.int64)
+    aoff = np.concatenate([[0], np.cumsum(nact)]).astype(np.int64)
+    nnoise = np.array([a.noise_dim for a in sc.agents], dtype=np.int64)
+    noff = np.concatenate([[0], np.cumsum(nnoise)]).astype(np.int64)
+    dyn = [BUILTIN_MODELS[k].dynamics for k in sorted(BUILTIN_MODELS)]
+    model = np.empty(N, dtype=np.int64)
+    for i, a in enumerate(sc.agents):
+        if a.dynamics not in dyn:
+            dyn.append(a.dynamics)
+        model[i] = dyn.index(a.dynamics)
+    plens = np.array([len(a.params) for a in sc.agents], dtype=np.int64)
+    poff = np.concatenate([[0], np.cumsum(plens)]).astype(np.int64)
+    pflat = np.array([v for a in sc.agents for v in a.params] or [0.0], dtype=float)
+    indptr, indices, weights = sc.graph.csr()
+    soff = np.concatenate([[0], np.cumsum(orders)]).astype(np.int64)
+    ctl = sc.controller
+    k_all = np.concatenate([c.k for c in ctl]).astype(float)
+    eps_all = np.ascontiguousarray(young_weights(np.concatenate([c.eps for c in ctl])))
+    lam_all = np.concatenate([c.lam for c in ctl]).astype(float)
+    # tau has n-1 entries per agent; pad to n so that the step offsets are shared
+    tau_all = np.concatenate([np.append(c.tau, np.nan) for c in ctl]).astype(float)
+    adapt = np.array([[c.delta, c.delta_bar, c.Gamma, c.Gamma_bar, c.Psi, c.Psi_bar,
+                       c.eps_tanh, c.eps_u, float(c.last_step == "r6"),
+                       float(c.last_step_kappa == "xi-q")] for c in ctl], dtype=float)
+    sgn_l = np.concatenate([a.input_signs for a in sc.agents]).astype(float)
+    l_all = np.concatenate([np.asarray(a.input_gains, float) for a in sc.agents])
+    deg = np.diff(np.asarray(indptr))
+    dmax = int(max(1 + 2 * (deg.max() if deg.size else 0), orders.max())) + 1
+    fz = _pack_fuzzy(sc, dmax)
+    C = (orders, boff, aoff, noff, poff, model, np.asarray(indptr, np.int64),
+         np.asarray(indices, np.int64), np.asarray(weights, float),
+         np.asarray(sc.graph.q, float), np.asarray(sc.graph.leader, float),
+         k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat) + fz
+    # initial state: x(0); alphastar(0) = alpha(0) (R10) is set by the kernel's init
+    s0 = np.zeros(int(boff[-1]))
+    for i, a in enumerate(sc.agents):
+        lay = block_layout(a.order)
+        blk = s0[boff[i]:boff[i + 1]]
+        blk[lay["x"]] = a.x0
+        blk[lay["theta_hat"]] = ctl[i].theta_hat0
+        blk[lay["vartheta_hat"]] = ctl[i].vartheta_hat0
+        blk[lay["phi_hat"]] = ctl[i].phi_hat0
+    bp, rho, nu = sc.faults.piecewise()
+    M = int(aoff[-1])
+    rho_f = np.zeros((len(bp) - 1, M))
+    nu_f = np.zeros((len(bp) - 1, M))
+    for i in range(N):
+        for h in range(nact[i]):
+            rho_f[:, aoff[i] + h] = rho[:, i, h]
+            nu_f[:, aoff[i] + h] = nu[:, i, h]
+    return PackedArrays(C=C, block_off=boff, act_off=aoff, noise_off=noff, n_state=int(boff[-1]),
+                  n_act=M, n_noise=int(noff[-1]), s0=s0, orders=orders,
+                  breakpoints=np.asarray(bp, float), rho=rho_f, nu=nu_f,
+                  perf_kind=int(sc.performance.kind_id),
+                  perf_params=np.asarray(sc.performance.params, float),
+                  leader_kind=sc.leader.kind_id, leader_params=sc.leader.params)
+
+
+def _pack_fuzzy(sc, dmax: int) -> tuple:
+    """Constants of the two fuzzy bases; half-grid tables when the centres allow them."""
+    c1 = np.asarray(sc.drift_basis.centers, dtype=float)
+    c2 = np.asarray(sc.diffusion_basis.centers, dtype=float)
+    if sc.drift_basis.width != sc.diffusion_basis.width:
+        raise ScenarioError("both fuzzy bases must share one Gaussian width",
+                            field="controller.width")
+    inv2w2 = 1.0 / (2.0 * sc.drift_basis.width ** 2)
+    h1, h2 = 2.0 * c1, 2.0 * c2
+    hmax = float(max(np.abs(h1).max(), np.abs(h2).max()))
+    halfgrid = bool(np.all(h1 == np.round(h1)) and np.all(h2 == np.round(h2)) and hmax <= 4
+                    and inv2w2 * dmax * (hmax / 2) ** 2 < 600)
+    d = np.arange(dmax)[:, None]
+    k1 = np.exp(-inv2w2 * d * c1[None, :] ** 2) if halfgrid else np.zeros((1, c1.size))
+    k2 = np.exp(-inv2w2 * d * c2[None, :] ** 2) if halfgrid else np.zeros((1, c2.size))
+    return (c1, c2, inv2w2, halfgrid, np.round(h1).astype(np.int64),
+            np.round(h2).astype(np.int64), k1, k2, hmax)
+
+
 def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel:
     """Build the :class:`KernelModel` of a scenario (problem 0, the closed loop).
 
@@ -112,9 +245,7 @@ def pack(sc, *, noise_scale: float, mu_clip: float, dyn_ids=None) -> KernelModel
     -------
     KernelModel
     """
-    from fuzzybct.simulation import _pack as pack_flat
-
-    pk = pack_flat(sc)
+    pk = pack_arrays(sc)
     (orders, boff, aoff, noff, poff, _model, indptr, indices, weights, qv, bv,
      k_all, eps_all, lam_all, tau_all, soff, adapt, sgn_l, l_all, pflat,
      c1, c2, inv2w2, halfgrid, h1, h2, k1tab, k2tab, hmax) = pk.C
@@ -180,7 +311,7 @@ def linear_problem(A, a=None, B=None, b=None, *, rtol: float = 1e-3,
         problem=PROBLEM_LINEAR, N=1, ns=d, R=R, rmax=R, M=0, nmax=d, n_out=4,
         order=_i([d]), boff=_i([0, d]), aoff=_i([0, 0]), noff=_i([0, R]), poff=_i([0, 0]),
         soff=_i([0]), model=_i([0]), indptr=_i([0, 0]), indices=zi, weights=z1, q=z1, b=z1,
-        k=z1, w=np.zeros((1, 4)), lam=z1, tau=np.ones(1), adapt=np.zeros((1, 8)),
+        k=z1, w=np.zeros((1, 4)), lam=z1, tau=np.ones(1), adapt=np.zeros((1, 10)),
         sgn_l=z1, l_gain=z1, pflat=z1, c1=z1, c2=z1, inv2w2=1.0, halfgrid=0, h1=zi, h2=zi,
         k1tab=_EMPTY2, k2tab=_EMPTY2, hmax=0.0, hpoly=_EMPTY_POLY, bp=_f([0.0, np.inf]), rho=np.ones((1, 1)),
         nu=np.zeros((1, 1)), perf_kind=3, perf_params=_f([1.0, 1.0, np.inf, 0.0, 0.0]),

@@ -4,8 +4,9 @@
 ``boff[i]:boff[i+1]`` like the agents of the closed loop (``A``'s off-diagonal blocks
 couple them, as the neighbours' states couple the followers), and block ``i`` driven by
 its own noise columns ``noff[i]:noff[i+1]``.  Used to order-test every scheme with the
-same step code that runs the closed loop, and to test the block Gauss-Seidel/Newton
-solver on a problem whose implicit step has a closed form.
+same step code that runs the closed loop (each registered scheme's ``step`` compiles
+for this model's type through :mod:`fuzzybct._kernel.schemes.problems`), and to test
+the block Gauss-Seidel/Newton solver on a problem whose implicit step has a closed form.
 """
 
 from __future__ import annotations
@@ -15,10 +16,7 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
-from .schemes.euler_maruyama import em_step  # noqa: F401 - the reference, re-exported
-
-__all__ = ["LinearModel", "linear_model", "rhs_network", "rhs_block", "be_step", "tr_step",
-           "tr_step_jfac", "em_step", "run_fixed"]
+__all__ = ["LinearModel", "linear_model", "rhs_network", "rhs_block"]
 
 LinearModel = namedtuple("LinearModel", ["problem", "N", "ns", "R", "rmax", "n_out", "order",
                                          "boff", "noff", "noise_scale", "rtol", "atol",
@@ -110,61 +108,3 @@ def rhs_block(m, i, t, s, fb, gb, out, status):
     """Block `i`'s drift and diffusion into ``fb[:nb]``, ``gb[:nb]`` (``nb`` = block size)."""
     _rows(m, m.boff[i], m.boff[i + 1], t, s, fb, gb, m.boff[i])
 
-
-# ---------------------------------------------------------------------------
-# The implicit steps on the linear test SDE (the same core as the closed loop's)
-
-from fuzzybct._kernel.schemes.theta import theta_core, theta_workspace_rows  # noqa: E402
-
-
-@nb.njit(cache=True, error_model="numpy")
-def be_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """Backward Euler (:func:`~fuzzybct._kernel.schemes.theta.theta_core`, theta = 1)."""
-    theta_core(1.0, 1.0, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def tr_step(m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """Trapezoidal (theta = 1/2)."""
-    theta_core(0.5, 1.0, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def tr_step_jfac(jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count):
-    """Trapezoidal with the Newton matrix built from ``jfac`` times the Jacobian (tests)."""
-    theta_core(0.5, jfac, m, t, h, s, f, g, dW, active, ws, s_new, err, info, count)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def run_fixed(step, m, x0, nsteps, dt, dW, count):
-    """Fixed steps ``k dt`` of `step` from ``x0 (ns, L)`` with increments ``dW (nsteps, R, L)``.
-
-    Returns the final state ``(ns, L)`` and the lanes' ``info`` (first non-zero one).
-    """
-    ns, L = x0.shape
-    lmax = 1
-    for i in range(m.N):
-        lmax = max(lmax, m.boff[i + 1] - m.boff[i])
-    ws = np.zeros((theta_workspace_rows(ns, m.rmax, lmax, m.N), L))
-    s = x0.copy()
-    s_new = np.zeros((ns, L))
-    f = np.zeros((ns, L))
-    g = np.zeros((ns, m.rmax, L))
-    out = np.zeros((m.n_out, L))
-    st = np.zeros(L, np.int64)
-    t = np.zeros(L)
-    h = np.full(L, dt)
-    err = np.zeros(L)
-    info = np.zeros(L, np.int64)
-    first = np.zeros(L, np.int64)
-    act = np.ones(L, np.uint8)
-    for k in range(nsteps):
-        for l in range(L):
-            t[l] = k * dt
-        rhs_network(m, t, s, f, g, out, st)
-        step(m, t, h, s, f, g, dW[k], act, ws, s_new, err, info, count)
-        for l in range(L):
-            if info[l] != 0 and first[l] == 0:
-                first[l] = info[l]
-        s[:, :] = s_new
-    return s, first
