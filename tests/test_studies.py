@@ -241,6 +241,28 @@ def test_rerun_decisions_take_the_tightest_run_and_test_two_tolerances(tmp_path)
         tp.read_topology_csv(tmp_path / "none.csv")
 
 
+def test_rerun_decisions_of_a_study_run_by_an_implicit_rule(tmp_path):
+    """A study run by the trapezoidal rule (the vehicles one) is its graphs' first
+    tolerance: a rerun at a second one confirms or moves a stop, and a graph that held in
+    the study and was not rerun is not counted as rerun."""
+    nan = float("nan")
+    study = _table(tmp_path, "study", [(1, "holds", nan, ""), (2, "step underflow", 0.70, ""),
+                                       (3, "step underflow", 0.60, "")],
+                   method="trapezoidal", rtol=1e-3, dt_min=1e-14)
+    tight = _table(tmp_path, "tight", [(2, "step underflow", 0.72, ""),   # 20 ms: agrees
+                                       (3, "holds", nan, "")],
+                   method="trapezoidal", rtol=1e-4, dt_min=1e-14)
+    groups = tp.rerun_decisions(tp.read_topology_csv(study), tp.read_topology_csv(tight))
+    assert [g["explicit"] for g in groups] == ["step underflow"]
+    g = groups[0]
+    assert (g["graphs"], g["rerun"], g["checked"], g["agree"]) == (2, 2, 2, 1)
+    assert g["outcomes"] == {"step underflow": 1, "holds": 1} and g["holding"] == [3]
+    md = tp.reruns_markdown(study, [tight])
+    assert "| the study | graphs |" in md and "explicit EM" not in md
+    assert "Graphs that hold: #1 by the study; #3 of the rerun graphs" in md
+    assert "`study.csv`" in md and "`tight.csv`" in md
+    assert tp.reruns_markdown(study, []) == ""                # no rerun, no table
+
 # --- noise study ------------------------------------------------------------------
 
 def test_noise_row_counts_and_flags_divergence():

@@ -931,7 +931,8 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
     Parameters
     ----------
     explicit : sequence of dict
-        Rows of the explicit study (:func:`read_topology_csv`).
+        Rows of the study whose graphs were rerun (:func:`read_topology_csv`): explicit
+        EM, or an implicit rule, whose rows then count as runs too.
     reruns : sequence of dict
         Rows of implicit runs of some of the same graphs (any number of tables;
         rows of explicit runs among them are ignored).
@@ -955,13 +956,15 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
     atol = STOP_AGREEMENT[0] if atol is None else atol
     rtol = STOP_AGREEMENT[1] if rtol is None else rtol
     runs: dict[int, dict[tuple, dict]] = {}
-    for r in reruns:
+    # a study run by an implicit rule is itself the first tolerance of its graphs
+    for r in [*explicit, *reruns]:
         if r.get("rtol") is not None:
             mine = runs.setdefault(r["index"], {})
             key = (r["rtol"], r["dt_min"])
             # the same settings over a longer horizon take the same steps and go further
             if key not in mine or (r.get("horizon") or 0.0) > (mine[key].get("horizon") or 0.0):
                 mine[key] = r
+    rerun = {r["index"] for r in reruns if r.get("rtol") is not None}
     groups: dict[str, dict] = {}
     for e in explicit:
         g = groups.setdefault(e["status"], {"explicit": e["status"], "graphs": 0, "rerun": 0,
@@ -970,7 +973,7 @@ def rerun_decisions(explicit: Sequence[dict], reruns: Sequence[dict], *,
                                             "holding": []})
         g["graphs"] += 1
         mine = runs.get(e["index"])
-        if not mine:
+        if not mine or e["index"] not in rerun:
             continue
         g["rerun"] += 1
         g["indices"].append(e["index"])
@@ -1004,7 +1007,8 @@ def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[st
     Parameters
     ----------
     explicit_csv : path
-        The explicit study's CSV.
+        The study's CSV (explicit EM, or an implicit rule whose runs are then the
+        first tolerance of its graphs).
     rerun_csvs : sequence of path
         Tables of implicit reruns of its graphs
         (``fuzzybct study topologies <example> --method trapezoidal --only ...``).
@@ -1025,15 +1029,20 @@ def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[st
         return ""
     from fuzzybct.analysis import STOP_AGREEMENT
 
-    used = sorted({r["file"] for r in reruns if r["index"] in
+    implicit = any(e["rtol"] is not None for e in explicit)
+    study = "the study" if implicit else "explicit EM"
+    used = sorted({r["file"] for r in [*explicit, *reruns] if r["index"] in
                    {i for g in groups for i in g["indices"]} and r["rtol"] is not None})
-    lines = ["The graphs that explicit EM did not see hold were simulated again by an "
-             "implicit rule with adaptive steps (noise off, one path): each graph's outcome "
-             "below is that of its run at the tightest tolerance (then the lowest dt_min), "
+    lines = [("The graphs that the study's implicit rule did not see hold were simulated "
+              "again by it at other tolerances" if implicit else
+              "The graphs that explicit EM did not see hold were simulated again by an "
+              "implicit rule with adaptive steps")
+             + " (noise off, one path): each graph's outcome below is that of its run at "
+             "the tightest tolerance (then the lowest dt_min), "
              "confirmed when the runs at its two tightest tolerances stop the same way within "
              f"{STOP_AGREEMENT[0] * 1e3:g} ms + {STOP_AGREEMENT[1] * 100:g} % "
              "(`fuzzybct.analysis.stop_agreement`).", "",
-             "| explicit EM | graphs | rerun | outcome of the rerun | stop [s] | "
+             f"| {study} | graphs | rerun | outcome of the rerun | stop [s] | "
              "run at two tolerances | of those, confirmed | coupling mode |",
              "|" + "---|" * 8]
     for g in groups:
@@ -1048,7 +1057,7 @@ def reruns_markdown(explicit_csv, rerun_csvs: Sequence, *, readings: Sequence[st
     not_rerun = {g["explicit"]: g["graphs"] - g["rerun"] for g in groups
                  if g["graphs"] > g["rerun"]}
     lines += ["", "Graphs that hold: " + (", ".join(f"#{i}" for i in kept) or "none")
-              + " by explicit EM; " + (", ".join(f"#{i}" for i in rerun_holds) or "none")
+              + f" by {study}; " + (", ".join(f"#{i}" for i in rerun_holds) or "none")
               + " of the rerun graphs" + (" (over the horizons of their tables)"
                                           if rerun_holds else "") + "."]
     if not_rerun:
