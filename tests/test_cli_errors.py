@@ -189,3 +189,30 @@ def test_a_long_path_keeps_its_file_name(as_path):
     assert "existing.nc" in msg and "..." in msg
     assert msg.startswith("--out = ") and msg.endswith(": file exists")
     assert len(msg) < len(long)
+
+
+@pytest.mark.parametrize("magic", [b"\x89HDF\r\n\x1a\n", b"CDF\x01", b"MATLAB 5.0 MAT-file"])
+def test_a_result_file_given_as_a_scenario_says_so(magic, tmp_path, capsys):
+    path = tmp_path / "mynet.nc"
+    path.write_bytes(magic + bytes(range(256)) * 4)   # not UTF-8 past the signature
+    rc, out, err = _run_cli(["check", str(path)], capsys)
+    msg = _one_error_line(rc, err)   # it was "'utf-8' codec can't decode byte 0x89"
+    assert msg.startswith(str(path) + ": this is a result file")
+    assert "not a scenario (TOML)" in msg and "utf-8" not in msg
+    with pytest.raises(ScenarioError, match="this is a result file"):
+        load_scenario(path)
+
+
+def test_a_summary_of_many_agents_is_bounded():
+    import numpy as np
+
+    from fuzzybct.cli import AGENTS_LISTED, _per_agent
+
+    few = _per_agent([0.1, 0.25])
+    assert few == "agent 1: 0.1, agent 2: 0.25"
+    values = np.linspace(0.0, 1.0, 10_000)
+    values[5] = np.nan
+    text = _per_agent(values)   # the summary of a 10 000-agent run was one 169 KB line
+    assert len(text) < 200 and "agent 10000" in text and "NaN for 1 of them" in text
+    assert text.startswith("over 10000 agents: largest 1 (agent 10000), median 0.5")
+    assert len(_per_agent(np.ones(AGENTS_LISTED)).split(", ")) == AGENTS_LISTED

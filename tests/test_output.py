@@ -190,3 +190,33 @@ def test_the_advice_after_every_path_stopped_fits_the_method_that_was_used():
     text = _all_stopped_hint(em, _stopped(n_exited=2))
     assert "smaller --dt (e.g. 1e-06)" in text and "--method trapezoidal" in text
     assert "--noise-scale 0" in text
+
+
+@pytest.mark.parametrize("columns", [60, 80])
+def test_the_stiffness_table_keeps_every_number_whole(columns, monkeypatch):
+    """With complex modes of four digits the table was wider than 80 columns and split
+    numbers across lines (``0.0001`` / ``7``)."""
+    import io
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from fuzzybct import cli
+
+    agents = [SimpleNamespace(agent=i, q=0.0123, u0=-1.23e5, z0_ratio=0.0952, xi_inf=157.08,
+                              fastest0=complex(-1.23e4, 4.5e3), limit0=1.7e-5,
+                              fastest_late=complex(-3.81e4, -2.2e4), limit_late=1.07e-5)
+              for i in (1, 10000)]
+    d = SimpleNamespace(agents=agents, network_fastest0=None, network_limit0=None,
+                        late_note="after T_s", coupling0=[], coupling_run=[],
+                        recommendations=[])
+    buf = io.StringIO()
+    monkeypatch.setattr(cli, "console", Console(file=buf, width=columns))
+    cli._print_diagnosis(d)
+    out = buf.getvalue()
+    assert max(len(line) for line in out.splitlines()) <= columns
+    assert "\u2026" not in out
+    assert "limit [s]" in " ".join(out.split())   # a unit, not markup
+    for number in ("0.0123", "-1.23e5", "0.0952", "157", "-1.23e4+4.5e3j", "1.7e-5",
+                   "-3.81e4-2.2e4j", "1.1e-5", "10000"):
+        assert any(number in line.split() for line in out.splitlines()), number

@@ -112,3 +112,66 @@ def test_summary_units_follow_the_models():
     assert s.max_abs_z_after_settling_mean.attrs["units"] == "m"
     assert s.max_abs_u.attrs["units"] == "N"
     assert stats.summarize(_result([[1.0]], [np.nan], [np.nan])).max_abs_u.attrs["units"] == "1"
+
+
+def test_summarize_opens_a_result_file_given_by_its_name(tmp_path):
+    ds = _result([[1.0], [3.0], [2.0]], [np.nan, 0.7, np.nan], [np.nan] * 3,
+                 fuzzybct_version="test")
+    path = tmp_path / "mynet.nc"
+    ds.to_netcdf(path, engine="h5netcdf")
+    for given in (str(path), path):   # it used to fail: 'str' object has no attribute 'sizes'
+        xr.testing.assert_identical(stats.summarize(given), stats.summarize(ds))
+
+
+def _sweep_result(exit_p, div_p, paths=4):
+    """Summaries of a 2-point sweep over controller.k, as run_sweep gathers them."""
+    k = ("controller_k", [3, 8], {"key": "controller.k"})
+    data = {"status": ("controller_k", np.array(["ok", "ok"], dtype=object)),
+            "max_abs_u": (("controller_k", "agent"), np.array([[2.0], [5e21]]))}
+    for name, v in (("funnel_exit_probability", exit_p), ("divergence_probability", div_p),
+                    ("step_underflow_probability", [0.0, 0.0])):
+        data[name] = ("controller_k", np.asarray(v, float))
+        data[name + "_ci95_low"] = ("controller_k", np.zeros(2))
+        data[name + "_ci95_high"] = ("controller_k", np.ones(2))
+    z = np.array([[0.5], [np.nan]])
+    for suffix in ("mean", "ci95_low", "ci95_high"):
+        data[f"max_abs_z_after_settling_{suffix}"] = (("controller_k", "agent"), z)
+    return xr.Dataset(data, coords={"controller_k": k, "agent": [1]},
+                      attrs={"grid_keys": '["controller.k"]', "paths": paths, "points": 2})
+
+
+def test_sweep_summary_reports_how_the_paths_of_a_point_ended():
+    header, rows = sweep.summary_rows(_sweep_result([0.25, 0.0], [0.25, 1.0]))
+    status, umax = header.index("status"), header.index("max abs(u)")
+    # a point whose every path diverged used to read "ok"
+    assert rows[0][status] == "ok 2/4, left the funnel 1/4, diverged 1/4"
+    assert rows[1][status] == "diverged 4/4"
+    # max |u| counts a stopped path's inputs up to its stop: said where it does
+    assert rows[0][umax] == "2 (incl. 2 stopped)"
+    assert rows[1][umax] == "5e+21 (incl. 4 stopped)"
+    assert rows[1][header.index("E max_{t>=T_s} abs(z_i1) (worst agent) [95 % CI]")] == "n/a"
+    header, rows = sweep.summary_rows(_sweep_result([0.0, 0.0], [0.0, 0.0]))
+    assert [r[status] for r in rows] == ["ok", "ok"] and rows[0][umax] == "2"
+
+
+def test_summarize_and_plot_refuse_a_sweep_result_clearly(tmp_path, capsys):
+    from fuzzybct import ScenarioError
+    from fuzzybct.cli import main
+    from fuzzybct.plotting import plot_all
+
+    ds = _sweep_result([0.0, 0.0], [0.0, 1.0])
+    ds["point_digest"] = ("controller_k", np.array(["a", "b"], dtype=object))
+    with pytest.raises(ScenarioError, match="this is a sweep result .* sweep-summary"):
+        plot_all(ds, tmp_path / "fig")
+    with pytest.raises(ScenarioError, match="a sweep result"):
+        stats.summarize(ds)
+    ds.attrs["fuzzybct_version"] = "test"
+    path = tmp_path / "sweep.nc"
+    ds.to_netcdf(path, engine="h5netcdf")
+    capsys.readouterr()
+    rc = main(["plot", str(path), "--out", str(tmp_path / "fig")])
+    err = capsys.readouterr().err
+    assert rc == 2, err   # it was 1: "unexpected AttributeError ... (a bug in fuzzybct)"
+    assert err.startswith(f"error: RESULT = {str(path)!r}: this is a sweep result")
+    assert "fuzzybct sweep-summary" in err and "Traceback" not in err
+    assert not (tmp_path / "fig").exists()

@@ -162,28 +162,52 @@ def check(scenario: str = typer.Argument(..., help="Built-in name or TOML file."
         _print_diagnosis(d)
 
 
+def _num(x, fmt: str = ".3g") -> str:
+    """A number in few characters: ``1.23e3`` for ``1.23e+03``, ``1.7e-5`` for ``1.7e-05``."""
+    text = f"{x:{fmt}}"
+    if "e" in text:
+        mant, exp = text.split("e")
+        text = f"{mant}e{int(exp)}"
+    return text
+
+
 def _mode(lam) -> str:
     if lam is None or not np.isfinite(lam.real):
         return "-"
-    return f"{lam.real:.3g}{lam.imag:+.2g}j" if lam.imag else f"{lam.real:.3g}"
+    if not lam.imag:
+        return _num(lam.real)
+    im = _num(lam.imag, ".2g")
+    return f"{_num(lam.real)}{'' if im.startswith('-') else '+'}{im}j"
 
 
 def _print_diagnosis(d) -> None:
     """The table and the recommendations of :func:`fuzzybct.diagnosis.diagnose`."""
     console.print("stiffness diagnosis (drift Jacobian without the sgn terms; EM limit: the "
                   "largest stable explicit step)", markup=False, highlight=False)
-    t = Table(show_header=True, header_style="bold",
-              caption="|u(0)|: max_h |u_ih(0)|; xi_inf: xi at sigma_inf (eq. 15); mode: "
-                      "fastest eigenvalue [1/s] at t = 0 and after T_s; limit [s]",
-              caption_justify="left")
-    for col in ("agent", "q_i", "|u(0)|", "|z(0)|/ sigma(0)", "xi_inf", "mode t=0",
-                "limit t=0", "mode late", "limit late"):
-        t.add_column(col, justify="right", overflow="fold")
+    # two tables of few, unbreakable columns: each fits 60 columns whatever the numbers
+    # (a mode is at most 14 characters, -1.23e4+4.5e3j), so that none is split
+    from rich import box
+    from rich.text import Text
+
+    def table(caption, cols):
+        t = Table(show_header=True, header_style="bold", box=box.SIMPLE_HEAD,
+                  show_edge=False, padding=(0, 1, 0, 0), caption=Text(caption),
+                  caption_justify="left")   # Text: "[s]" is a unit, not markup
+        for col in cols:
+            t.add_column(col, justify="right", no_wrap=True)
+        return t
+
+    t = table("|u(0)|: max_h |u_ih(0)|; z/sigma(0): |z_i1(0)| / sigma(0); xi_inf: xi at "
+              "sigma_inf (eq. 15)", ("agent", "q_i", "|u(0)|", "z/sigma(0)", "xi_inf"))
     for a in d.agents:
-        t.add_row(str(a.agent), f"{a.q:.3g}", f"{a.u0:.3g}", f"{a.z0_ratio:.3g}",
-                  f"{a.xi_inf:.3g}", _mode(a.fastest0), f"{a.limit0:.2g}",
+        t.add_row(str(a.agent), _num(a.q), _num(a.u0), _num(a.z0_ratio), _num(a.xi_inf))
+    console.print(t)
+    t = table("mode: fastest eigenvalue [1/s] at t = 0 and after T_s (late); limit: the EM "
+              "limit [s]", ("agent", "mode 0", "limit 0", "mode late", "limit late"))
+    for a in d.agents:
+        t.add_row(str(a.agent), _mode(a.fastest0), _num(a.limit0, ".2g"),
                   _mode(a.fastest_late),
-                  f"{a.limit_late:.2g}" if a.limit_late is not None else "-")
+                  _num(a.limit_late, ".2g") if a.limit_late is not None else "-")
     console.print(t)
     if d.network_fastest0 is not None:
         console.print(f"network at t = 0: fastest mode {_mode(d.network_fastest0)} 1/s, "
@@ -533,12 +557,31 @@ def _run_summary(ds, summary, paths, sc=None, interrupted_by=None) -> dict:
     n = summary.paths_past_settling.values
     say(f"mean of max_(t >= T_s) |z_i1| over the {int(n.max()) if n.size else 0} path(s) "
         f"that ran past T_s to the horizon (sigma_inf = {ds.attrs['sigma_inf']:g}): "
-        + ", ".join(f"agent {i + 1}: {v:.3g}" for i, v in enumerate(var.values)))
+        + _per_agent(var.values))
     if "note" in var.attrs:
         say(f"  {var.attrs['note']}")
     elif st["n_stopped"]:
         say(f"  ({RULE})")
     return st
+
+
+AGENTS_LISTED = 20
+"""Most agents a summary line lists one by one; beyond, it gives the range."""
+
+
+def _per_agent(values, fmt: str = ".3g") -> str:
+    """``agent 1: 0.12, agent 2: 0.3`` for up to :data:`AGENTS_LISTED` agents; for more,
+    the largest, the median and the smallest (with their agents) and the NaN count."""
+    v = np.asarray(values, dtype=float).ravel()
+    if v.size <= AGENTS_LISTED:
+        return ", ".join(f"agent {i + 1}: {x:{fmt}}" for i, x in enumerate(v))
+    ok = np.isfinite(v)
+    nan = f"; NaN for {int((~ok).sum())} of them" if (~ok).any() else ""
+    if not ok.any():
+        return f"NaN for all {v.size} agents"
+    hi, lo = int(np.nanargmax(v)), int(np.nanargmin(v))
+    return (f"over {v.size} agents: largest {v[hi]:{fmt}} (agent {hi + 1}), median "
+            f"{np.nanmedian(v):{fmt}}, smallest {v[lo]:{fmt}} (agent {lo + 1}){nan}")
 
 
 def _all_stopped_hint(ds, st) -> str:

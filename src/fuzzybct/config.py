@@ -753,6 +753,11 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return parse_scenario(data, source=source)
 
 
+_RESULT_MAGIC = (b"\x89HDF\r\n\x1a\n", b"CDF\x01", b"CDF\x02", b"CDF\x05",
+                 b"MATLAB 5.0 MAT-file", b"MATLAB 7.3 MAT-file")
+"""The first bytes of netCDF-4 / HDF5, classic netCDF and MATLAB files (results)."""
+
+
 def _read(name_or_path) -> tuple[str, str]:
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
@@ -767,6 +772,10 @@ def _read(name_or_path) -> tuple[str, str]:
                             f"{', '.join(builtin_scenarios())}", source=name)
     try:
         raw = path.read_bytes()
+        if raw.startswith(_RESULT_MAGIC):
+            raise ScenarioError("this is a result file (netCDF / HDF5 or MATLAB), not a "
+                                "scenario (TOML); open it with fuzzybct.load_result or "
+                                "`fuzzybct plot`", source=str(path))
         if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
             raise ScenarioError("the file is UTF-16 (it starts with a UTF-16 byte-order mark); "
                                 "save it as UTF-8", source=str(path))

@@ -694,6 +694,22 @@ def _refuse_existing(files) -> None:
                                 value=str(f))
 
 
+def _require_run_result(ds: xr.Dataset) -> None:
+    """Refuse a dataset these figures cannot draw: a sweep's summaries, or anything
+    without the time series of a run (``time``, ``y``, ``y_r``)."""
+    source = str(ds.encoding.get("source", ""))
+    where = {"value": source} if source else {}
+    if "point_digest" in ds or "grid_keys" in ds.attrs:
+        raise ScenarioError("this is a sweep result (fuzzybct sweep), not a run's: use "
+                            "`fuzzybct sweep-summary RESULT --out FOLDER` for its table and "
+                            "figures", field="RESULT", **where)
+    missing = [v for v in ("time", "y", "y_r") if v not in ds.variables]
+    if missing:
+        raise ScenarioError(f"has no {', '.join(map(repr, missing))}: not the result of a "
+                            "run (fuzzybct run / fuzzybct.simulate), which these figures "
+                            "draw", field="RESULT", **where)
+
+
 def plot_all(ds: xr.Dataset, folder, *, overwrite: bool = True) -> list[Path]:
     """Write every figure of a result into `folder` (PNG + PDF each).
 
@@ -715,7 +731,14 @@ def plot_all(ds: xr.Dataset, folder, *, overwrite: bool = True) -> list[Path]:
     -------
     list of Path
         The files written, in that order.
+
+    Raises
+    ------
+    ScenarioError
+        For a sweep result (``fuzzybct sweep-summary`` draws those) or a dataset
+        without a run's time series; for an existing file when not `overwrite`.
     """
+    _require_run_result(ds)
     if not overwrite:
         stems = ["outputs", "errors_comparison" if _is_comparison(ds) else "errors"]
         stems += [f"actuators_agent{int(a)}" for a in ds.agent.values]

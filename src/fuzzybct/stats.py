@@ -29,6 +29,7 @@ both two-sided at :data:`CONFIDENCE`.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -186,15 +187,16 @@ def stop_times(ds: xr.Dataset) -> np.ndarray:
     return t
 
 
-def summarize(ds: xr.Dataset) -> xr.Dataset:
+def summarize(ds: "xr.Dataset | str | os.PathLike") -> xr.Dataset:
     """Monte Carlo summaries of one result, under the one rule of this module.
 
     Parameters
     ----------
-    ds : xarray.Dataset
+    ds : xarray.Dataset, str or path
         A result of :func:`fuzzybct.simulate` (needs ``max_abs_z_after_settling``
         and ``max_abs_u`` per (path, agent), ``funnel_exit_time`` and
-        ``diverged_time`` or ``status`` per path).
+        ``diverged_time`` or ``status`` per path), or the file of one
+        (opened with :func:`fuzzybct.io.load_result`).
 
     Returns
     -------
@@ -213,7 +215,22 @@ def summarize(ds: xr.Dataset) -> xr.Dataset:
         nothing; 0 for fixed steps), each with its 95 % Wilson interval, and
         ``wall_time_s``.  A NaN statistic carries a ``note`` attribute saying
         why; ``attrs["rule"]`` states the rule (:data:`RULE`).
+
+    Raises
+    ------
+    ScenarioError
+        For a file that is not a result of a run (a sweep's summaries among them).
     """
+    if isinstance(ds, (str, os.PathLike)):
+        from fuzzybct.io import load_result
+
+        ds = load_result(ds)
+    if "max_abs_z_after_settling" not in ds or "path" not in ds.sizes:
+        what = ("a sweep result: its points are summarised already (fuzzybct "
+                "sweep-summary)" if "point_digest" in ds else "not the result of a run")
+        source = str(ds.encoding.get("source", ""))
+        raise ScenarioError(f"{what}; summarize takes a result of fuzzybct.simulate",
+                            field="ds", **({"value": source} if source else {}))
     st = path_status(ds)
     z = np.asarray(ds["max_abs_z_after_settling"].transpose("path", "agent").values, float)
     P, N = z.shape

@@ -1033,8 +1033,12 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
     header : list of str
     rows : list of list of str
         ``E max |z|`` is the largest over agents of the per-agent mean (with that
-        agent's Student-t interval); the probabilities (left the funnel, diverged,
-        and step underflow where the result has it) carry Wilson intervals.
+        agent's Student-t interval) over the paths that ran to the horizon; the
+        probabilities (left the funnel, diverged, and step underflow where the
+        result has it) carry Wilson intervals.  ``status`` says how the paths of a
+        computed point ended (``ok``, or e.g. ``ok 2/4, diverged 2/4``, ``diverged
+        4/4``) and ``max abs(u)``, which counts a stopped path's inputs up to its
+        stop, says how many stopped paths it includes.
 
     Raises
     ------
@@ -1054,7 +1058,8 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
         sel = {d: i for d, i in zip(dims, index)}
         pt = ds.isel(sel)
         row = [_cell(pt[d].values) for d in dims]
-        row += [str(pt.status.values), str(ds.attrs.get("paths", ""))]
+        n_stopped = _stopped_count(pt, ds.attrs.get("paths"))
+        row += [_status_cell(pt, ds.attrs.get("paths")), str(ds.attrs.get("paths", ""))]
         z = pt.max_abs_z_after_settling_mean.values
         if np.isfinite(z).any():
             a = int(np.nanargmax(z))
@@ -1069,9 +1074,52 @@ def summary_rows(ds: xr.Dataset) -> tuple[list[str], list[list[str]]]:
                        f"{v:.3g} [{float(pt[name + '_ci95_low']):.3g}, "
                        f"{float(pt[name + '_ci95_high']):.3g}]")
         u = pt.max_abs_u.values
-        row.append(f"{np.nanmax(u):.4g}" if np.isfinite(u).any() else "n/a")
+        cell = f"{np.nanmax(u):.4g}" if np.isfinite(u).any() else "n/a"
+        if n_stopped and cell != "n/a":   # what a diverged path's actuators saw, flagged
+            cell += f" (incl. {n_stopped} stopped)"
+        row.append(cell)
         rows.append(row)
     return header, rows
+
+
+_STOP_KINDS = (("funnel_exit_probability", "left the funnel"),
+               ("divergence_probability", "diverged"),
+               ("step_underflow_probability", "step underflow"))
+
+
+def _stop_counts(pt: xr.Dataset, paths) -> list[tuple[str, int]]:
+    """``(kind, paths)`` of each way the paths of a point stopped (from its probabilities)."""
+    try:
+        n = int(paths)
+    except (TypeError, ValueError):
+        return []
+    out = []
+    for name, word in _STOP_KINDS:
+        if name in pt:
+            v = float(pt[name].values)
+            k = int(round(v * n)) if math.isfinite(v) else 0
+            if k:
+                out.append((word, k))
+    return out
+
+
+def _stopped_count(pt: xr.Dataset, paths) -> int:
+    return sum(k for _, k in _stop_counts(pt, paths))
+
+
+def _status_cell(pt: xr.Dataset, paths) -> str:
+    """``failed`` (with the error elsewhere), ``ok``, or how the paths ended:
+    ``diverged 4/4``, ``ok 2/4, left the funnel 2/4``."""
+    status = str(pt.status.values)
+    if status != "ok":
+        return status
+    counts = _stop_counts(pt, paths)
+    if not counts:
+        return "ok"
+    n = int(paths)
+    ok = n - sum(k for _, k in counts)
+    return ", ".join(([f"ok {ok}/{n}"] if ok > 0 else [])
+                     + [f"{word} {k}/{n}" for word, k in counts])
 
 
 def _cell(v) -> str:
