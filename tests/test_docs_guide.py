@@ -72,6 +72,11 @@ def _run_bash(block, monkeypatch):
         if not line:
             continue
         args = shlex.split(line)
+        if args in ([".", ".venv/bin/activate"], ["source", ".venv/bin/activate"]):
+            # the environment of the set-up block (python3 -m venv .venv); this test
+            # runs in the interpreter that has fuzzybct installed
+            assert "-m venv .venv" in DOCS["readme"].read_text(), line
+            continue
         if args[0] == "fuzzybct":
             res = CliRunner().invoke(app, args[1:])
             assert res.exit_code == 0, f"{line}\n{res.output}"
@@ -151,3 +156,31 @@ def test_the_dynamics_shown_in_the_guide_are_those_of_the_example():
 @pytest.mark.parametrize("script", ["own_agent.py", "ring50.py", "fault_severity.py"])
 def test_each_example_is_run_by_the_guide(script):
     assert f"python examples/{script} --quick" in DOCS["guide"].read_text()
+
+
+def test_the_readme_first_run_activates_the_venv_and_gives_finite_statistics(tmp_path,
+                                                                            monkeypatch):
+    """The first run used to end at 0.05 s, before T_s = 0.8 s: its precision statistic
+    was NaN; and it used a bare ``fuzzybct`` without saying to activate the venv."""
+    import numpy as np
+
+    from fuzzybct.config import load_scenario
+
+    blocks = _blocks(DOCS["readme"])
+    shell = next(b for b in blocks if b["lang"] == "bash" and "fuzzybct run" in b["code"])
+    lines = [ln.strip() for ln in shell["code"].splitlines() if ln.strip()]
+    assert lines[0] == ". .venv/bin/activate"
+    t_s = load_scenario("numerical").performance.settling_time
+    run = next(ln for ln in lines if ln.startswith("fuzzybct run numerical"))
+    assert float(re.search(r"--horizon (\S+)", run).group(1)) > t_s
+    code = next(b for b in blocks if b["lang"] == "python" and "summarize" in b["code"])
+    monkeypatch.chdir(tmp_path)
+    src = tmp_path / "_first_run.py"
+    src.write_text(code["code"], encoding="utf-8")
+    ns: dict = {"__name__": "readme_first_run"}
+    exec(compile(code["code"], str(src), "exec"), ns)  # noqa: S102
+    s = ns["s"]
+    assert np.isfinite(s.max_abs_z_after_settling_mean.values).all()
+    sigma_inf = load_scenario("numerical").performance.sigma_inf
+    assert (s.max_abs_z_after_settling_mean.values < sigma_inf).all()   # Theorem 1
+    assert "/reproduce/" in (ROOT / ".gitignore").read_text().splitlines()
