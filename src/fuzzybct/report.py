@@ -384,7 +384,8 @@ def _check_out(out: Path, overwrite: bool) -> None:
 def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool = False,
               overwrite: bool = False, log: Callable[[str], None] | None = None,
               progress: bool | None = None, workers: int = 1, scheduler: str | None = None,
-              paths_per_task: int | None = None) -> dict[str, Path]:
+              paths_per_task: int | None = None,
+              saved_results: str | Path | None = None) -> dict[str, Path]:
     """Run the plan, save every result and figure, and write the report.
 
     Parameters
@@ -398,7 +399,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     topologies : bool
         Also run the topology studies (:mod:`fuzzybct.studies.topologies`,
         several minutes each) into `out`; otherwise the report includes the
-        saved tables ``docs/results/topologies_<example>.md`` if present.
+        saved tables ``topologies_<example>.md`` of `saved_results` if given.
     overwrite : bool
         Replace an earlier reproduction in `out`.
     log : callable, optional
@@ -413,6 +414,10 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     paths_per_task : int, optional
         Paths of one task (default: all the paths of a run in one task); the
         results do not depend on it.
+    saved_results : path, optional
+        A folder of saved study tables (a checkout's ``docs/results``) whose topology
+        tables and implicit reruns the report includes where `out` has none; default:
+        none, the report reads `out` alone.
 
     Returns
     -------
@@ -434,6 +439,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
     blocks(1, paths_per_task)               # checks --paths-per-task
     ex = Executor(workers, scheduler, log=say)   # checks --workers (starts nothing yet)
     out = Path(out)
+    saved = _saved_folder(saved_results)
     _check_out(out, overwrite)
     (out / "results").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -441,15 +447,16 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
         say(line)
     specs = plan.all_runs
     n_steps = len(specs) + (plan.noise is not None) + 2 * bool(topologies)
-    for k, r in enumerate(specs):
-        say(f"[{k + 1}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise "
-            f"{_noise_text(r)}, {_step_text(r)}, {r.horizon:g} s, {r.paths} path(s)")
+    say(f"{len(specs)} runs start together on the execution layer; each is numbered "
+        f"[k/{n_steps}] when it finishes")
     runs = [{"scenario": load_scenario(r.scenario), "paths": r.paths,
              "simulate": {"seed": r.seed, "dt": r.dt, "horizon": r.horizon,
                           "noise_scale": r.noise_scale, "method": r.method,
                           "record_every": r.record_every, "ftpf": r.ftpf,
                           **({"rtol": r.rtol} if r.adaptive else {})}}
             for r in specs]
+
+    done = [0]
 
     def finished(k: int, ds: xr.Dataset) -> None:
         r = specs[k]
@@ -460,9 +467,12 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
             ds.attrs["reproduce_check_of"] = r.id[:-len("-check")]
         save_dataset(ds, out / "results" / f"{r.id}.nc", overwrite=overwrite)
         fe = an.funnel_exit_probability(ds)
-        say(f"    {r.id} simulated in {ds.attrs['wall_time_s']:.1f} s: left the funnel "
-            f"{fe['exited']}/{fe['n']}, diverged {fe['diverged']}/{fe['n']}, step underflow "
-            f"{fe['underflow']}/{fe['n']}")
+        done[0] += 1
+        say(f"[{done[0]}/{n_steps}] {r.id}: {r.scenario}, FTPF {r.ftpf}, noise "
+            f"{_noise_text(r)}, {_step_text(r)}, {r.horizon:g} s, {r.paths} path(s), "
+            f"simulated in {ds.attrs['wall_time_s']:.1f} s ({time.perf_counter() - t0:.0f} s "
+            f"since the start): left the funnel {fe['exited']}/{fe['n']}, diverged "
+            f"{fe['diverged']}/{fe['n']}, step underflow {fe['underflow']}/{fe['n']}")
         if r.figures:
             t1 = time.perf_counter()
             plot_all(ds, out / "figures" / r.id)
@@ -474,7 +484,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
             from fuzzybct.studies.noise import noise_study, write_noise
 
             n = plan.noise
-            say(f"[{len(specs) + 1}/{n_steps}] noise study of {n.scenario}")
+            say(f"[{len(specs) + 1}/{n_steps}] noise study of {n.scenario} (starts now)")
             res = noise_study(n.scenario, n.scales, paths=n.paths, dt=n.dt,
                               horizon=n.horizon, seed=n.seed, record_every=n.record_every,
                               method=n.method, rtol=n.rtol,
@@ -491,7 +501,7 @@ def reproduce(out, *, plan: Plan | None = None, paths: int = 4, topologies: bool
                 write_topologies(res, meta, out, overwrite=overwrite)
         if ex.compile_summary():
             say(ex.compile_summary())
-    files = build_report(out)
+    files = build_report(out, saved_results=saved)
     say(f"total wall time {time.perf_counter() - t0:.0f} s")
     for f in files.values():
         say(f"wrote {f}")
@@ -812,43 +822,48 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
     return lines
 
 
-def _find_topologies(out: Path, example: str) -> tuple[Path | None, str]:
+def _saved_folder(saved_results) -> Path | None:
+    """`saved_results` as a folder, or None; a folder that is not there is refused."""
+    if saved_results is None:
+        return None
+    saved = Path(saved_results)
+    if not saved.is_dir():
+        raise ScenarioError("is not a folder", field="--saved-results", value=str(saved))
+    return saved
+
+
+def _find_topologies(out: Path, example: str, saved: Path | None) -> tuple[Path | None, str]:
     p = out / f"topologies_{example}.md"
     if p.is_file():
         return p, "computed by this reproduction (--topologies)"
-    repo = _saved_results() / f"topologies_{example}.md"
-    if repo.is_file():
-        return repo, ("the saved table docs/results/topologies_" + example + ".md of "
-                      f"`fuzzybct study topologies {example}` (not recomputed by this run; "
-                      "use --topologies)")
+    if saved is not None and (saved / f"topologies_{example}.md").is_file():
+        return saved / f"topologies_{example}.md", (
+            f"the saved table {(saved / f'topologies_{example}.md').as_posix()} of "
+            f"`fuzzybct study topologies {example}` (not recomputed by this run; "
+            "use --topologies)")
     return None, ""
 
 
-def _saved_results() -> Path:
-    """The saved study tables of a source checkout (``docs/results``)."""
-    return Path(__file__).resolve().parents[2] / "docs" / "results"
-
-
 _READINGS = ("topologies_too_stiff.md", "topologies_diverged.md")
-"""Documents in docs/results that read the implicit reruns of the topology studies."""
+"""Documents among the saved results that read the implicit reruns of the topology studies."""
 
 
-def _rerun_section(out: Path, table: Path, example: str) -> list[str]:
-    """What implicit reruns (in `out`, else saved in docs/results) decided about the
+def _rerun_section(out: Path, table: Path, example: str, saved: Path | None) -> list[str]:
+    """What implicit reruns (in `out`, else among the `saved` results) decided about the
     graphs of the explicit topology table `table`."""
     from fuzzybct.studies.topologies import reruns_markdown
 
     explicit_csv = table.with_suffix(".csv")
     if not explicit_csv.is_file():
         return []
-    saved = _saved_results()
     reruns = {}
-    for folder in (saved, out):                       # a rerun in `out` replaces a saved one
+    folders = ([saved] if saved is not None else []) + [out]
+    for folder in folders:                            # a rerun in `out` replaces a saved one
         for f in sorted(folder.glob(f"topologies_{example}_*.csv")):
             reruns[f.name] = f
-    md = reruns_markdown(explicit_csv, list(reruns.values()),
-                         readings=[f"docs/results/{r}" for r in _READINGS
-                                   if (saved / r).is_file()])
+    readings = ([(saved / r).as_posix() for r in _READINGS if (saved / r).is_file()]
+                if saved is not None else [])
+    md = reruns_markdown(explicit_csv, list(reruns.values()), readings=readings)
     if not md:
         return []
     return [f"#### `{example}`: the undecided graphs rerun by an implicit rule", "",
@@ -860,7 +875,7 @@ def _demote(md: str, levels: int = 2) -> str:
                      for line in md.splitlines())
 
 
-def report_markdown(out) -> str:
+def report_markdown(out, saved_results: str | Path | None = None) -> str:
     """The report as markdown, computed from the files in `out`.
 
     Parameters
@@ -868,6 +883,9 @@ def report_markdown(out) -> str:
     out : path
         A reproduction folder (``results/*.nc``, optional ``noise/*.nc``,
         figures, topology tables).
+    saved_results : path, optional
+        A folder of saved topology tables and implicit reruns (a checkout's
+        ``docs/results``), used where `out` has none; default: `out` alone.
 
     Returns
     -------
@@ -881,6 +899,7 @@ def report_markdown(out) -> str:
     from fuzzybct import __version__
 
     out = Path(out)
+    saved = _saved_folder(saved_results)
     runs = load_runs(out)
     claim_runs = [ds for ds in runs if not _is_check(ds)]
     L: list[str] = []
@@ -994,13 +1013,13 @@ def report_markdown(out) -> str:
     # --- topologies
     L += ["## Topology study (R13)", ""]
     for ex in EXAMPLES:
-        p, where = _find_topologies(out, ex)
+        p, where = _find_topologies(out, ex, saved)
         if p is None:
             L += [f"`{ex}`: not available (run `fuzzybct study topologies {ex}` or "
                   "`fuzzybct reproduce --topologies`).", ""]
             continue
         L += [f"From {where}.", "", _demote(p.read_text(encoding="utf-8")).strip(), ""]
-        L += _rerun_section(out, p, ex)
+        L += _rerun_section(out, p, ex, saved)
     # --- figures
     L += ["## Figures", ""]
     for ds in runs:
@@ -1034,13 +1053,15 @@ def _write_claims_csv(out: Path, cells: list) -> Path:
     return p
 
 
-def build_report(out) -> dict[str, Path]:
+def build_report(out, saved_results: str | Path | None = None) -> dict[str, Path]:
     """Write ``report.md``, ``report.html`` and ``claims.csv`` from the files in `out`.
 
     Parameters
     ----------
     out : path
         A reproduction folder.
+    saved_results : path, optional
+        A folder of saved topology tables and reruns (:func:`report_markdown`).
 
     Returns
     -------
@@ -1053,7 +1074,7 @@ def build_report(out) -> dict[str, Path]:
         If there is no result file.
     """
     out = Path(out)
-    md = report_markdown(out)
+    md = report_markdown(out, saved_results)
     pm = out / "report.md"
     pm.write_text(md, encoding="utf-8")
     ph = out / "report.html"
