@@ -918,13 +918,23 @@ def tune(
     bounds: Optional[str] = typer.Option(None, help="Comma-separated low:high per parameter "
                                          "(default: a range per known parameter)."),
     objective: str = typer.Option("iae", help="iae, max_u or max_z (minimised among settings "
-                                  "that keep every path in the funnel)."),
-    paths: int = typer.Option(2, help="Monte Carlo paths per trial."),
-    noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term."),
-    horizon: Optional[float] = typer.Option(None, help="Simulated time per trial (s)."),
+                                  "that keep the funnel, see --keep)."),
+    paths: int = typer.Option(64, help="Monte Carlo paths per trial."),
+    keep: float = typer.Option(0.95, help="Required P(keep the funnel over the horizon)."),
+    confidence: float = typer.Option(0.95, help="Confidence of the one-sided Wilson lower "
+                                     "bound of P(keep) that must reach --keep (0: the "
+                                     "fraction of paths itself)."),
+    check_paths: Optional[int] = typer.Option(None, help="Fresh paths of the held-out check "
+                                              "of the file as written (default: --paths)."),
+    noise_scale: Optional[float] = typer.Option(None, help="Multiplies every diffusion term "
+                                                "(default: the scenario's)."),
+    horizon: Optional[float] = typer.Option(None, help="Simulated time per trial and check "
+                                            "(s; default: the scenario's, at most T_s + 2 s)."),
     dt: Optional[float] = typer.Option(None, help="Time step (s)."),
-    method: Optional[str] = typer.Option(None, help="Integration scheme."),
-    budget: int = typer.Option(40, help="Largest number of trials."),
+    method: Optional[str] = typer.Option(None, help="Integration scheme of the trials."),
+    rtol: Optional[float] = typer.Option(None, help="Tolerance of the adaptive implicit "
+                                         "methods."),
+    budget: int = typer.Option(12, help="Largest number of trials."),
     seed: int = typer.Option(0, help="Seed of the search and of the trials' paths."),
     workers: int = typer.Option(1, help="Dask worker processes running a generation's "
                                 "trials (1: in this process)."),
@@ -933,10 +943,13 @@ def tune(
     out: Path = typer.Option(Path("tuned.toml"), help="Tuned scenario file (TOML)."),
     store: Optional[Path] = typer.Option(None, help="Folder of trial files (resumable; "
                                          "default: OUT with suffix .trials)."),
+    write_failed: bool = typer.Option(False, help="When the held-out check fails, still "
+                                      "write the file, as OUT with .failed before .toml."),
     overwrite: bool = typer.Option(False, help="Replace existing output files."),
 ):
-    """Search for settings that keep the funnel on every path; write the tuned scenario,
-    a CSV table and a figure of the trials."""
+    """Search for settings that keep the funnel (P >= --keep at --confidence); write the
+    tuned scenario only when the file, run as written on fresh paths, passes the same
+    rule; also a CSV table and a figure of the trials."""
     import shlex
 
     from fuzzybct._cluster import Executor
@@ -945,9 +958,13 @@ def tune(
 
     table = out.with_suffix(".csv")
     figure = out.with_suffix(".png")
+    failed_out = out.with_name(out.stem + ".failed" + (out.suffix or ".toml"))
+    written: list[Path] = []
     try:
         for p_, f_ in ((out, "--out"), (table, "table"), (figure, "figure")):
             check_output_path(p_, overwrite=overwrite, field=f_)
+        if write_failed:
+            check_output_path(failed_out, overwrite=overwrite, field="--out")
         ex = Executor(workers, scheduler,
                       log=lambda line: console.print(line, markup=False, highlight=False))
 
@@ -961,37 +978,73 @@ def tune(
         with output_lock(out, field="--out"), ex:
             res = _tune(scenario, params, bounds, objective=objective, paths=paths,
                         noise_scale=noise_scale, horizon=horizon, dt=dt, method=method,
-                        budget=budget, seed=seed,
-                        store=store or out.with_suffix(".trials"), executor=ex,
-                        progress=_progress)
+                        rtol=rtol, keep=keep, confidence=confidence, budget=budget,
+                        seed=seed, store=store or out.with_suffix(".trials"), executor=ex,
+                        check_paths=check_paths, progress=_progress)
             if ex.compile_summary():
                 console.print(ex.compile_summary(), markup=False, highlight=False)
-        table.write_text(res.table())
-        plot_trials(res, figure, overwrite=True)
+        s = res.settings
         n_ok = sum(t["feasible"] for t in res.trials)
-        console.print(f"{len(res.trials)} trials in {res.wall:.1f} s, {n_ok} kept the funnel "
-                      f"on every path; table {table}, figure {figure}", highlight=False)
+        console.print(f"{len(res.trials)} trials in {res.wall:.1f} s over {s['horizon']:g} s "
+                      f"at noise scale {s['noise_scale']:g}, {n_ok} kept the funnel with "
+                      f"P >= {s['keep']:g} at confidence {s['confidence']:g}",
+                      highlight=False)
+        errors = res.errors()
+        if errors:
+            n_err = sum(bool(t.get("error")) for t in res.trials)
+            _warn([f"{n_err} of {len(res.trials)} trials were refused by the scenario: "
+                   + "; ".join(errors[:3])])
         if res.best is None:
+            if errors and all(t.get("error") for t in res.trials):
+                raise ScenarioError(f"every trial was refused by the scenario: {errors[0]}",
+                                    field="--bounds", value=bounds)
             fails = [t for t in res.trials if t.get("first_failure") == t.get("first_failure")]
             latest = max((t["first_failure"] for t in fails), default=float("nan"))
             raise ScenarioError(f"no setting kept the funnel (latest failure at {latest:.3g} s "
                                 "among the trials); widen --bounds, add --params, raise "
                                 "--budget, or lower --noise-scale", field="--params",
                                 value=params)
-        path = write_tuned(res, out, overwrite=overwrite,
-                           command="fuzzybct " + " ".join(
-                               shlex.quote(a) for a in sys.argv[1:]))
         console.print("best: " + ", ".join(f"{p.name} = {res.best[p.name]:.6g}"
                                            for p in res.params)
                       + f", {objective} = {res.best['objective']:.5g}", highlight=False)
+        if res.note:
+            console.print(f"note: {res.note}", markup=False, highlight=False)
+        from fuzzybct.tuning import _check_line
+
         if res.check is not None:
-            c = res.check
-            console.print(f"held-out check on {c['paths']} fresh paths: "
-                          + ("held" if c["feasible"] else f"{c['n_failed']} failed"),
-                          highlight=False)
-        console.print(f"wrote {path}", highlight=False)
+            console.print(_check_line(res), markup=False, highlight=False)
+        table.write_text(res.table())
+        written.append(table)
+        plot_trials(res, figure, overwrite=True)
+        written.append(figure)
+        command = "fuzzybct " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        if not res.passed:
+            kept = ""
+            if write_failed and res.check is not None:
+                kept = write_tuned(res, failed_out, overwrite=overwrite, command=command,
+                                   failed=True)
+                console.print(f"wrote {kept} (its check failed; for inspection only)",
+                              highlight=False)
+            for f_ in written:
+                f_.unlink(missing_ok=True)
+            written.clear()
+            err_console.print("error: " + (_check_line(res) if res.check is not None else
+                                           "the held-out check was skipped (--check-paths 0)")
+                              + f": {out} not written; the trials stay in "
+                              f"{store or out.with_suffix('.trials')} for a rerun with more "
+                              "--paths, other --bounds or a lower --noise-scale",
+                              markup=False, highlight=False, emoji=False, soft_wrap=True)
+            raise typer.Exit(1)
+        path = write_tuned(res, out, overwrite=overwrite, command=command)
+        console.print(f"wrote {path}, table {table}, figure {figure}", highlight=False)
     except ScenarioError as err:
+        for f_ in written:
+            f_.unlink(missing_ok=True)
         _fail(err)
+    except BaseException:
+        for f_ in written:  # interrupted or failed: leave nothing that blocks a rerun
+            f_.unlink(missing_ok=True)
+        raise
 
 
 @app.command()
