@@ -5,7 +5,9 @@ The public API lives at the top level, as in numpy or xarray::
     import fuzzybct
 
     sc = fuzzybct.load_scenario("numerical")
-    ds = fuzzybct.simulate(sc, paths=2, horizon=0.05, dt=1e-4, record_every=1e-3)
+    # 1 % of the printed noise (at 1 the funnel breaks at 0.3-0.5 s), past T_s = 0.8 s
+    ds = fuzzybct.simulate(sc, paths=2, horizon=1.0, dt=1e-5, noise_scale=0.01,
+                           record_every=1e-3)
     fuzzybct.summarize(ds)
 
 =================================  ===========================================
