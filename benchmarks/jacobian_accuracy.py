@@ -23,16 +23,11 @@ The ``-lambda sgn(eta)`` terms have derivative 0 for both (the kernel difference
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from peer_jax import JaxPeer, jax, jnp  # noqa: E402
-
-from fuzzybct._kernel.layout import pack  # noqa: E402
+from fuzzybct._bench.peer_jax import JaxPeer, jax, jnp
+from fuzzybct._kernel.layout import pack
 from fuzzybct._kernel.loop_adaptive import simulate_lanes  # noqa: E402
 from fuzzybct._kernel.rhs import rhs_network  # noqa: E402
 from fuzzybct._kernel.rng import path_keys  # noqa: E402

@@ -1,4 +1,4 @@
-"""The benchmark (``benchmarks/bench.py``, ``benchmarks/peer_numpy.py``): correctness only.
+"""The benchmark (:mod:`fuzzybct._bench`, its NumPy peer): correctness only.
 
 No timing is asserted anywhere: the numbers are measured and reported by
 ``fuzzybct bench``, never checked here.  What is checked: the NumPy peer
@@ -20,8 +20,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import bench  # noqa: E402  (benchmarks/bench.py: part of the repository, not the package)
+from fuzzybct._bench import bench
 from fuzzybct.config import initial_consensus_error, load_scenario
 from fuzzybct.graph import ring_with_cuts
 from fuzzybct.simulation import simulate
@@ -304,7 +303,7 @@ def test_without_jax_the_jax_peer_is_skipped_with_the_reason(monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a, **k: None if name == "jax" else real(name, *a, **k))
-    monkeypatch.delitem(sys.modules, "fuzzybct_bench_peer_jax", raising=False)
+    monkeypatch.delitem(sys.modules, "fuzzybct._bench.peer_jax", raising=False)
     mod, why = bench.load_jax_peer()
     assert mod is None and "fuzzybct[bench]" in why
     rep = bench.peer_agreement(cases=(("vehicles", 1.0),), seeds=(1,), paths=1, nsteps=20,

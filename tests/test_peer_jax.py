@@ -1,4 +1,4 @@
-"""The JAX peer of the benchmark (``benchmarks/peer_jax.py``): correctness only.
+"""The JAX peer of the benchmark (:mod:`fuzzybct._bench.peer_jax`): correctness only.
 
 Skipped where JAX is absent (it is the optional extra ``bench``).  Checked: on the
 same Brownian increments the JAX peer reproduces the kernel's recorded trajectory
@@ -17,8 +17,7 @@ import pytest
 
 pytest.importorskip("jax")
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import bench  # noqa: E402  (benchmarks/bench.py: part of the repository, not the package)
+from fuzzybct._bench import bench
 from fuzzybct.config import load_scenario  # noqa: E402
 from fuzzybct.integrators import brownian_increments  # noqa: E402
 from fuzzybct.simulation import simulate  # noqa: E402

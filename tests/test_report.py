@@ -40,13 +40,49 @@ def tiny_plan():
     return report.Plan(runs=runs, noise=noise)
 
 
+_TOPOLOGY_HEAD = "index,edges,b,q,hbar,status,stop_time,zmax_after_Ts,umax,dt,retry,builtin"
+
+
 @pytest.fixture(scope="module")
-def repro(tmp_path_factory):
+def saved(tmp_path_factory):
+    """A folder of saved topology results, as ``--saved-results`` takes it: a synthetic
+    explicit table of `numerical` (one graph holds, two diverged, one too stiff) and an
+    implicit rerun of the three undecided graphs that stops each at the step floor."""
+    from fuzzybct.studies import topologies as tp
+
+    d = tmp_path_factory.mktemp("saved")
+    sgn = "1 -1 1 1"
+    rows = [
+        f"1,none,{sgn},1 1 1 1,1.0,holds,nan,0.0002,208.4,1e-05,,numerical-leader-only",
+        f'2,"a_12 = -1, a_21 = -1",{sgn},2 2 1 1,1.0,diverged,0.65,nan,7.8e12,1e-06,'
+        "dt = 1e-05 diverged at t = 0.566 s; dt = 1e-06: diverged at t = 0.65 s,",
+        f'3,"a_13 = +1, a_31 = +1",{sgn},2 1 2 1,1.0,diverged,0.874,nan,1.9e20,1e-06,'
+        "dt = 1e-05 diverged at t = 0.733 s; dt = 1e-06: diverged at t = 0.874 s,",
+        f'4,"a_14 = +1, a_41 = +1",{sgn},2 1 1 2,1.0,too stiff,0.04,nan,6.8e20,1e-06,'
+        "dt = 1e-05 diverged at t = 0.03 s; dt = 1e-06: diverged at t = 0.04 s,",
+    ]
+    (d / "topologies_numerical.csv").write_text(_TOPOLOGY_HEAD + "\n" + "\n".join(rows) + "\n")
+    (d / "topologies_numerical.md").write_text("# Topology study: `numerical` (R13)\n\n"
+                                               "A synthetic table of four graphs.\n")
+    run = tp.implicit_run_text("trapezoidal", 1e-3, 1e-10)
+    reruns = [f'{k},"{e}",{sgn},{q},1.0,step underflow,{t},nan,1.7e7,nan,"{run}",,20178,'
+              f'"531+0j 1/s on agents 1, 2 at {t} s"'
+              for k, e, q, t in ((2, "a_12 = -1, a_21 = -1", "2 2 1 1", 0.7),
+                                 (3, "a_13 = +1, a_31 = +1", "2 1 2 1", 0.43),
+                                 (4, "a_14 = +1, a_41 = +1", "2 1 1 2", 0.03))]
+    (d / "topologies_numerical_trapezoidal.csv").write_text(
+        _TOPOLOGY_HEAD + ",accepted_steps,coupling_mode\n" + "\n".join(reruns) + "\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def repro(tmp_path_factory, saved):
     out = tmp_path_factory.mktemp("repro")
     old = report.default_plan
     report.default_plan = lambda paths=4: tiny_plan()
     try:
-        rc = cli.main(["reproduce", "--out", str(out), "--paths", "2"])
+        rc = cli.main(["reproduce", "--out", str(out), "--paths", "2",
+                       "--saved-results", str(saved)])
     finally:
         report.default_plan = old
     assert rc == 0
@@ -198,10 +234,10 @@ def test_runs_table_and_noise_table_come_from_the_files(repro):
     assert "R2" in md and "inferred" in md
 
 
-def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, tmp_path):
-    """The saved explicit tables leave 118 + 32 numerical graphs "diverged" / "too stiff";
-    the report adds what the saved implicit reruns decided, recomputed from their CSVs,
-    and a rerun table in the reproduction's folder counts too."""
+def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, saved, tmp_path):
+    """A saved explicit table leaves graphs "diverged" / "too stiff"; the report adds what
+    the saved implicit reruns decided, recomputed from their CSVs, and a rerun table in
+    the reproduction's folder counts too."""
     import shutil
 
     from fuzzybct.studies import topologies as tp
@@ -209,7 +245,6 @@ def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, tmp_pa
     md = (repro / "report.md").read_text()
     assert "#### `numerical`: the undecided graphs rerun by an implicit rule" in md
     head, rows = next(t for t in _tables(md) if t[0][0] == "explicit EM")
-    saved = report._saved_results()
     explicit = tp.read_topology_csv(saved / "topologies_numerical.csv")
     n = {s: sum(r["status"] == s for r in explicit) for s in ("diverged", "too stiff")}
     by = {r[0]: r for r in rows}
@@ -225,11 +260,27 @@ def test_topology_section_decides_the_graphs_explicit_em_left_open(repro, tmp_pa
         first["retry"], tp.implicit_run_text("trapezoidal", 1e-9, first["dt_min"]))
     (work / "topologies_numerical_trapezoidal_tight.csv").write_text(
         lines[0] + "\n" + tighter + "\n")
-    report.build_report(work)
+    report.build_report(work, saved_results=saved)
     md = (work / "report.md").read_text()
     held = md.split("Graphs that hold: ")[1].split("\n")[0]
     assert f"#{first['index']} of the rerun graphs (over the horizons" in held
     assert "`topologies_numerical_trapezoidal_tight.csv`" in md
+
+
+def test_without_saved_results_the_report_reads_its_folder_alone(repro, tmp_path):
+    """No --saved-results: no table from outside the reproduction's folder; a folder
+    that is not there is refused."""
+    import shutil
+
+    work = tmp_path / "copy"
+    shutil.copytree(repro, work)
+    assert "rerun by an implicit rule" in (work / "report.md").read_text()
+    report.build_report(work)
+    md = (work / "report.md").read_text()
+    assert "`numerical`: not available" in md
+    assert "rerun by an implicit rule" not in md
+    with pytest.raises(ScenarioError, match="--saved-results"):
+        report.build_report(work, saved_results=tmp_path / "missing")
 
 
 def test_a_check_run_compares_the_stops_and_stays_out_of_the_claims(repro):

@@ -726,7 +726,11 @@ def reproduce(
     paths: int = typer.Option(4, help="Paths per run (the noise study: paths per "
                                       "scale)."),
     topologies: bool = typer.Option(False, help="Also run the topology studies (slow); "
-                                                "otherwise include the saved tables."),
+                                                "otherwise include the saved tables of "
+                                                "--saved-results, if given."),
+    saved_results: Optional[Path] = typer.Option(
+        None, help="Folder of saved topology tables and implicit reruns to include where "
+                   "OUT has none (a checkout's docs/results); default: none, OUT alone."),
     overwrite: bool = typer.Option(False, help="Replace an earlier reproduction in OUT."),
     workers: int = typer.Option(1, help="Worker processes of a local Dask cluster "
                                         "(1: run in this process)."),
@@ -750,7 +754,7 @@ def reproduce(
         scheduler = _scheduler(scheduler)
         _reproduce(out, paths=paths, topologies=topologies, overwrite=overwrite, log=log,
                    progress=None, workers=workers, scheduler=scheduler,
-                   paths_per_task=paths_per_task)
+                   paths_per_task=paths_per_task, saved_results=saved_results)
     except ScenarioError as err:
         _fail(err)
 
@@ -1128,25 +1132,6 @@ def sweep_summary(
         console.print(f"wrote {f}", markup=False, highlight=False)
 
 
-def _load_bench():
-    """The benchmark lives in the repository (``benchmarks/bench.py``), not in the
-    installed package: load it from the checkout this package runs from."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench.py"
-    if not path.is_file():
-        raise ScenarioError("the benchmark is part of the repository, not of the installed "
-                            "package: run it from a checkout (python benchmarks/bench.py)",
-                            field="benchmarks/bench.py")
-    if "fuzzybct_benchmarks_bench" in sys.modules:
-        return sys.modules["fuzzybct_benchmarks_bench"]
-    spec = importlib.util.spec_from_file_location("fuzzybct_benchmarks_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["fuzzybct_benchmarks_bench"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @app.command()
 def bench(
     quick: bool = typer.Option(False, "--quick",
@@ -1173,7 +1158,8 @@ def bench(
     from fuzzybct.io import check_output_path
 
     try:
-        bm = _load_bench()
+        from fuzzybct._bench import bench as bm
+
         FULL, QUICK, bench_table, run_bench, write_bench_json = (
             bm.FULL, bm.QUICK, bm.bench_table, bm.run_bench, bm.write_bench_json)
         prof = QUICK if quick else FULL

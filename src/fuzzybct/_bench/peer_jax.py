@@ -22,12 +22,10 @@ CPU thread (``XLA_FLAGS``, set before JAX is imported, unless the caller has set
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -49,16 +47,10 @@ KAPPA = 27.0 / 256.0  # (R6) kappa_j = (27/256) c_j^4
 
 
 def _numpy_peer():
-    """``benchmarks/peer_numpy.py`` (its parameter set-up and tables are shared)."""
-    name = "fuzzybct_bench_peer_numpy"
-    if name in sys.modules:
-        return sys.modules[name]
-    path = Path(__file__).resolve().parent / "peer_numpy.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """:mod:`fuzzybct._bench.peer_numpy` (its parameter set-up and tables are shared)."""
+    from fuzzybct._bench import peer_numpy
+
+    return peer_numpy
 
 
 class JaxPeer:
