@@ -16,9 +16,9 @@ from fuzzybct.cli import app
 from fuzzybct.config import load_scenario
 from fuzzybct.errors import ScenarioError
 from fuzzybct.simulation import simulate
+from fuzzybct.stats import wilson_interval
 from fuzzybct.studies.convergence import (convergence_figure, convergence_markdown,
-                                          convergence_study, t_interval, wilson_interval,
-                                          write_convergence)
+                                          convergence_study, t_interval, write_convergence)
 
 # vehicles: T_s = 1.5 s. dts 1e-4, 3e-5, 1e-5 and ref 5e-6 are 20, 6 and 2 sub-steps:
 # lcm(20, 6, 2) * 5e-6 = 3e-4 s divides both the horizon and the sampling interval, so

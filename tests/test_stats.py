@@ -27,7 +27,8 @@ def test_sweep_and_analysis_use_one_rule_for_stopped_paths():
     # path 1 left the funnel after T_s: its running maximum is finite but it must not be
     # averaged (the old sweep.summarize averaged every finite path: mean 2, not 1.5)
     ds = _result([[1.0], [3.0], [2.0]], [np.nan, 0.7, np.nan], [np.nan] * 3)
-    s = sweep.summarize(ds)
+    assert not hasattr(sweep, "summarize")  # the sweep reduces its points by stats.summarize
+    s = stats.summarize(ds)
     c1 = analysis.max_z_after_settling(ds)[0]
     assert float(s.max_abs_z_after_settling_mean[0]) == c1.value == 1.5
     assert float(s.max_abs_z_after_settling_ci95_high[0]) == pytest.approx(c1.hi, rel=1e-12)

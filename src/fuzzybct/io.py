@@ -53,8 +53,8 @@ from fuzzybct.errors import ScenarioError
 if TYPE_CHECKING:  # xarray is imported where it is used: the checks before a run stay fast
     import xarray as xr
 
-__all__ = ["check_output_path", "check_outputs", "output_lock", "save_dataset", "save_mat",
-           "load_result"]
+__all__ = ["check_output_path", "check_outputs", "output_folder", "output_lock", "save_dataset",
+           "save_mat", "load_result"]
 
 
 def check_output_path(path, *, overwrite: bool = False, field: str = "--out") -> Path:
@@ -87,6 +87,44 @@ def check_output_path(path, *, overwrite: bool = False, field: str = "--out") ->
     if not os.access(folder, os.W_OK | os.X_OK):
         raise ScenarioError("the folder is not writable", field=field, value=str(path))
     return path
+
+
+def output_folder(out, names=(), *, overwrite: bool = False, field: str = "--out") -> list[Path]:
+    """Make the output folder `out` and check each of the files `names` it will hold.
+
+    The one "make the folder, refuse existing files" step of every writer that fills a
+    folder (the studies, the sweep summary): everything is checked before anything is
+    written.
+
+    Parameters
+    ----------
+    out : str or Path
+        The folder (created with its parents if missing).
+    names : sequence of str
+        File names inside `out` that the writer will write.
+    overwrite : bool
+        Allow replacing existing files.
+    field : str
+        Named in the error message.
+
+    Returns
+    -------
+    list of Path
+        ``out / name`` for each of `names`, in order.
+
+    Raises
+    ------
+    ScenarioError
+        If the folder cannot be created, or a file exists (without `overwrite`) or
+        cannot be written (:func:`check_output_path`).
+    """
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError(f"cannot create the folder ({exc.strerror or exc})", field=field,
+                            value=str(out)) from None
+    return [check_output_path(out / name, overwrite=overwrite, field=field) for name in names]
 
 
 _SUFFIXES = {"--out": (".nc", ".nc4"), "--mat": (".mat",)}

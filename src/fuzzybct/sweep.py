@@ -20,7 +20,7 @@ Every grid point is the base scenario's TOML with the dotted keys replaced,
 validated by :func:`fuzzybct.config.parse_scenario` before anything runs (a
 refused value is reported with the sweep file, the grid key and the value),
 simulated with :func:`fuzzybct.simulation.simulate` and reduced by
-:func:`summarize` to Monte Carlo summaries.  The summaries are gathered into
+:func:`fuzzybct.stats.summarize` to Monte Carlo summaries.  The summaries are gathered into
 one :class:`xarray.Dataset` with one dimension per grid key (and ``agent``)
 and written as netCDF (atomically, :func:`fuzzybct.io.save_dataset`).
 
@@ -81,7 +81,7 @@ from fuzzybct import stats as _stats
 from fuzzybct.config import ScenarioCfg, builtin_scenarios, parse_scenario
 from fuzzybct.errors import ScenarioError
 
-__all__ = ["Sweep", "SweepPoint", "load_sweep", "parse_sweep", "run_sweep", "summarize",
+__all__ = ["Sweep", "SweepPoint", "load_sweep", "parse_sweep", "run_sweep",
            "points_folder", "builtin_sweeps", "summary_rows", "summary_table", "summary_figure",
            "write_summary"]
 
@@ -574,23 +574,6 @@ def _expected(err) -> str:
 # ---------------------------------------------------------------------------
 
 
-def summarize(ds: xr.Dataset) -> xr.Dataset:
-    """Monte Carlo summaries of one point: :func:`fuzzybct.stats.summarize`.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        A result of :func:`fuzzybct.simulation.simulate`.
-
-    Returns
-    -------
-    xarray.Dataset
-        See :func:`fuzzybct.stats.summarize` (the same rule for stopped paths
-        as the report's claims table).
-    """
-    return _stats.summarize(ds)
-
-
 def _failed_summary(n_agents: int) -> xr.Dataset:
     """The summary of a point whose simulation raised: every value NaN, no paths."""
     nan = np.full((1, n_agents), np.nan)
@@ -598,7 +581,7 @@ def _failed_summary(n_agents: int) -> xr.Dataset:
                         "max_abs_u": (("path", "agent"), nan),
                         "funnel_exit_time": (("path",), [np.nan]),
                         "diverged_time": (("path",), [np.nan])})
-    out = summarize(proto)
+    out = _stats.summarize(proto)
     for name, var in out.data_vars.items():
         if var.dtype.kind == "f":
             out[name] = var.copy(data=np.full(var.shape, np.nan))
@@ -743,7 +726,7 @@ def run_sweep(sweep, out, *, workers: int | None = None, overwrite: bool = False
         Dimensions: one per grid key (named by :func:`dim_name` of the key,
         ``controller_k`` for ``controller.k``, with the key in the coordinate's
         ``key`` attribute; coordinates the grid values) and ``agent``; the
-        variables of :func:`summarize`, plus
+        variables of :func:`fuzzybct.stats.summarize`, plus
         ``status`` ("ok" or "failed"), ``error`` (the exception's text for a
         failed point, "" otherwise) and ``point_digest`` (the per-point file's
         name).  Attributes record the sweep file, the base scenario and the
@@ -817,7 +800,7 @@ def run_sweep(sweep, out, *, workers: int | None = None, overwrite: bool = False
         if error:
             summary = _failed_summary(p.n_agents)
         else:
-            summary = summarize(merge_paths(parts[digest]))
+            summary = _stats.summarize(merge_paths(parts[digest]))
         summary.attrs.update({
             "title": "fuzzybct sweep point", "status": "failed" if error else "ok",
             "error": error, "point": json.dumps(p.assignment, default=str),
@@ -1234,27 +1217,21 @@ def write_summary(ds: xr.Dataset, out, *, overwrite: bool = False) -> list[Path]
     """
     import csv
 
-    from fuzzybct.io import check_output_path
+    from fuzzybct.io import output_folder
     from fuzzybct.plotting import save_figure
 
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
-                            value=str(out)) from None
-    md = check_output_path(out / "sweep_summary.md", overwrite=overwrite)
+    stems = ["sweep_" + "".join(c if c.isalnum() else "_" for c in key) for key in _grid_keys(ds)]
+    md, cp = output_folder(out, ["sweep_summary.md", "sweep_summary.csv"]
+                           + [f"{stem}{suffix}" for stem in stems for suffix in (".png", ".pdf")],
+                           overwrite=overwrite)[:2]
     md.write_text(summary_table(ds), encoding="utf-8")
-    cp = check_output_path(out / "sweep_summary.csv", overwrite=overwrite)
     header, rows = summary_rows(ds)
     with open(cp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         w.writerows(rows)
     files = [md, cp]
-    for key in _grid_keys(ds):
-        stem = "sweep_" + "".join(c if c.isalnum() else "_" for c in key)
-        for suffix in (".png", ".pdf"):
-            check_output_path(out / f"{stem}{suffix}", overwrite=overwrite)
+    for key, stem in zip(_grid_keys(ds), stems):
         files += list(save_figure(summary_figure(ds, key), out, stem))
     return files

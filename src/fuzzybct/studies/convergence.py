@@ -91,7 +91,7 @@ from fuzzybct.integrators import IMPLICIT_METHODS, method_id
 
 __all__ = ["ConvergenceResult", "convergence_study", "convergence_markdown",
            "convergence_rows", "convergence_figure", "write_convergence", "parse_float_list",
-           "t_interval", "wilson_interval", "DEFAULT_DTS", "Z_95"]
+           "t_interval", "DEFAULT_DTS", "Z_95"]
 
 DEFAULT_DTS: tuple[float, ...] = (1e-4, 3e-5, 1e-5)
 """Default step-size grid [s]."""
@@ -162,7 +162,7 @@ def t_interval(values, axis: int = 0, level: float = 0.95):
     return mean.reshape(shape), low.reshape(shape), high.reshape(shape), n.reshape(shape)
 
 
-def wilson_interval(k, n, z: float = Z_95):
+def _wilson_elementwise(k, n, z: float = Z_95):
     """Wilson score interval of a binomial proportion, element by element.
 
     Each element is :func:`fuzzybct.stats.wilson_interval` (the one statistics layer).
@@ -263,8 +263,8 @@ def _cell_stats(run: dict, ref: dict | None) -> dict:
     n = run["exit_time"].shape[0]
     n_exit = int(np.isfinite(run["exit_time"]).sum())
     n_div = int(np.isfinite(run["diverged_time"]).sum())
-    pe, pel, peh = wilson_interval(n_exit, n)
-    pd, pdl, pdh = wilson_interval(n_div, n)
+    pe, pel, peh = _wilson_elementwise(n_exit, n)
+    pd, pdl, pdh = _wilson_elementwise(n_div, n)
     if ref is None:
         se_agent_path = np.zeros_like(run["zmax"])
     else:
@@ -1078,19 +1078,13 @@ def write_convergence(result, out, *, overwrite: bool = False,
     ScenarioError
         If a file exists (without `overwrite`) or cannot be written.
     """
-    from fuzzybct.io import _atomic_write, check_output_path, save_dataset
+    from fuzzybct.io import _atomic_write, output_folder, save_dataset
     from fuzzybct.plotting import save_figure
 
     table = result.table if isinstance(result, ConvergenceResult) else result
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ScenarioError(f"could not create the folder ({exc.strerror or exc})",
-                            field="--out", value=str(out)) from None
-    nc, md = out / f"{stem}.nc", out / f"{stem}.md"
-    for p in (nc, md, out / f"{stem}.png", out / f"{stem}.pdf"):
-        check_output_path(p, overwrite=overwrite)
+    nc, md = output_folder(out, [f"{stem}.nc", f"{stem}.md", f"{stem}.png", f"{stem}.pdf"],
+                           overwrite=overwrite)[:2]
     save_dataset(_for_netcdf(table), nc, overwrite=overwrite)
     text = convergence_markdown(table)
     _atomic_write(md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))

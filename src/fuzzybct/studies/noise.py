@@ -576,15 +576,12 @@ def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
     ScenarioError
         If a file exists (and not `overwrite`) or cannot be written.
     """
-    from fuzzybct.io import check_output_path, save_dataset
+    from fuzzybct.io import output_folder, save_dataset
     from fuzzybct.plotting import save_figure
 
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
-                            value=str(out)) from None
+    md, cp = output_folder(out, [f"{stem}.md", f"{stem}.csv", f"{stem}.png", f"{stem}.pdf"],
+                           overwrite=overwrite)[:2]
     rows = noise_rows(datasets)
     ds0 = datasets[0]
     scen = str(ds0.attrs.get("scenario", ""))
@@ -602,13 +599,9 @@ def write_noise(datasets: Sequence[xr.Dataset], out, *, stem: str = "noise",
                 tag = f"_{m}" + (f"_rtol{fmt(tol)}" if math.isfinite(tol) else "")
             p = out / f"{stem}_scale{fmt(ds.attrs['noise_scale'])}{tag}.nc"
             files["results"].append(save_dataset(ds, p, overwrite=overwrite))
-    md = out / f"{stem}.md"
-    check_output_path(md, overwrite=overwrite)
     md.write_text(noise_markdown(rows, scenario=scen, reconstruction=recon) + "\n"
                   + noise_summary(rows, sinf) + "\n", encoding="utf-8")
     files["markdown"] = md
-    cp = out / f"{stem}.csv"
-    check_output_path(cp, overwrite=overwrite)
     with open(cp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["noise_scale", "dt", "method", "rtol", "atol", "steps", "paths", "horizon",

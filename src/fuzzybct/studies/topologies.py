@@ -818,17 +818,11 @@ def write_topologies(results: Sequence[TopologyResult], meta: dict, out, *,
     ScenarioError
         If a file exists (and not `overwrite`) or cannot be written.
     """
-    from fuzzybct.io import check_output_path
+    from fuzzybct.io import output_folder
 
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ScenarioError(f"cannot create the folder ({exc.strerror})", field="--out",
-                            value=str(out)) from None
     stem = stem or topology_stem(meta["example"], meta.get("method", "euler-maruyama"))
-    md = check_output_path(out / f"{stem}.md", overwrite=overwrite)
-    cp = check_output_path(out / f"{stem}.csv", overwrite=overwrite)
+    md, cp = output_folder(out, [f"{stem}.md", f"{stem}.csv"], overwrite=overwrite)
     md.write_text(topology_markdown(results, meta), encoding="utf-8")
     with open(cp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
