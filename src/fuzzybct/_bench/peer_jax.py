@@ -1,6 +1,6 @@
 """A JAX implementation of the closed loop: the second peer of the benchmark.
 
-A plain port of :mod:`peer_numpy` (``benchmarks/peer_numpy.py``) to JAX, written the
+A plain port of :mod:`fuzzybct._bench.peer_numpy` to JAX, written the
 way a competent JAX user would in an afternoon: the drift of eqs. (8)-(34) (DESIGN.md
 R3-R10) for **one** path (arrays of shape ``(N,)``, ``(P, N)`` for the P fuzzy rules,
 ``(N, M)`` for the actuators), one explicit Euler-Maruyama step of that path, the step
