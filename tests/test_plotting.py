@@ -153,6 +153,85 @@ def test_stopped_paths_are_left_out_without_warnings(ds):
     assert "1 stopped early" in _title(fig)
 
 
+def _stopped_result() -> xr.Dataset:
+    """An adaptive trapezoidal result whose paths 0, 1, 2 diverged, hit the step floor
+    and left the funnel at 2, 4 and 3 s (status codes, as the implicit driver writes)."""
+    res = _result(paths=4, n_time=341, stop_path_at=None)
+    stops = {0: (2, 2.0), 1: (3, 4.0), 2: (1, 3.0)}   # path: (status, time)
+    status = np.zeros(4, np.int8)
+    when = np.full(4, np.nan)
+    t = res.time.values
+    for p, (code, at) in stops.items():
+        status[p], when[p] = code, at
+        for v in ("y", "z", "u", "omega"):
+            res[v].values[p, t > at] = np.nan
+    res["status"] = (("path",), status)
+    res["stop_time"] = (("path",), when)
+    res["funnel_exit_time"] = (("path",), np.where(status == 1, when, np.nan))
+    res["diverged_time"] = (("path",), np.where(status == 2, when, np.nan))
+    res["step_underflow_time"] = (("path",), np.where(status == 3, when, np.nan))
+    res.attrs.update(method="trapezoidal", adaptive=1, rtol=1e-3, atol=1e-6)
+    return res
+
+
+def _legend_labels(fig: Figure) -> list[str]:
+    return [tx.get_text() for tx in fig.legends[0].get_texts()]
+
+
+@pytest.mark.parametrize("draw", ["outputs", "errors", "actuators"])
+def test_stops_are_marked_with_their_reason(draw):
+    res = _stopped_result()
+    fig = {"outputs": plotting.plot_outputs, "errors": plotting.plot_errors,
+           "actuators": lambda r: plotting.plot_actuators(r, 1)}[draw](res)
+    ax = fig.axes[0]
+    var = {"outputs": "y", "errors": "z", "actuators": "u"}[draw]
+    for reason, path, at, marker_text in (("diverged", 0, 2.0, "diverged"),
+                                          ("step_underflow", 1, 4.0, "step underflow"),
+                                          ("funnel_exit", 2, 3.0, "left the funnel")):
+        mark = _one(ax, f"stop:{reason}")
+        xy = np.asarray(mark.get_offsets())
+        assert np.allclose(xy[:, 0], at)   # at the stop time ...
+        data = res[var].isel(path=path).transpose("time", ...).values
+        data = data.reshape(data.shape[0], -1)[:, :xy.shape[0]]
+        last = np.isfinite(data).all(axis=1).nonzero()[0][-1]
+        lo, hi = sorted(ax.get_ylim())
+        _close(np.sort(xy[:, 1]), np.sort(np.clip(data[last], lo, hi)))   # ... on the curve
+        (label,) = [lb for lb in _legend_labels(fig) if lb.startswith(marker_text)]
+        assert label == mark.get_label() and label.endswith(": 1 of 4 paths")
+    assert not [a for a in ax.collections if (a.get_gid() or "").startswith("stop:")
+                and a.get_gid()[5:] not in ("diverged", "step_underflow", "funnel_exit")]
+    title = _title(fig)
+    assert ("3 stopped early (1 left the funnel, 1 diverged, 1 step underflow "
+            "(step < dt_min))") in title
+
+
+def test_markers_keep_the_view_and_healthy_runs_have_none(ds):
+    healthy = _result(paths=2, n_time=61, horizon=3.0, stop_path_at=None)
+    fig = plotting.plot_outputs(healthy)
+    assert not [a for a in fig.axes[0].collections if (a.get_gid() or "").startswith("stop:")]
+    res = _stopped_result()
+    res["z"].values[0, 200] = 1e9   # the diverging path's last value, far off the view
+    res["z"].values[0, 201:] = np.nan
+    res["stop_time"].values[0] = res.time.values[200]
+    fig = plotting.plot_errors(res)
+    ax = fig.axes[0]
+    lo, hi = ax.get_ylim()
+    assert hi < 10 * res.sigma.values.max()   # the view is the funnel's ...
+    # ... and the marker stays in it, on its edge
+    assert np.asarray(_one(ax, "stop:diverged").get_offsets())[:, 1].max() == pytest.approx(hi)
+
+
+def test_subtitle_names_the_adaptive_method_and_its_tolerances(ds):
+    title = _title(plotting.plot_outputs(_stopped_result()))
+    assert "trapezoidal, adaptive, rtol 0.001, atol 1e-06" in title
+    assert "dt =" not in title   # an adaptive run's dt is not its step
+    fixed = ds.copy()
+    fixed.attrs = dict(ds.attrs, method="trapezoidal", adaptive=0, rtol=1e-3)
+    title = _title(plotting.plot_outputs(fixed))
+    assert "dt = 1e-05 s, trapezoidal, fixed steps" in title and "rtol" not in title
+    assert "dt = 1e-05 s, euler-maruyama" in _title(plotting.plot_outputs(ds))
+
+
 def test_single_path_is_drawn_as_is_and_vehicles_have_units():
     one = _result("vehicles", paths=1, n_time=101, horizon=3.0)
     fig = plotting.plot_outputs(one)

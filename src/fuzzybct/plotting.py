@@ -23,8 +23,10 @@ function             what                                    paper (numerical /
 
 With several Monte Carlo paths each signal is drawn as its mean over the paths
 (thick line), a 5-95 % band (quantiles over the paths) and up to three thin
-sample paths. Paths that stopped (funnel exit, divergence) are NaN from then
-on and are left out of the statistics (``nanmean``/``nanquantile``).
+sample paths. Paths that stopped (funnel exit, divergence, step underflow) are NaN
+from then on and are left out of the statistics (``nanmean``/``nanquantile``); a
+marker shows where each stopped and why (``"stop:<reason>"`` below), and the subtitle
+counts them by reason and names the method (an adaptive run with its tolerances).
 
 Figures 1 and 9 of the paper (the topologies) are missing; every title states
 the topology reconstruction (``attrs["reconstruction"]``, ruling R13).
@@ -39,6 +41,11 @@ Artist ids (``Artist.get_gid()``), a stable interface for tests and scripts:
 - ``"settling"``  the vertical line at T_s
 - ``"fault:<KIND>:<agent>:<actuator>"``  a shaded fault window (a Rectangle whose
   x extent is the window, clipped to the simulated time span)
+- ``"stop:<reason>"``  where paths stopped, one marker per stopped path and curve at
+  its stop time and last recorded value (a PathCollection, in the legend with the
+  reason): ``funnel_exit`` (circle), ``diverged`` (x: a non-finite or huge state, a
+  non-finite leader or dynamics), ``step_underflow`` (triangle: the adaptive step fell
+  below ``dt_min``)
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ import xarray as xr
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
+from fuzzybct._outcome import path_status
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["plot_outputs", "plot_errors", "plot_actuators", "plot_all", "save_figure",
@@ -155,12 +163,81 @@ def _n_paths(ds: xr.Dataset) -> int:
     return int(ds.sizes.get("path", 1))
 
 
-def _stopped_paths(ds: xr.Dataset) -> int:
-    n = 0
-    for v in ("funnel_exit_time", "diverged_time"):
-        if v in ds:
-            n = max(n, int(np.isfinite(ds[v].values).sum()))
-    return n
+_STOPS = (   # (gid reason, key of path_status, marker, legend text)
+    ("funnel_exit", "exited", "o", "left the funnel"),
+    ("diverged", "diverged", "x", "diverged"),
+    ("step_underflow", "underflow", "v", "step underflow (step < dt_min)"),
+)
+"""How a stopped path is marked: the reasons of :func:`fuzzybct._outcome.path_status`."""
+
+
+def _stop_times(ds: xr.Dataset) -> np.ndarray:
+    """Per path, the time it stopped (NaN: it ran to the horizon)."""
+    P = _n_paths(ds)
+    if "stop_time" in ds and ds["stop_time"].dims == ("path",):
+        return np.asarray(ds["stop_time"].values, float)
+    out = np.full(P, np.nan)
+    for v in ("funnel_exit_time", "diverged_time", "step_underflow_time"):
+        if v in ds and ds[v].dims == ("path",):
+            out = np.where(np.isnan(out), np.asarray(ds[v].values, float), out)
+    return out
+
+
+def _stopped_paths(ds: xr.Dataset) -> dict[str, int]:
+    """How many paths stopped for each reason of :data:`_STOPS` (only the non-zero)."""
+    st = path_status(ds)
+    return {text: int(st[key].sum()) for _, key, _, text in _STOPS if st[key].any()}
+
+
+def _mark_stops(ax, ds: xr.Dataset, t: np.ndarray, data: np.ndarray) -> list:
+    """Mark where and why the paths of `data` stopped; return the legend handles.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+        The panel the curves are drawn in (its limits are kept).
+    ds : xarray.Dataset
+        The result (path status and stop times).
+    t : ndarray, shape (time,)
+    data : ndarray, shape (path, time) or (path, time, curve)
+        The curves drawn, one marker per stopped path and curve at the stop time and
+        the curve's last finite value (moved onto the edge of the view when outside).
+
+    Returns
+    -------
+    list
+        One PathCollection per reason (gid ``"stop:<reason>"``), labelled with the
+        reason and the number of paths.
+    """
+    data = np.asarray(data, dtype=float)
+    if data.ndim == 2:
+        data = data[:, :, None]
+    st = path_status(ds)
+    if not st["n_stopped"] or data.shape[0] != st["n"]:
+        return []
+    when = _stop_times(ds)
+    ylim = ax.get_ylim()
+    ax.set_ylim(ylim)   # the markers never rescale the panel
+    handles = []
+    for reason, key, marker, text in _STOPS:
+        xs, ys = [], []
+        for p in np.flatnonzero(st[key]):
+            for c in range(data.shape[2]):
+                ok = np.flatnonzero(np.isfinite(data[p, :, c]))
+                if not ok.size:
+                    continue
+                last = ok[-1]
+                xs.append(when[p] if np.isfinite(when[p]) else t[last])
+                ys.append(float(np.clip(data[p, last, c], *sorted(ylim))))
+        if not xs:
+            continue
+        n = int(st[key].sum())
+        colours = ({"c": "black"} if marker == "x"   # unfilled: its face is its colour
+                   else {"facecolors": "none", "edgecolors": "black"})
+        handles.append(ax.scatter(
+            xs, ys, s=22, marker=marker, linewidths=0.9, zorder=6, **colours,
+            gid=f"stop:{reason}", label=f"{text}: {n} of {st['n']} path{'s' * (st['n'] > 1)}"))
+    return handles
 
 
 def _details(ds: xr.Dataset) -> str:
@@ -174,15 +251,31 @@ def _details(ds: xr.Dataset) -> str:
         parts.append("1 path")
     stopped = _stopped_paths(ds)
     if stopped:
-        parts.append(f"{stopped} stopped early")
+        parts.append(f"{sum(stopped.values())} stopped early ("
+                     + ", ".join(f"{n} {text}" for text, n in stopped.items()) + ")")
     if "noise_scale" in ds.attrs:
         parts.append(f"noise scale {float(ds.attrs['noise_scale']):g}")
-    if "dt" in ds.attrs:
-        parts.append(f"dt = {float(ds.attrs['dt']):g} s")
-    if ds.attrs.get("method"):
-        parts.append(str(ds.attrs["method"]))
+    step = _step_text(ds)
+    if step:
+        parts.append(step)
     if int(ds.attrs.get("partial", 0) or 0):
         parts.append("PARTIAL (interrupted) result")
+    return ", ".join(parts)
+
+
+def _step_text(ds: xr.Dataset) -> str:
+    """How the steps were taken: ``"dt = 1e-05 s, euler-maruyama"``, or for an
+    adaptive run the method with its tolerances (its ``dt`` is not the step)."""
+    method = str(ds.attrs.get("method") or "")
+    if method and int(ds.attrs.get("adaptive", 0) or 0):
+        text = f"{method}, adaptive"
+        for tol in ("rtol", "atol"):
+            if tol in ds.attrs:
+                text += f", {tol} {float(ds.attrs[tol]):g}"
+        return text
+    parts = [f"dt = {float(ds.attrs['dt']):g} s"] if "dt" in ds.attrs else []
+    if method:
+        parts.append(method + (", fixed steps" if "adaptive" in ds.attrs else ""))
     return ", ".join(parts)
 
 
@@ -404,6 +497,7 @@ def plot_outputs(ds: xr.Dataset, ax=None, *, folder=None, stem: str = "outputs")
                                     color=_AGENT_COLOURS[i % len(_AGENT_COLOURS)],
                                     label=_agent_label(ds, i)))
     ax.set_xlim(t[0], t[-1])
+    handles += _mark_stops(ax, ds, t, y)
     ax.set_xlabel("time $t$ [s]")
     ax.set_ylabel(f"output $y_i$ {_unit(ds, 'y')}")
     title = _title(fig, ds, "Outputs $y_i$ and $\\pm y_r$", _paper_ref(ds, "outputs"))
@@ -470,6 +564,7 @@ def plot_errors(ds: xr.Dataset, axes=None, *, folder=None, stem: str = "errors")
     lim = 1.12 * max(smax, min(zmax if np.isfinite(zmax) else 0.0, 2.0 * smax))
     ax.set_ylim(-lim, lim)
     ax.set_xlim(t[0], t[-1])
+    handles += _mark_stops(ax, ds, t, z)
     ax.set_xlabel("time $t$ [s]")
     ax.set_ylabel(f"consensus error $z_{{i1}}$ {unit}")
     ax.set_title("(a) whole horizon", fontsize=FONT_SIZE)
@@ -594,6 +689,7 @@ def plot_actuators(ds: xr.Dataset, agent: int, axes=None, *, folder=None,
     unit = _unit(ds, "u")
     kinds: set[str] = set()
     h_u = h_w = None
+    stops: dict[str, object] = {}
     for h in range(M):
         ax = axs[h]
         act = int(ds.actuator.values[h])
@@ -611,13 +707,15 @@ def plot_actuators(ds: xr.Dataset, agent: int, axes=None, *, folder=None,
                            linewidth=1.1, zorder=3.5)
         peak = _clip_initial_peak(ax, t, [u[:, :, h], om[:, :, h]])
         ax.set_xlim(t[0], t[-1])
+        for mark in _mark_stops(ax, ds, t, u[:, :, h]):
+            stops.setdefault(mark.get_gid(), mark)
         ax.set_xlabel("time $t$ [s]")
         ax.set_ylabel(f"$u_{{{agent}{act}}}$, $\\omega_{{{agent}{act}}}$ {unit}")
         panel = f"actuator h = {act}"
         if peak is not None:
             panel += f" (initial peak $|\\cdot|$ = {peak:.3g} off scale)"
         ax.set_title(panel, fontsize=FONT_SIZE)
-    handles = [h_u, h_w]
+    handles = [h_u, h_w, *stops.values()]
     for kind in ("TLOE", "PLOE"):
         if kind in kinds:
             handles.append(Patch(facecolor=_FAULT_COLOURS[kind], alpha=0.25,
