@@ -453,3 +453,45 @@ def test_explicit_rows_of_the_stiff_study_read_the_references_trees():
                       horizon=hz, noise_scale=1.0, lanes=16, boff=m.boff)
     err = np.abs(c["x"][rows] - a["x"][rows]).max() / np.abs(a["x"][rows]).max()
     assert 0 < err < 1e-2
+
+
+# --- the readings of the last step (fuzzybct.studies.last_step) -----------------------
+
+
+def test_last_step_readings_set_the_controller_options():
+    from fuzzybct.studies import last_step as lst
+
+    for name, (step, kappa) in lst.READINGS.items():
+        sc = lst.reading_scenario("numerical-antagonistic", name)
+        assert {c.last_step for c in sc.controller} == {step}
+        assert {c.last_step_kappa for c in sc.controller} == {kappa}
+    g = lst.reading_scenario("numerical#25", "R6")       # a topology-study graph
+    assert "candidate-25" in g.name and g.controller[0].last_step == "r6"
+    with pytest.raises(ScenarioError):
+        lst.reading_scenario("numerical", "M9")
+    with pytest.raises(ScenarioError):
+        lst.reading_scenario("numerical#100000", "M2")
+
+
+def test_last_step_cell_on_a_short_horizon(tmp_path):
+    """Two tolerances over 2^-5 s (noise off): both run to the horizon and agree; the
+    markdown and the JSON round trip carry the cell."""
+    from fuzzybct.studies import last_step as lst
+
+    lines = []
+    cells = lst.last_step_study(["numerical-antagonistic"], ["M2", "R6"], horizon=2.0 ** -5,
+                                log=lines.append)
+    assert [c.reading for c in cells] == ["M2", "R6"] and len(lines) == 4
+    for c in cells:
+        assert c.decided and len(c.runs) == 2
+        assert [r.rtol for r in c.runs] == [1e-3, 1e-4]
+        assert c.runs[-1].kinds == ["ran to the horizon"]
+        assert math.isnan(c.runs[-1].z_after[0])         # the horizon ends before T_s
+        assert 0 < c.runs[-1].z_peak[0] < 1
+    md = lst.last_step_markdown(cells)
+    assert "| `numerical-antagonistic` |" in md and "agree (0.001 / 0.0001" in md
+    files = lst.write_last_step(cells, tmp_path, header="# t\n\n")
+    back = lst.read_last_step(files["json"])
+    assert [b.runs[-1].steps for b in back] == [c.runs[-1].steps for c in cells]
+    with pytest.raises(ScenarioError):
+        lst.last_step_cell("numerical", "M2", horizon=0.05)   # not on the 2^-17 s grid
