@@ -12,12 +12,12 @@ import numpy as np
 import xarray as xr
 
 from fuzzybct._kernel import status as _status
-from fuzzybct._outcome import model_units, nan_note, path_status
+from fuzzybct._outcome import agent_units, nan_note, path_status, per_agent
 
 __all__ = ["annotate", "mat_metadata", "VARIABLES"]
 
-# name -> (units, long_name, description).  "OUT" / "IN" are replaced by the output
-# and input units of the scenario's models ("1" unless every follower is a vehicle).
+# name -> (units, long_name, description).  "OUT" / "IN" / "STATES" are replaced by the
+# output, input and state units of each follower's model (fuzzybct._outcome.MODEL_UNITS).
 VARIABLES: dict[str, tuple[str, str, str]] = {
     "time": ("s", "time", "simulated time t_k = k * record_every, built from integers"),
     "path": ("1", "Monte Carlo path", "path p uses the random stream SeedSequence(seed)"
@@ -29,7 +29,7 @@ VARIABLES: dict[str, tuple[str, str, str]] = {
     "filter": ("1", "command filter", "filter j = 1 .. n_i - 1 behind step j"),
     "gauge": ("1", "group sign S_i", "S_i = +1 follows y_r, -1 follows -y_r (Lemma 2)"),
     "y": ("OUT", "follower output", "y_i = x_i1 (eq. 9)"),
-    "x": ("1", "follower state", "x_ij in the model's units (vehicles: x_i1 in m, x_i2 in "
+    "x": ("STATES", "follower state", "x_ij in the model's units (vehicles: x_i1 in m, x_i2 in "
                                  "m/s), eq. (9)"),
     "y_r": ("OUT", "leader output", "y_r(t), bounded with a bounded derivative"),
     "z": ("OUT", "bipartite consensus error", "z_i1 = q_i y_i - sum_m a_im y_m - b_i y_r "
@@ -80,8 +80,12 @@ VARIABLES: dict[str, tuple[str, str, str]] = {
 def annotate(ds: xr.Dataset) -> xr.Dataset:
     """Put ``units``, ``long_name`` and ``description`` on every variable, in place.
 
-    A per-path statistic that no path could compute (the horizon ends before
-    ``T_s``, or every path stopped before it) also gets a ``note`` saying why.
+    The units follow each follower's model (:data:`fuzzybct._outcome.MODEL_UNITS`):
+    in a mixed network a variable's ``units`` names each unit with its agents
+    (``"1 (agents 1, 2, 4); m (agent 3)"``) and ``units_per_agent`` lists them in
+    agent order, separated by ``"; "``.  A per-path statistic that no path could
+    compute (the horizon ends before ``T_s``, or every path stopped before it) also
+    gets a ``note`` saying why.
 
     Parameters
     ----------
@@ -93,16 +97,18 @@ def annotate(ds: xr.Dataset) -> xr.Dataset:
     xarray.Dataset
         `ds` itself.
     """
-    out_u, in_u = model_units(ds)
+    models = agent_units(ds) or [{"output": "1", "input": "1", "states": "1"}]
     for name in list(ds.variables):
         if name not in VARIABLES:
             continue
-        units, long_name, desc = VARIABLES[name]
-        units = units.replace("OUT", out_u).replace("IN", in_u)
-        if units.startswith("1 ") and units != "1":
-            units = units[2:]
-        ds[name].attrs.update({"units": units, "long_name": long_name,
+        template, long_name, desc = VARIABLES[name]
+        each = [_units_of(template, m) for m in models]
+        ds[name].attrs.update({"units": per_agent(each), "long_name": long_name,
                                "description": desc})
+        if len(set(each)) > 1 and "agent" in ds[name].dims:
+            ds[name].attrs["units_per_agent"] = "; ".join(each)   # agent i: the i-th
+        else:
+            ds[name].attrs.pop("units_per_agent", None)
     if "status" in ds:
         ds["status"].attrs.setdefault("flag_values", np.arange(len(_status.NAMES),
                                                                dtype=np.int8))
@@ -113,6 +119,15 @@ def annotate(ds: xr.Dataset) -> xr.Dataset:
             note = nan_note(ds, st) or "NaN: no path reached the time span of this statistic"
             ds[name].attrs["note"] = note
     return ds
+
+
+def _units_of(template: str, model: dict[str, str]) -> str:
+    """A variable's units for one follower: `template` with its model's units."""
+    units = (template.replace("STATES", model["states"]).replace("OUT", model["output"])
+             .replace("IN", model["input"]))
+    if units.startswith("1 ") and units != "1":   # "1 s" -> "s"
+        units = units[2:]
+    return units
 
 
 def mat_metadata(ds: xr.Dataset) -> dict:

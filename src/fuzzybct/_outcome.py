@@ -14,7 +14,16 @@ import xarray as xr
 
 from fuzzybct._kernel import status as _status
 
-__all__ = ["path_status", "nan_note", "model_units"]
+__all__ = ["path_status", "nan_note", "model_units", "agent_units", "per_agent", "MODEL_UNITS"]
+
+MODEL_UNITS: dict[str, dict[str, str]] = {
+    "vehicle": {"output": "m", "input": "N", "states": "m, m/s"},
+}
+"""Units of a built-in model, by its name in ``[agents] model``: its output ``y = x_1``,
+its actuator inputs and its states ``x_1, x_2, ...``.  A model not listed (the
+dimensionless ``numerical`` and ``chain``, a user's ``module:function``) has ``"1"``."""
+
+_DIMENSIONLESS = {"output": "1", "input": "1", "states": "1"}
 
 
 def path_status(ds: xr.Dataset) -> dict:
@@ -86,6 +95,61 @@ def nan_note(ds: xr.Dataset, st: dict) -> str:
     return ""
 
 
+def agent_units(ds: xr.Dataset) -> list[dict[str, str]]:
+    """The units of each follower of a result, from its model.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A result of :func:`fuzzybct.simulate` (reads ``attrs["scenario_toml"]``: one
+        ``[agents] model`` for every follower, or a list of one per follower).
+
+    Returns
+    -------
+    list of dict
+        One ``{"output", "input", "states"}`` per follower, in agent order, from
+        :data:`MODEL_UNITS` (``"1"`` for a model not listed there).  Empty when the
+        result has no ``agent`` dimension and no list of models.
+    """
+    try:
+        models = tomllib.loads(ds.attrs.get("scenario_toml", "")).get("agents", {}).get(
+            "model", "numerical")
+    except (tomllib.TOMLDecodeError, AttributeError):
+        models = "numerical"
+    n = int(ds.sizes["agent"]) if "agent" in ds.sizes else None
+    if not isinstance(models, list):
+        models = [models] * (n if n is not None else 1)
+    if n is not None and len(models) != n:   # not this result's scenario: say nothing
+        models = ["numerical"] * n
+    return [dict(MODEL_UNITS.get(m, _DIMENSIONLESS)) if isinstance(m, str)
+            else dict(_DIMENSIONLESS) for m in models]
+
+
+def per_agent(units: list[str]) -> str:
+    """One ``units`` text for a variable whose agents have the units `units`.
+
+    Parameters
+    ----------
+    units : list of str
+        The unit of each follower, in agent order (agent ``i`` is ``units[i - 1]``).
+
+    Returns
+    -------
+    str
+        The unit when all agree (``"m"``), else each unit with its agents, in order of
+        first appearance: ``"1 (agents 1, 2, 4); m (agent 3)"``.
+    """
+    if not units:
+        return "1"
+    if len(set(units)) == 1:
+        return units[0]
+    groups: dict[str, list[int]] = {}
+    for i, u in enumerate(units, start=1):
+        groups.setdefault(u, []).append(i)
+    return "; ".join(f"{u} (agent{'s' * (len(a) > 1)} {', '.join(map(str, a))})"
+                     for u, a in groups.items())
+
+
 def model_units(ds: xr.Dataset) -> tuple[str, str]:
     """The output and input units of a result's models.
 
@@ -97,14 +161,10 @@ def model_units(ds: xr.Dataset) -> tuple[str, str]:
     Returns
     -------
     tuple of str
-        ``("m", "N")`` when every follower is a vehicle, else ``("1", "1")``.
+        ``("m", "N")`` when every follower is a vehicle, ``("1", "1")`` when every
+        follower is dimensionless, and in a mixed network each unit with its agents
+        (:func:`per_agent`, e.g. ``"1 (agents 1, 2, 4); m (agent 3)"``).
     """
-    try:
-        models = tomllib.loads(ds.attrs.get("scenario_toml", "")).get("agents", {}).get(
-            "model", "numerical")
-    except tomllib.TOMLDecodeError:
-        return "1", "1"
-    models = models if isinstance(models, list) else [models]
-    if models and all(m == "vehicle" for m in models):
-        return "m", "N"
-    return "1", "1"
+    units = agent_units(ds)
+    return (per_agent([u["output"] for u in units]),
+            per_agent([u["input"] for u in units]))

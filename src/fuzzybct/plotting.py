@@ -63,7 +63,7 @@ import xarray as xr
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
-from fuzzybct._outcome import path_status
+from fuzzybct._outcome import agent_units, model_units, path_status
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["plot_outputs", "plot_errors", "plot_actuators", "plot_all", "save_figure",
@@ -153,10 +153,16 @@ def _paper_ref(ds: xr.Dataset, kind: str, agent: int | None = None) -> str:
     return f"cf. Fig. {num} of the paper ({_EXAMPLE_TEXT[ex]}{extra})"
 
 
-def _unit(ds: xr.Dataset, what: str) -> str:
-    if _example(ds) == "vehicles":
-        return {"y": "[m]", "u": "[N]"}[what]
-    return "[-]"
+def _unit(ds: xr.Dataset, what: str, agent: int | None = None) -> str:
+    """``"[m]"``, ``"[N]"``, ``"[-]"`` (dimensionless), from the followers' models (of
+    follower `agent`, 1-based, when given); in a mixed network each unit with its agents."""
+    units = agent_units(ds)
+    if agent is not None and 1 <= agent <= len(units):
+        unit = units[agent - 1]["output" if what == "y" else "input"]
+    else:
+        out_u, in_u = model_units(ds)
+        unit = {"y": out_u, "u": in_u}[what]
+    return "[" + ("-" if unit == "1" else unit.replace("1 (agent", "- (agent")) + "]"
 
 
 def _n_paths(ds: xr.Dataset) -> int:
@@ -686,7 +692,7 @@ def plot_actuators(ds: xr.Dataset, agent: int, axes=None, *, folder=None,
     t = ds.time.values
     u = ds.u.isel(agent=idx).transpose("path", "time", "actuator").values
     om = ds.omega.isel(agent=idx).transpose("path", "time", "actuator").values
-    unit = _unit(ds, "u")
+    unit = _unit(ds, "u", agent)
     kinds: set[str] = set()
     h_u = h_w = None
     stops: dict[str, object] = {}
