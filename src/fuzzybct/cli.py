@@ -1023,7 +1023,6 @@ def tune(
         written.append(figure)
         command = "fuzzybct " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         if not res.passed:
-            kept = ""
             if write_failed and res.check is not None:
                 kept = write_tuned(res, failed_out, overwrite=overwrite, command=command,
                                    failed=True)

@@ -53,8 +53,9 @@ from fuzzybct.config import Scenario, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
 from fuzzybct.stats import wilson_interval
 
-__all__ = ["OBJECTIVES", "TuneParam", "TuneResult", "parse_params", "apply_params",
-           "evaluate", "tune", "write_tuned", "plot_trials"]
+__all__ = ["OBJECTIVES", "KEEP", "CONFIDENCE", "STABLE_RTOL", "TuneParam", "TuneResult",
+           "parse_params", "apply_params", "keep_lower_bound", "evaluate", "default_horizon",
+           "explicit_limit", "tune", "write_tuned", "plot_trials"]
 
 OBJECTIVES = ("iae", "max_u", "max_z")
 """Objectives :func:`tune` can minimise (see the module docstring)."""
@@ -504,7 +505,8 @@ def _run_trial(task: dict) -> dict:
     except ScenarioError as err:  # a value the schema refuses is an infeasible trial
         res = {"feasible": False, "objective": math.nan, "score": _INFEASIBLE * 2.0,
                "n_exit": 0, "n_diverged": 0, "n_failed": task["run"]["paths"],
-               "p_keep_low": 0.0, "survival": 0.0, "first_failure": math.nan, "wall": 0.0, "error": str(err)}
+               "p_keep_low": 0.0, "survival": 0.0, "first_failure": math.nan, "wall": 0.0,
+               "error": str(err)}
     if path is not None:
         _atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(res)))
     return res
