@@ -62,6 +62,13 @@ FIGURE_SECONDS = 20.0
 """Assumed cost of plot_all for one run [s] (six figures, PNG 300 dpi + PDF)."""
 COMPILE_SECONDS = 30.0
 """Assumed cost of compiling the kernel once [s]."""
+MEASURED_QUIET_S = 675.0
+"""Wall time of ``fuzzybct reproduce`` with :func:`default_plan` (4 paths) measured on
+a quiet 2-core Linux machine (docs/results/reproduce_default.md, 2026-12-24) [s]: the
+README's figure, and the reference that :func:`plan_lines` prints beside its estimate."""
+MEASURED_LOADED_S = 1470.0
+"""The same plan on the same kind of 2-core machine with its cores shared by other
+long jobs (24.5 min) [s]: the estimate is no bound under load."""
 
 
 def _check_tolerance(value: float | None, field_name: str) -> None:
@@ -291,7 +298,7 @@ def _n_agents(scenario: str) -> int:
 
 
 def estimate_seconds(plan: Plan, *, cores: int | None = None) -> dict[str, float]:
-    """A rough upper bound of the plan's wall time.
+    """An estimate of the plan's wall time on idle cores (not a bound).
 
     Parameters
     ----------
@@ -307,7 +314,11 @@ def estimate_seconds(plan: Plan, *, cores: int | None = None) -> dict[str, float
         thread (paths run in parallel over the cores), an adaptive run
         ``paths * horizon *`` :data:`ADAPTIVE_STEPS_PER_SECOND` lane-steps at
         :data:`IMPLICIT_THROUGHPUT`, plus :data:`FIGURE_SECONDS` per plotted
-        run.  Paths that stop early cost less; a loaded machine costs more.
+        run.  Paths that stop early cost less; other processes on the cores cost more,
+        without a limit: the default plan took :data:`MEASURED_QUIET_S` on a quiet
+        2-core machine (less than its estimate there: the assumed speeds are
+        conservative) and :data:`MEASURED_LOADED_S` with those cores shared by other
+        jobs (more).
     """
     cores = int(cores or os.cpu_count() or 1)
     out = {"compile": COMPILE_SECONDS}
@@ -362,8 +373,12 @@ def plan_lines(plan: Plan) -> list[str]:
                      + f", {n.horizon:g} s, {n.paths} path(s) per scale"
                      f"  ~{est['noise study']:.0f} s")
     total = sum(est.values())
-    lines.append(f"estimated total: about {total / 60:.1f} min (an upper bound for the "
-                 "simulations; paths that leave the funnel stop early; load slows it down)")
+    cores = int(os.cpu_count() or 1)
+    lines.append(f"estimated total: about {total / 60:.1f} min on {cores} idle core"
+                 f"{'s' * (cores > 1)} (an estimate, not a bound: paths that stop early "
+                 "cost less, other processes on the cores cost more; the default plan took "
+                 f"{MEASURED_QUIET_S / 60:.1f} min on a quiet 2-core machine and "
+                 f"{MEASURED_LOADED_S / 60:.1f} min on 2 cores shared with other jobs)")
     return lines
 
 
