@@ -1203,15 +1203,12 @@ def bench(
 
 @app.command()
 def warmup():
-    """Compile the kernel for the built-in models ahead (cached on disk for later runs)."""
-    import time
+    """Compile the kernel for the built-in models ahead (cached on disk for later runs),
+    naming each kernel as it starts and its seconds when it is ready."""
+    from fuzzybct import _warmup
 
-    from fuzzybct.simulation import warmup as _warmup
-
-    t0 = time.perf_counter()
-    _warmup()
-    console.print(f"kernel ready ({time.perf_counter() - t0:.1f} s)", markup=False,
-                  highlight=False)
+    total = _warmup.warm(lambda line: console.print(line, markup=False, highlight=False))
+    console.print(f"kernel ready ({total:.1f} s)", markup=False, highlight=False)
 
 
 def main(argv: list[str] | None = None) -> int:
