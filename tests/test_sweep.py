@@ -29,8 +29,9 @@ from fuzzybct.cli import main
 from fuzzybct.config import builtin_scenarios, load_scenario, parse_scenario
 from fuzzybct.errors import ScenarioError
 from fuzzybct.io import load_result
+from fuzzybct.stats import summarize
 from fuzzybct.sweep import (Z95, builtin_sweeps, load_sweep, parse_sweep, points_folder,
-                            run_sweep, summarize)
+                            run_sweep)
 
 BAD = Path(__file__).parent / "bad_inputs"
 CASES = tomllib.loads((BAD / "cases.toml").read_text(encoding="utf-8"))["case"]
