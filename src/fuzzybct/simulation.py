@@ -713,6 +713,8 @@ def _to_dataset(sc, pk, times, out_s, out_z, out_es, out_u, out_om, stats, exit_
         attrs={
             "title": f"fuzzybct simulation of scenario {sc.name!r}",
             "scenario": sc.name, "scenario_toml": sc.to_toml(), "reconstruction": sc.reconstruction,
+            "last_step": sc.controller[0].last_step,
+            "last_step_kappa": sc.controller[0].last_step_kappa,
             "seed": int(seed), "paths": int(paths), "method": method, "dt": float(sc.dt),
             "horizon": float(sc.horizon), "noise_scale": float(sc.noise_scale),
             "record_every": float(sc.record_every),
