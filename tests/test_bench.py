@@ -66,6 +66,31 @@ def test_peer_reproduces_kernel_on_same_increments(name, noise, seeds):
         assert bench._rel_dev(k, r0.state, axes=(1,)) > 1e-4
 
 
+@pytest.mark.parametrize("last_step, kappa", [("r6", "xi-q"), ("printed", "printed"),
+                                              ("r6", "printed")])
+def test_peer_reproduces_kernel_under_every_reading_of_the_last_step(last_step, kappa):
+    """The NumPy peer and the kernel agree under the other readings of the n = 2 last step
+    too (the default one is the test above), on the coupled `numerical-antagonistic`."""
+    import tomllib
+
+    from fuzzybct.config import parse_scenario
+
+    d = tomllib.loads(load_scenario("numerical-antagonistic").to_toml())
+    d["controller"]["last_step"] = last_step
+    d["controller"]["last_step_kappa"] = kappa
+    sc = parse_scenario(d)
+    ds = _kernel(sc, 9, 0.1)
+    r = peer.simulate_peer(sc, paths=2, seed=9, nsteps=STEPS, dt=DT, noise_scale=0.1)
+    k = bench._kernel_state(ds)
+    assert np.all(np.isfinite(k))
+    assert bench._rel_dev(k, r.state, axes=(1,)) < RTOL
+    assert bench._rel_dev(ds.u.values, r.u, axes=(1,)) < RTOL
+    # and the reading acts: the default reading's peer run is another trajectory
+    r0 = peer.simulate_peer(load_scenario("numerical-antagonistic"), paths=2, seed=9,
+                            nsteps=STEPS, dt=DT, noise_scale=0.1)
+    assert bench._rel_dev(k, r0.state, axes=(1,)) > 1e-6
+
+
 def test_peer_with_the_wrong_agents_increments_disagrees():
     """Feeding agent i the increments of agent i+1 must break the agreement."""
     sc = load_scenario("vehicles")

@@ -21,7 +21,7 @@ from fuzzybct.io import load_result, save_dataset
 Z_975 = 1.959963984540054
 
 
-def tiny_plan():
+def tiny_plan(antagonistic="numerical-antagonistic"):
     # horizon 1 s > T_s = 0.8 s so that the claims after the settling time have values
     runs = (
         report.RunSpec("numerical", "numerical", "numerical", "paper", noise_scale=0.01,
@@ -29,8 +29,10 @@ def tiny_plan():
         report.RunSpec("numerical-classic", "numerical", "numerical", "comparison",
                        ftpf="classic", noise_scale=0.01, dt=1e-5, horizon=1.0, paths=2,
                        figures=False),
-        # the loop of this variant stiffens past the solver at about 0.72 s (noise 0.01)
-        report.RunSpec("numerical-antagonistic", "numerical-antagonistic", "numerical",
+        # under the r6 reading of the last step (the fixture's file) the loop of this
+        # variant stiffens past the solver at about 0.72 s (noise 0.01); under the printed
+        # reading, the default, it holds
+        report.RunSpec("numerical-antagonistic", antagonistic, "numerical",
                        "variant", noise_scale=0.01, dt=2.0 ** -17, horizon=1.0, paths=1,
                        record_every=2.0 ** -8, method="trapezoidal", rtol=1e-2,
                        check_rtol=1e-3, figures=False, note="rtol {rtol}"),
@@ -78,8 +80,18 @@ def saved(tmp_path_factory):
 @pytest.fixture(scope="module")
 def repro(tmp_path_factory, saved):
     out = tmp_path_factory.mktemp("repro")
+    import tomllib
+
+    from fuzzybct.config import load_scenario
+
+    d = tomllib.loads(load_scenario("numerical-antagonistic").to_toml())
+    d["controller"]["last_step"] = "r6"
+    r6 = tmp_path_factory.mktemp("scenarios") / "numerical-antagonistic-r6.toml"
+    import tomli_w
+
+    r6.write_text(tomli_w.dumps(d))
     old = report.default_plan
-    report.default_plan = lambda paths=4: tiny_plan()
+    report.default_plan = lambda paths=4: tiny_plan(str(r6))
     try:
         rc = cli.main(["reproduce", "--out", str(out), "--paths", "2",
                        "--saved-results", str(saved)])
@@ -309,7 +321,9 @@ def test_a_check_run_compares_the_stops_and_stays_out_of_the_claims(repro):
             ok = (a.status.values[p] == b.status.values[p]
                   and abs(ta - tb) <= 5e-3 + 0.03 * max(ta, tb))
             assert r[-1] == ("yes" if ok else "**no**")
-    # this variant's loop stops the path at both tolerances (docs/results)
+    # under the r6 reading this variant's loop stops the path at both tolerances
+    # (docs/results/numerical_antagonistic.md)
+    assert a.attrs["last_step"] == "r6"
     assert int(a.status.values[0]) == int(b.status.values[0]) == 3
 
 

@@ -76,7 +76,7 @@ class JaxPeer:
         c = {k: jnp.asarray(getattr(np_peer, k)) for k in (
             "A", "Abin", "b", "q", "k1", "k2", "w1", "w2", "lam1", "lam2", "tau1", "delta",
             "delta_bar", "Gamma", "Gamma_bar", "Psi", "Psi_bar", "eps_tanh", "eps_u", "l",
-            "sgn_l", "params", "c1", "c2")}
+            "sgn_l", "params", "c1", "c2", "r6", "kap_xq")}
         c["inv2w2"] = float(np_peer.inv2w2)
         self.c = c
         self._chunks = {}
@@ -159,18 +159,21 @@ class JaxPeer:
         a1dot = (alpha1 - a1) / c["tau1"]
         e1dot = (-(c["k1"] + 1.0) * e1 + xiq * (a1 - alpha1) + xiq * e2
                  - c["lam1"] * xiq * jnp.sign(e1))
-        # step 2 = n: eq. (31) with c_2 = xi q, kappa_2 (R6, R8); compensator (R9)
+        # step 2 = n: eq. (31) with + c eta_1 (c = 1 printed, xi q under r6) and
+        # kappa_2 = (27/256) (xi q)^4 (eq. (26)) or 27/256 (printed); compensator (R9)
         w = c["w2"]
         zeta2 = x2 - a1
         zb2 = zeta2 - e2
-        xiq2 = xiq * xiq
-        kappa = KAPPA * (xiq2 * xiq2)
+        c_eta = jnp.where(c["r6"], xiq, 1.0)
+        ck = jnp.where(c["kap_xq"], xiq, 1.0)
+        ck2 = ck * ck
+        kappa = KAPPA * (ck2 * ck2)
         zb2_3 = zb2 * zb2 * zb2
         th = jnp.tanh(zb2_3 / c["eps_tanh"])
         ubar = ((c["k2"] + 1.0) * zeta2 + w[:, 0] * zb2 * Th * N21 + w[:, 1] * zb2
                 + w[:, 2] * zb2 * Th * N22 + w[:, 3] * zb2 + kappa * zb2
-                - a1dot + xiq * e1 + vth * th)
-        e2dot = -(c["k2"] + 1.0) * e2 - xiq * e1 - c["lam2"] * jnp.sign(e2)
+                - a1dot + c_eta * e1 + vth * th)
+        e2dot = -(c["k2"] + 1.0) * e2 - c_eta * e1 - c["lam2"] * jnp.sign(e2)
         zb2_4 = zb2_3 * zb2
         dsum = dsum + w[:, 0] * zb2_4 * N21 + w[:, 2] * zb2_4 * N22
         # eq. (33): fault-tolerant law, u_ih = sgn(l_ih) alphabar; eq. (10)

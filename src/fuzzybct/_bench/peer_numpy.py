@@ -168,6 +168,9 @@ class NumpyPeer:
         self.c2 = np.asarray(sc.diffusion_basis.centers, float)
         self.x0 = np.array([a.x0 for a in sc.agents], float)             # (N, 2)
         self.th0 = np.array([[c.theta_hat0, c.vartheta_hat0, c.phi_hat0] for c in ctl], float)
+        # the reading of the last step (n = 2, R6 revised): eta coupling 1 or xi q, kappa_2
+        self.r6 = np.array([c.last_step == "r6" for c in ctl])
+        self.kap_xq = np.array([c.last_step_kappa == "xi-q" for c in ctl])
 
     # -- pieces of one step ------------------------------------------------------
 
@@ -255,18 +258,21 @@ class NumpyPeer:
             a1dot = (alpha1 - a1) / self.tau1
             e1dot = (-(self.k1 + 1.0) * e1 + xiq * (a1 - alpha1) + xiq * e2
                      - self.lam1 * xiq * np.sign(e1))
-            # step 2 = n: eq. (31) with c_2 = xi q, kappa_2 (R6, R8); compensator (R9)
+            # step 2 = n: eq. (31) with + c eta_1 (c = 1 printed, xi q under r6) and
+            # kappa_2 = (27/256) (xi q)^4 (eq. (26)) or 27/256 (printed); compensator (R9)
             w = self.w2
             zeta2 = x2 - a1
             zb2 = zeta2 - e2
-            xiq2 = xiq * xiq
-            kappa = KAPPA * (xiq2 * xiq2)
+            c_eta = np.where(self.r6, xiq, 1.0)
+            ck = np.where(self.kap_xq, xiq, 1.0)
+            ck2 = ck * ck
+            kappa = KAPPA * (ck2 * ck2)
             zb2_3 = zb2 * zb2 * zb2
             th = np.tanh(zb2_3 / self.eps_tanh)
             ubar = ((self.k2 + 1.0) * zeta2 + w[:, 0] * zb2 * Th * N21 + w[:, 1] * zb2
                     + w[:, 2] * zb2 * Th * N22 + w[:, 3] * zb2 + kappa * zb2
-                    - a1dot + xiq * e1 + vth * th)
-            e2dot = -(self.k2 + 1.0) * e2 - xiq * e1 - self.lam2 * np.sign(e2)
+                    - a1dot + c_eta * e1 + vth * th)
+            e2dot = -(self.k2 + 1.0) * e2 - c_eta * e1 - self.lam2 * np.sign(e2)
             zb2_4 = zb2_3 * zb2
             dsum = dsum + w[:, 0] * zb2_4 * N21 + w[:, 2] * zb2_4 * N22
             # eq. (33): fault-tolerant law, u_ih = sgn(l_ih) alphabar; eq. (10)
