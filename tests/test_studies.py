@@ -103,13 +103,22 @@ def test_leader_only_candidate_holds_and_a_coupled_vehicle_one_is_too_stiff():
 
 def test_implicit_topology_runs_name_the_coupling_mode():
     """The adaptive trapezoidal rule runs the vehicle graph that explicit EM finds "too
-    stiff" (a_34 = a_43 = 1) and names the growing mode its edge makes; the built-in
-    `numerical` graph holds with none above the threshold."""
+    stiff" (a_34 = a_43 = 1): under the r6 reading of the last step it names the growing
+    mode its edge makes, under the default reading none (docs/results/topologies_r6.md);
+    the built-in `numerical` graph holds with none above the threshold."""
+    import tomllib
+
+    from fuzzybct.config import parse_scenario
+
     veh = tp.candidates_for("vehicles")
     coop = next(c for c in veh if c.edges == "a_34 = +1, a_43 = +1")
-    r = tp.simulate_candidate("vehicles", coop, horizon=1.0, method="trapezoidal")
+    d = tomllib.loads(load_scenario("vehicles").to_toml())
+    d["controller"]["last_step"] = "r6"
+    r = tp.simulate_candidate(parse_scenario(d), coop, horizon=1.0, method="trapezoidal")
     assert r.status == "holds" and r.extra["steps"] > 0
     assert "on agents 3, 4" in r.extra["coupling"]
+    r = tp.simulate_candidate("vehicles", coop, horizon=1.0, method="trapezoidal")
+    assert r.status == "holds" and r.extra["coupling"] == ""
     num = tp.candidates_for("numerical")
     r = tp.simulate_candidate("numerical", next(c for c in num if c.index == 89),
                               horizon=1.0, method="trapezoidal")
