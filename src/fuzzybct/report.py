@@ -859,8 +859,10 @@ def _find_topologies(out: Path, example: str, saved: Path | None) -> tuple[Path 
     return None, ""
 
 
-_READINGS = ("topologies_too_stiff.md", "topologies_diverged.md")
-"""Documents among the saved results that read the implicit reruns of the topology studies."""
+_READINGS = ("topologies_{example}.md", "topologies_r6.md")
+"""Documents among the saved results that read the implicit reruns of the topology studies
+(the study of the example, with how its reruns were made; the comparison with the r6
+reading of the last step)."""
 
 
 def _rerun_section(out: Path, table: Path, example: str, saved: Path | None) -> list[str]:
@@ -876,7 +878,8 @@ def _rerun_section(out: Path, table: Path, example: str, saved: Path | None) -> 
     for folder in folders:                            # a rerun in `out` replaces a saved one
         for f in sorted(folder.glob(f"topologies_{example}_*.csv")):
             reruns[f.name] = f
-    readings = ([(saved / r).as_posix() for r in _READINGS if (saved / r).is_file()]
+    readings = ([(saved / r.format(example=example)).as_posix() for r in _READINGS
+                 if (saved / r.format(example=example)).is_file()]
                 if saved is not None else [])
     md = reruns_markdown(explicit_csv, list(reruns.values()), readings=readings)
     if not md:
