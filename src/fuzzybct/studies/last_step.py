@@ -350,23 +350,30 @@ def last_step_markdown(cells: Sequence[LastStepCell]) -> str:
     """
     cells = list(cells)
     lines = []
-    scen = list(dict.fromkeys(c.scenario for c in cells))
-    reads = list(dict.fromkeys(c.reading for c in cells))
-    by = {(c.scenario, c.reading): c for c in cells}
-    lines.append("| scenario | " + " | ".join(reads) + " |")
-    lines.append("|---|" + "---|" * len(reads))
-    for s in scen:
-        row = []
-        for r in reads:
-            c = by.get((s, r))
-            if c is None:
-                row.append("-")
-                continue
-            run = c.runs[-1]
-            row.append(_outcome_text(run).replace("|", "\\|")
-                       + ("" if c.decided else " (**tolerances disagree**)"))
-        lines.append(f"| `{s}` | " + " | ".join(row) + " |")
-    lines.append("")
+    groups = list(dict.fromkeys((c.noise_scale, c.paths, c.horizon) for c in cells))
+    for noise, paths, horizon in groups:
+        part = [c for c in cells if (c.noise_scale, c.paths, c.horizon) == (noise, paths,
+                                                                            horizon)]
+        scen = list(dict.fromkeys(c.scenario for c in part))
+        reads = list(dict.fromkeys(c.reading for c in part))
+        by = {(c.scenario, c.reading): c for c in part}
+        lines.append(("Noise off" if noise == 0 else f"Noise scale {noise:g}")
+                     + f", {paths} path{'s' if paths > 1 else ''}, {horizon:g} s "
+                     "(the tighter run of each cell):")
+        lines.append("")
+        lines.append("| scenario | " + " | ".join(reads) + " |")
+        lines.append("|---|" + "---|" * len(reads))
+        for s in scen:
+            row = []
+            for r in reads:
+                c = by.get((s, r))
+                if c is None:
+                    row.append("-")
+                    continue
+                row.append(_outcome_text(c.runs[-1]).replace("|", "\\|")
+                           + ("" if c.decided else " (**tolerances disagree**)"))
+            lines.append(f"| `{s}` | " + " | ".join(row) + " |")
+        lines.append("")
     lines.append("Every run (the last two of a cell decide it):")
     lines.append("")
     lines.append("| scenario | reading | noise | paths | rtol | outcome | accepted steps "
