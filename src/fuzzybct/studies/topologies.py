@@ -403,7 +403,7 @@ def simulate_candidate(base, cand: Candidate, *, dt: float = 1e-5, horizon: floa
         raise ScenarioError(f"must be euler-maruyama or one of {', '.join(IMPLICIT_METHODS)}",
                             field="method", value=method)
     sc = sc.replace(method="euler-maruyama")
-    rec = max(record_every, dt)
+    rec = max(dt, min(record_every, horizon))  # a record_every past the horizon is refused
     ds = simulate(sc, paths=1, seed=0, dt=dt, horizon=horizon, noise_scale=0.0,
                   record_every=rec, threads=threads, progress=False)
     ex, dv, zmax, umax = _summary(ds)
@@ -452,7 +452,8 @@ def _simulate_implicit(sc, cand, horizon, method, rtol, dt_min, threads,
                             field="--horizon", value=horizon)
     ds = simulate(sc, paths=1, seed=0, dt=IMPLICIT_DT, horizon=horizon, noise_scale=0.0,
                   method=method, adaptive=True, rtol=rtol, dt_min=dt_min,
-                  record_every=IMPLICIT_RECORD, threads=threads, progress=False)
+                  record_every=min(IMPLICIT_RECORD, horizon), threads=threads,
+                  progress=False)
     ex, dv, zmax, umax = _summary(ds)
     uf = float(ds.step_underflow_time.values[0])
     if math.isfinite(ex):
