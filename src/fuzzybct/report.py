@@ -66,9 +66,12 @@ MEASURED_QUIET_S = 675.0
 """Wall time of ``fuzzybct reproduce`` with :func:`default_plan` (4 paths) measured on
 a quiet 2-core Linux machine (docs/results/reproduce_default.md, 2026-12-24) [s]: the
 README's figure, and the reference that :func:`plan_lines` prints beside its estimate."""
-MEASURED_LOADED_S = 1470.0
+MEASURED_LOADED_S = 2396.0
 """The same plan on the same kind of 2-core machine with its cores shared by other
-long jobs (24.5 min) [s]: the estimate is no bound under load."""
+long jobs (40 min, 2026-12-25, under the printed reading of the last step, whose coupled
+variants run their whole horizon: docs/results/reproduce_default.md) [s]: the estimate is
+no bound under load.  The quiet figure above was measured under the earlier r6 reading,
+whose coupled variants stopped before their horizon."""
 
 
 def _check_tolerance(value: float | None, field_name: str) -> None:
