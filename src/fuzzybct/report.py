@@ -38,6 +38,7 @@ from typing import Callable
 import xarray as xr
 
 from fuzzybct import analysis as an
+from fuzzybct.config import check_tolerance
 from fuzzybct.errors import ScenarioError
 
 __all__ = ["RunSpec", "NoisePlan", "Plan", "default_plan", "estimate_seconds", "plan_lines",
@@ -72,12 +73,6 @@ long jobs (40 min, 2026-12-25, under the printed reading of the last step, whose
 variants run their whole horizon: docs/results/reproduce_default.md) [s]: the estimate is
 no bound under load.  The quiet figure above was measured under the earlier r6 reading,
 whose coupled variants stopped before their horizon."""
-
-
-def _check_tolerance(value: float | None, field_name: str) -> None:
-    """Refuse a relative tolerance outside (0, 1), naming the field (None: a fixed step)."""
-    if value is not None and not 0.0 < value < 1.0:
-        raise ScenarioError("must lie in (0, 1)", field=field_name, value=value)
 
 
 @dataclass(frozen=True)
@@ -137,7 +132,7 @@ class RunSpec:
                                 field=f"RunSpec({self.id!r}).check_rtol",
                                 value=self.check_rtol)
         for name in ("rtol", "check_rtol"):
-            _check_tolerance(getattr(self, name), f"RunSpec({self.id!r}).{name}")
+            check_tolerance(getattr(self, name), f"RunSpec({self.id!r}).{name}")
 
     @property
     def adaptive(self) -> bool:
@@ -190,7 +185,7 @@ class NoisePlan:
     rtol: float | None = 1e-3
 
     def __post_init__(self):
-        _check_tolerance(self.rtol, "NoisePlan.rtol")
+        check_tolerance(self.rtol, "NoisePlan.rtol")
 
     @property
     def adaptive(self) -> bool:
