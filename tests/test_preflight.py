@@ -118,7 +118,12 @@ def test_out_equal_to_mat_is_refused_before_any_work(tmp_path, monkeypatch, caps
     monkeypatch.setattr(simmod, "simulate", _must_not_run)
     x = tmp_path / "x.nc"
     rc, _, err = _cli(["run", "numerical", "--out", str(x), "--mat", str(x)], capsys)
-    assert _error_line(rc, err) == f"--mat = {str(x)!r}: is the same file as --out"
+    line = _error_line(rc, err)
+    # a long temporary path is shortened in its middle: the start and the file name stay
+    assert line.startswith(f"--mat = {str(x)[:10]!r}"[:-1])
+    assert line.endswith("x.nc': is the same file as --out")
+    if len(repr(str(x))) <= 80:
+        assert line == f"--mat = {str(x)!r}: is the same file as --out"
     assert list(tmp_path.iterdir()) == []
 
 
