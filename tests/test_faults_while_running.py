@@ -44,6 +44,7 @@ import xarray as xr
 import fuzzybct
 import fuzzybct.io as fio
 import fuzzybct.simulation as simmod
+from fuzzybct.errors import _short  # the value as error messages show it
 from fuzzybct.cli import main
 from fuzzybct.errors import ScenarioError
 from fuzzybct.io import load_result, save_dataset
@@ -280,7 +281,7 @@ def test_full_disk_is_one_clear_error_and_no_file(tmp_path, monkeypatch):
     with pytest.raises(ScenarioError) as info:
         save_dataset(_small(1.0), out)
     msg = str(info.value)
-    assert msg == (f"output = {str(out)!r}: could not write the file (No space left on "
+    assert msg == (f"output = {_short(str(out))}: could not write the file (No space left on "
                    "device); nothing was written under this name")
     assert list(tmp_path.iterdir()) == []
 
@@ -301,7 +302,7 @@ def test_full_disk_on_the_command_line(tmp_path, monkeypatch, capsys):
     out = tmp_path / "r.nc"
     rc, _, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
     line = _one_line_error(rc, err)
-    assert str(out) in line and "No space left on device" in line
+    assert _short(str(out)) in line and "No space left on device" in line
     assert list(tmp_path.iterdir()) == []
 
 
@@ -349,7 +350,7 @@ def test_a_really_full_disk(tiny_tmpfs):
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stderr == ""
-    assert r.stdout.strip() == (f"output = {str(out)!r}: could not write the file (No space "
+    assert r.stdout.strip() == (f"output = {_short(str(out))}: could not write the file (No space "
                                 "left on device); nothing was written under this name")
     assert list(tiny_tmpfs.iterdir()) == []
 
@@ -393,7 +394,7 @@ def test_unwritable_output_folder(unwritable_folder, monkeypatch, capsys):
 
     monkeypatch.setattr(simmod, "simulate", must_not_run)
     rc, _, err = _run_cli(["run", "vehicles", "--out", str(out)], capsys)
-    assert _one_line_error(rc, err) == f"error: --out = {str(out)!r}: the folder is not writable"
+    assert _one_line_error(rc, err) == f"error: --out = {_short(str(out))}: the folder is not writable"
     with pytest.raises(ScenarioError, match="the folder is not writable"):
         save_dataset(_small(1.0), out)
     assert list(unwritable_folder.iterdir()) == []
@@ -408,7 +409,7 @@ def test_permission_refused_at_the_write_is_one_clear_error(tmp_path, monkeypatc
     monkeypatch.setattr(fio.tempfile, "mkstemp", refuse)
     with pytest.raises(ScenarioError) as info:
         save_dataset(_small(1.0), tmp_path / "x.nc")
-    assert str(info.value) == (f"output = {str(tmp_path / 'x.nc')!r}: could not write the "
+    assert str(info.value) == (f"output = {_short(str(tmp_path / 'x.nc'))}: could not write the "
                                "file (Permission denied); nothing was written under this name")
 
 
@@ -591,7 +592,7 @@ def test_a_second_writer_is_refused_at_once(tmp_path, monkeypatch, capsys):
         monkeypatch.setattr(simmod, "simulate", _must_not_run)
         rc, _, err = _run_cli(["run", "numerical", "--out", str(out)], capsys)
         line = _one_line_error(rc, err)
-        assert f"--out = {str(out)!r}: is being written by process {first.pid}" in line
+        assert f"--out = {_short(str(out))}: is being written by process {first.pid}" in line
         assert "choose another name" in line
         # --overwrite does not take the name from the running writer either
         rc, _, err = _run_cli(["run", "numerical", "--out", str(out), "--overwrite"], capsys)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from fuzzybct.errors import _short  # the value as error messages show it
 from fuzzybct import analysis, stats, sweep
 from fuzzybct._kernel import status as codes
 
@@ -173,6 +174,6 @@ def test_summarize_and_plot_refuse_a_sweep_result_clearly(tmp_path, capsys):
     rc = main(["plot", str(path), "--out", str(tmp_path / "fig")])
     err = capsys.readouterr().err
     assert rc == 2, err   # it was 1: "unexpected AttributeError ... (a bug in fuzzybct)"
-    assert err.startswith(f"error: RESULT = {str(path)!r}: this is a sweep result")
+    assert err.startswith(f"error: RESULT = {_short(str(path))}: this is a sweep result")
     assert "fuzzybct sweep-summary" in err and "Traceback" not in err
     assert not (tmp_path / "fig").exists()
